@@ -1,0 +1,12 @@
+//! pdcmatch: dense non-rigid shape correspondence with the PDCMatch method.
+//!
+//! Data flow (see README "Architecture"):
+//! bytes -> [`mesh::TriMesh`] -> validated, normalized -> [`spectral`] operators and eigenbasis
+//! -> descriptors -> per-pair functional maps -> point map -> PDC EM -> result.
+
+pub mod cancel;
+pub mod mesh;
+pub mod spectral;
+
+pub use cancel::CancelFlag;
+pub use mesh::TriMesh;

@@ -1,0 +1,3 @@
+//! (to be written)
+pub struct MeshReport;
+pub fn validate() {}

@@ -1,0 +1,11 @@
+//! Per-shape spectral operators (all in f64): cotangent Laplacian and lumped mass, the
+//! Laplace-Beltrami eigenbasis, DiffusionNet gradient operators, descriptors and geodesics.
+
+pub mod descriptors;
+pub mod eigen;
+mod error;
+pub mod geodesic;
+pub mod gradient;
+pub mod laplacian;
+
+pub use error::SpectralError;
