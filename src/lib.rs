@@ -6,6 +6,7 @@
 
 pub mod cancel;
 pub mod mesh;
+pub mod shapes;
 pub mod spectral;
 
 pub use cancel::CancelFlag;
