@@ -1,1 +1,54 @@
-fn main() {}
+//! The `pdcmatch` command line: `spectrum`, `bench` (and, as they land, `match`, `eval`,
+//! `serve`, `train`).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+
+mod cli;
+
+#[derive(Parser)]
+#[command(name = "pdcmatch", version, about = "Dense non-rigid shape correspondence (PDCMatch)")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Prepare one mesh and print its report, eigenvalues, residuals and stage timings.
+    Spectrum(SpectrumArgs),
+    /// Benchmarks against the reference figures in ../shared/reference.
+    Bench(cli::bench::BenchArgs),
+}
+
+#[derive(Args)]
+struct SpectrumArgs {
+    /// Mesh file (OFF, OBJ, PLY, STL, glTF, GLB; format detected from content).
+    mesh: PathBuf,
+    /// Number of eigenpairs.
+    #[arg(long, default_value_t = 200, env = "PDCMATCH_K")]
+    k: usize,
+    /// Threads for the numerical kernels (0 = all cores).
+    #[arg(long, default_value_t = 0, env = "PDCMATCH_THREADS")]
+    threads: usize,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Spectrum(a) => cli::spectrum::run(&a.mesh, a.k, a.threads, a.json),
+        Command::Bench(a) => cli::bench::run(&a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

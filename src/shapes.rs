@@ -10,7 +10,7 @@ use crate::mesh::TriMesh;
 /// `n_vertices = 10 * 4^s + 2`, `n_faces = 20 * 4^s`; closed, genus 0.
 pub fn icosphere(subdivisions: u32, radius: f64) -> TriMesh {
     let t = (1.0 + 5f64.sqrt()) / 2.0;
-    let mut positions: Vec<[f64; 3]> = vec![
+    let positions: Vec<[f64; 3]> = vec![
         [-1.0, t, 0.0],
         [1.0, t, 0.0],
         [-1.0, -t, 0.0],
@@ -24,7 +24,7 @@ pub fn icosphere(subdivisions: u32, radius: f64) -> TriMesh {
         [-t, 0.0, -1.0],
         [-t, 0.0, 1.0],
     ];
-    let mut faces: Vec<[u32; 3]> = vec![
+    let faces: Vec<[u32; 3]> = vec![
         [0, 11, 5],
         [0, 5, 1],
         [0, 1, 7],
@@ -46,29 +46,14 @@ pub fn icosphere(subdivisions: u32, radius: f64) -> TriMesh {
         [8, 6, 7],
         [9, 8, 1],
     ];
+    let mut mesh = TriMesh::new(positions, faces);
     for _ in 0..subdivisions {
-        let mut midpoint: HashMap<(u32, u32), u32> = HashMap::new();
-        let mut mid = |a: u32, b: u32, positions: &mut Vec<[f64; 3]>| -> u32 {
-            let key = (a.min(b), a.max(b));
-            *midpoint.entry(key).or_insert_with(|| {
-                let (pa, pb) = (positions[a as usize], positions[b as usize]);
-                positions.push([
-                    0.5 * (pa[0] + pb[0]),
-                    0.5 * (pa[1] + pb[1]),
-                    0.5 * (pa[2] + pb[2]),
-                ]);
-                (positions.len() - 1) as u32
-            })
-        };
-        let mut next = Vec::with_capacity(faces.len() * 4);
-        for &[a, b, c] in &faces {
-            let ab = mid(a, b, &mut positions);
-            let bc = mid(b, c, &mut positions);
-            let ca = mid(c, a, &mut positions);
-            next.extend_from_slice(&[[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
-        }
-        faces = next;
+        mesh = subdivide_midpoint(&mesh);
     }
+    let TriMesh {
+        mut positions,
+        faces,
+    } = mesh;
     for p in &mut positions {
         let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
         *p = [radius * p[0] / r, radius * p[1] / r, radius * p[2] / r];
@@ -149,6 +134,32 @@ pub fn bend(mesh: &TriMesh, strength: f64) -> TriMesh {
         })
         .collect();
     TriMesh::new(positions, mesh.faces.clone())
+}
+
+/// Midpoint (1-to-4) subdivision without smoothing: the surface is unchanged, the vertex count
+/// grows about fourfold. Original vertices keep their indices; new ones follow.
+pub fn subdivide_midpoint(mesh: &TriMesh) -> TriMesh {
+    let mut positions = mesh.positions.clone();
+    let mut midpoint: HashMap<(u32, u32), u32> = HashMap::with_capacity(mesh.faces.len() * 2);
+    let mut mid = |a: u32, b: u32, positions: &mut Vec<[f64; 3]>| -> u32 {
+        *midpoint.entry((a.min(b), a.max(b))).or_insert_with(|| {
+            let (pa, pb) = (positions[a as usize], positions[b as usize]);
+            positions.push([
+                0.5 * (pa[0] + pb[0]),
+                0.5 * (pa[1] + pb[1]),
+                0.5 * (pa[2] + pb[2]),
+            ]);
+            (positions.len() - 1) as u32
+        })
+    };
+    let mut faces = Vec::with_capacity(mesh.faces.len() * 4);
+    for &[a, b, c] in &mesh.faces {
+        let ab = mid(a, b, &mut positions);
+        let bc = mid(b, c, &mut positions);
+        let ca = mid(c, a, &mut positions);
+        faces.extend_from_slice(&[[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
+    }
+    TriMesh::new(positions, faces)
 }
 
 /// Awkward meshes every operator must survive without NaN: `(name, mesh)`.

@@ -1,0 +1,176 @@
+//! `pdcmatch bench`: timings of the per-shape preparation on a benchmark mesh, printed next to
+//! the reference's CPU figures (../shared/reference/reference-results.json, same machine) and,
+//! with `--scipy`, next to scipy's `eigsh` measured in the same run.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use clap::{Args, ValueEnum};
+use pdcmatch::CancelFlag;
+use pdcmatch::mesh::{ReadInfo, ReadLimits, read_mesh};
+use pdcmatch::prepare::{PrepareParams, prepare_bytes, prepare_mesh};
+use pdcmatch::shapes;
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum BenchKind {
+    /// Whole per-shape preparation (read .. WKS) on one mesh, several repeats.
+    Prepare,
+    /// A large mesh made by midpoint-subdividing a benchmark mesh: time and peak memory.
+    Large,
+}
+
+#[derive(Args)]
+pub struct BenchArgs {
+    #[arg(value_enum)]
+    kind: BenchKind,
+    /// Mesh to prepare (default: FAUST_r tr_reg_080 under --shared).
+    #[arg(long)]
+    mesh: Option<PathBuf>,
+    /// The shared folder with data/ and reference/.
+    #[arg(long, default_value = "../shared", env = "PDCMATCH_SHARED")]
+    shared: PathBuf,
+    #[arg(long, default_value_t = 200)]
+    k: usize,
+    #[arg(long, default_value_t = 7)]
+    repeats: usize,
+    /// Threads for the numerical kernels (0 = all cores).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Midpoint subdivisions for `large` (each multiplies the vertex count by about 4).
+    #[arg(long, default_value_t = 2)]
+    subdivide: u32,
+    /// Also time scipy's eigsh on the same problem (needs python3 with numpy and scipy).
+    #[arg(long)]
+    scipy: bool,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() { f64::NAN } else { v[v.len() / 2] }
+}
+
+/// Peak resident set size of this process in MiB (Linux `VmHWM`).
+pub fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
+
+fn reference_per_shape(shared: &Path) -> Option<serde_json::Value> {
+    let text = std::fs::read_to_string(shared.join("reference/reference-results.json")).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    v.get("timings")?.get("per_shape").cloned()
+}
+
+pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    let mesh_path = args
+        .mesh
+        .clone()
+        .unwrap_or_else(|| args.shared.join("data/FAUST_r/off/tr_reg_080.off"));
+    let bytes = std::fs::read(&mesh_path).with_context(|| format!("reading {}", mesh_path.display()))?;
+    let mut params = PrepareParams::default();
+    params.eigen.k = args.k;
+    params.eigen.threads = args.threads;
+    match args.kind {
+        BenchKind::Prepare => bench_prepare(args, &mesh_path, &bytes, &params),
+        BenchKind::Large => bench_large(args, &bytes, &params),
+    }
+}
+
+fn bench_prepare(args: &BenchArgs, path: &Path, bytes: &[u8], params: &PrepareParams) -> anyhow::Result<()> {
+    let name = path.file_name().and_then(|n| n.to_str());
+    let mut stages: Vec<(String, Vec<f64>)> = Vec::new();
+    let mut n = 0;
+    for _ in 0..args.repeats.max(1) {
+        let t = Instant::now();
+        let shape = prepare_bytes(bytes, name, params, &CancelFlag::new())?;
+        let total = t.elapsed().as_secs_f64() * 1e3;
+        n = shape.n_vertices();
+        for (s, ms) in shape.timings.0.iter().chain(std::iter::once(&("total".to_string(), total))) {
+            match stages.iter_mut().find(|(name, _)| name == s) {
+                Some((_, v)) => v.push(*ms),
+                None => stages.push((s.clone(), vec![*ms])),
+            }
+        }
+    }
+    println!("pdcmatch prepare: {} ({n} vertices, k = {}, threads = {}, {} repeats, medians)", path.display(), args.k, args.threads, args.repeats);
+    let reference = reference_per_shape(&args.shared);
+    let ref_s = |key: &str| reference.as_ref().and_then(|r| r.get(key)?.get("median_s")?.as_f64());
+    // Reference stage names (official PyTorch/scipy code on this machine) for our stages.
+    let ref_for = |stage: &str| -> Option<(&str, f64)> {
+        match stage {
+            "operators" => ref_s("laplacian_mass").map(|s| ("laplacian_mass", s)),
+            "eigenbasis" => ref_s("eigsh_k200").map(|s| ("eigsh_k200", s)),
+            "gradients" => ref_s("gradient_operators").map(|s| ("gradient_operators", s)),
+            "wks" => ref_s("wks").map(|s| ("wks", s)),
+            "total" => match (ref_s("compute_operators_total_k200"), ref_s("wks")) {
+                (Some(a), Some(b)) => Some(("compute_operators + wks", a + b)),
+                _ => None,
+            },
+            _ => None,
+        }
+    };
+    println!("{:<12} {:>10}   {:>28} {:>10} {:>8}", "stage", "ours ms", "reference stage", "ref ms", "speedup");
+    let mut eigen_ms = f64::NAN;
+    for (stage, v) in &stages {
+        let ours = median(v.clone());
+        if stage == "eigenbasis" {
+            eigen_ms = ours;
+        }
+        match ref_for(stage) {
+            Some((rname, rs)) => println!("{stage:<12} {ours:>10.1}   {rname:>28} {:>10.1} {:>7.1}x", rs * 1e3, rs * 1e3 / ours),
+            None => println!("{stage:<12} {ours:>10.1}"),
+        }
+    }
+    if args.scipy {
+        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/scipy_eigsh.py");
+        let out = std::process::Command::new("python3")
+            .arg(&script)
+            .arg(path)
+            .arg(args.k.to_string())
+            .arg(args.repeats.clamp(1, 5).to_string())
+            .env("OMP_NUM_THREADS", if args.threads == 0 { "2".to_string() } else { args.threads.to_string() })
+            .output()
+            .context("running python3 scripts/scipy_eigsh.py")?;
+        if !out.status.success() {
+            bail!("scipy benchmark failed (pip install numpy scipy?): {}", String::from_utf8_lossy(&out.stderr));
+        }
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+        let scipy_ms = v["median_s"].as_f64().unwrap_or(f64::NAN) * 1e3;
+        println!(
+            "scipy {} eigsh(k={}) measured now: {scipy_ms:.1} ms; pdcmatch eigenbasis {eigen_ms:.1} ms = {:.2}x of scipy's time ({:.1}x faster)",
+            v["scipy"].as_str().unwrap_or("?"),
+            args.k,
+            eigen_ms / scipy_ms,
+            scipy_ms / eigen_ms
+        );
+    }
+    Ok(())
+}
+
+fn bench_large(args: &BenchArgs, bytes: &[u8], params: &PrepareParams) -> anyhow::Result<()> {
+    let (mut mesh, _) = read_mesh(bytes, None, &ReadLimits::default())?;
+    for _ in 0..args.subdivide {
+        mesh = shapes::subdivide_midpoint(&mesh);
+    }
+    let n = mesh.n_vertices();
+    let rss_before = peak_rss_mib().unwrap_or(f64::NAN);
+    let t = Instant::now();
+    let shape = prepare_mesh(mesh, &ReadInfo::default(), params, &CancelFlag::new())?;
+    let total = t.elapsed().as_secs_f64();
+    println!(
+        "large mesh: {n} vertices, {} faces, k = {}: prepared in {total:.2} s, max residual {:.2e}",
+        shape.mesh.n_faces(),
+        args.k,
+        shape.basis.max_residual()
+    );
+    let stages: Vec<String> = shape.timings.0.iter().map(|(s, ms)| format!("{s} {:.2} s", ms / 1e3)).collect();
+    println!("stages: {}", stages.join(", "));
+    println!(
+        "peak RSS: {:.0} MiB (before preparation: {rss_before:.0} MiB)",
+        peak_rss_mib().unwrap_or(f64::NAN)
+    );
+    Ok(())
+}

@@ -1,0 +1,4 @@
+//! Subcommand implementations of the `pdcmatch` binary.
+
+pub mod bench;
+pub mod spectrum;
