@@ -4,6 +4,7 @@
 pub mod descriptors;
 pub mod eigen;
 mod error;
+pub mod frames;
 pub mod geodesic;
 pub mod gradient;
 pub mod laplacian;
