@@ -6,6 +6,7 @@ pub mod eigen;
 mod error;
 pub mod frames;
 pub mod geodesic;
+pub mod geodesic_heat;
 pub mod gradient;
 pub mod laplacian;
 
