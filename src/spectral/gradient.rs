@@ -11,8 +11,9 @@ use crate::mesh::TriMesh;
 /// Tikhonov term of the reference least-squares fit: `(A^T A + 1e-5 I)^{-1} A^T R`.
 ///
 /// It is absolute (in squared mesh units), so the operators are exactly `1/s`-homogeneous
-/// under scaling only if this is scaled by `s^2` as well; on unit-area meshes it damps the
-/// fit by roughly 1 %. Kept as in the reference so the trained networks see the same operator.
+/// under scaling only if this is scaled by `s^2` as well. It is not small on unit-area
+/// meshes: on FAUST (5k vertices, mean edge ~0.02) doubling it changes gradX by 13 % (rel.
+/// Frobenius). Kept as in the reference because the trained networks expect that operator.
 pub const GRAD_REGULARIZATION: f64 = 1e-5;
 
 /// Real and imaginary parts of DiffusionNet's complex gradient operator.
@@ -160,4 +161,23 @@ fn row_pattern_with_diagonal(a: &SparseColMat<usize, f64>) -> (Vec<usize>, Vec<u
         }
     }
     (row_ptr, col_idx)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use faer::sparse::Triplet;
+
+    #[test]
+    fn row_pattern_transposes_and_inserts_missing_diagonals() {
+        // Structurally asymmetric, no stored diagonal at all: rows must come out sorted with
+        // the diagonal added, and taken from rows (not columns) of the input.
+        let trips = [(0, 2), (1, 0), (2, 0), (2, 1), (3, 1)].map(|(r, c)| Triplet::new(r, c, 1.0));
+        let a = SparseColMat::<usize, f64>::try_new_from_triplets(4, 4, &trips).unwrap();
+        let (row_ptr, col_idx) = row_pattern_with_diagonal(&a);
+        let rows: Vec<&[usize]> = (0..4)
+            .map(|i| &col_idx[row_ptr[i]..row_ptr[i + 1]])
+            .collect();
+        assert_eq!(rows, [&[0, 2][..], &[0, 1], &[0, 1, 2], &[1, 3]]);
+    }
 }
