@@ -5,7 +5,9 @@ pub mod cholesky;
 pub mod descriptors;
 pub mod eigen;
 mod error;
+pub mod frames;
 pub mod geodesic;
+pub mod geodesic_heat;
 pub mod gradient;
 pub mod laplacian;
 
