@@ -13,7 +13,8 @@ use crate::mesh::{
 use crate::spectral::SpectralError;
 use crate::spectral::descriptors::{WksParams, wks};
 use crate::spectral::eigen::{EigenParams, Eigenbasis, eigenbasis};
-use crate::spectral::gradient::{GradientOperators, gradient_operators, tangent_frames};
+use crate::spectral::frames::{Frame, tangent_frames};
+use crate::spectral::gradient::{GradientOperators, gradient_operators};
 use crate::spectral::laplacian::{cotan_laplacian, lumped_mass};
 use crate::timing::Timings;
 
@@ -64,7 +65,7 @@ pub struct PreparedShape {
     pub laplacian: SparseColMat<usize, f64>,
     pub basis: Eigenbasis,
     /// `[n, 3, 3]` rows (basisX, basisY, normal) and gradient operators, when requested.
-    pub frames: Option<Vec<[[f64; 3]; 3]>>,
+    pub frames: Option<Vec<Frame>>,
     pub gradients: Option<GradientOperators>,
     /// WKS descriptors `[n, n_energies]` from the first `k_descriptor` eigenpairs.
     pub wks: Mat<f64>,
@@ -112,9 +113,8 @@ pub fn prepare_mesh(
     let (frames, gradients) = if params.gradients {
         let (frames, grads) = timings.time("gradients", || {
             let frames = tangent_frames(&mesh);
-            let grads = gradient_operators(&mesh, &frames, &laplacian);
-            (frames, grads)
-        });
+            gradient_operators(&mesh, &frames, &laplacian).map(|g| (frames, g))
+        })?;
         (Some(frames), Some(grads))
     } else {
         (None, None)
