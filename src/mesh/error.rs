@@ -46,6 +46,17 @@ pub enum MeshError {
     Gltf(String),
     #[error("external resource refused: {uri} (only embedded buffers and data URIs are read)")]
     ExternalUri { uri: String },
+    /// A binary structure (glTF accessor or buffer view, PLY list) points outside its data.
+    #[error("{format}: {what} is out of bounds: {message}")]
+    OutOfBounds {
+        format: &'static str,
+        /// What was out of bounds, e.g. "accessor 3".
+        what: String,
+        message: String,
+    },
+    /// The mesh has zero (or non-finite) total area, so it cannot be scaled to unit area.
+    #[error("mesh total area is {area}; cannot normalize to unit area")]
+    ZeroArea { area: f64 },
     #[error("i/o error: {0}")]
     Io(String),
 }
