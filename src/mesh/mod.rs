@@ -16,9 +16,10 @@ pub mod validate;
 pub mod write;
 
 pub use error::MeshError;
-pub use format::{MeshFormat, ReadLimits, read_mesh, read_mesh_file};
-pub use normalize::{Normalization, normalize};
+pub use format::{MeshFormat, ReadLimits, detect_format, read_mesh, read_mesh_file};
+pub use normalize::{Normalization, normalize, try_normalize};
 pub use validate::{MeshReport, validate};
+pub use write::{PlyEncoding, write_mesh};
 
 /// A triangle mesh: f64 positions and 0-based u32 triangles.
 ///

@@ -1,3 +1,309 @@
-//! (to be written)
-pub struct MeshReport;
-pub fn validate() {}
+//! Mesh validation: hard errors for unusable input, degenerate faces dropped, and a topology
+//! report. Vertices are never removed or reordered (their indices are the caller's identity).
+use super::{MeshError, MeshFormat, ReadInfo, TriMesh};
+
+/// How many unreferenced vertex indices the report lists.
+const EXAMPLES: usize = 8;
+
+/// Relative area threshold: a face is degenerate when `area <= 1e-15 * bbox_diagonal^2`. Chosen
+/// far below any real sliver (a 1e-6 x 1 sliver on a unit mesh has area ~5e-7) and above the
+/// rounding noise of a cross product of collinear f64 vectors.
+pub const DEGENERATE_AREA_REL: f64 = 1e-15;
+
+/// What [`validate`] found. Counts refer to the mesh after degenerate faces were dropped.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct MeshReport {
+    pub n_vertices: usize,
+    pub n_faces: usize,
+    pub format: Option<MeshFormat>,
+    /// Faces with a repeated index or zero area that were removed.
+    pub degenerate_faces_dropped: usize,
+    pub polygons_triangulated: usize,
+    /// STL only: corners merged into shared vertices.
+    pub vertices_merged: usize,
+    /// Vertices no face uses (kept: they are part of the caller's indexing).
+    pub unreferenced_vertices: usize,
+    /// The first few unreferenced vertex indices, ascending.
+    pub unreferenced_examples: Vec<usize>,
+    /// Edges with exactly one incident face.
+    pub boundary_edges: usize,
+    /// Connected components of the boundary-edge graph.
+    pub boundary_loops: usize,
+    /// Edges with more than two incident faces.
+    pub non_manifold_edges: usize,
+    /// Vertices whose incident faces form more than one edge-connected fan (e.g. a bow-tie).
+    pub non_manifold_vertices: usize,
+    /// Connected components over faces (unreferenced vertices are not counted here).
+    pub connected_components: usize,
+    /// Faces with the same vertex set as an earlier face (kept).
+    pub duplicate_faces: usize,
+    /// No boundary, no non-manifold edge or vertex.
+    pub is_closed_manifold: bool,
+    pub total_area: f64,
+    pub bbox_min: [f64; 3],
+    pub bbox_max: [f64; 3],
+}
+
+fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+/// Area of triangle `(a, b, c)`.
+pub(crate) fn triangle_area(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> f64 {
+    let (u, v) = (sub(b, a), sub(c, a));
+    let x = [
+        u[1] * v[2] - u[2] * v[1],
+        u[2] * v[0] - u[0] * v[2],
+        u[0] * v[1] - u[1] * v[0],
+    ];
+    0.5 * (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt()
+}
+
+/// Validates a mesh read by a reader and reports its topology.
+///
+/// Errors: [`MeshError::Empty`] (no vertices), [`MeshError::NonFinite`] (first vertex with a NaN
+/// or infinite coordinate), [`MeshError::IndexOutOfRange`] (first bad face), and
+/// [`MeshError::NoFaces`] when no face survives. Degenerate faces (repeated index, or area
+/// `<= DEGENERATE_AREA_REL * bbox_diagonal^2`) are dropped; all other faces keep their order, and
+/// positions are returned untouched. Runs in O(F log F).
+pub fn validate(mesh: TriMesh, info: &ReadInfo) -> Result<(TriMesh, MeshReport), MeshError> {
+    let TriMesh { positions, faces } = mesh;
+    let n = positions.len();
+    if n == 0 {
+        return Err(MeshError::Empty);
+    }
+    if let Some(vertex) = positions
+        .iter()
+        .position(|p| !p.iter().all(|c| c.is_finite()))
+    {
+        return Err(MeshError::NonFinite { vertex });
+    }
+    for (face, f) in faces.iter().enumerate() {
+        if let Some(&i) = f.iter().find(|&&i| i as usize >= n) {
+            return Err(MeshError::IndexOutOfRange {
+                face,
+                index: i64::from(i),
+                n_vertices: n,
+            });
+        }
+    }
+    let mut bbox_min = [f64::INFINITY; 3];
+    let mut bbox_max = [f64::NEG_INFINITY; 3];
+    for p in &positions {
+        for k in 0..3 {
+            bbox_min[k] = bbox_min[k].min(p[k]);
+            bbox_max[k] = bbox_max[k].max(p[k]);
+        }
+    }
+    let d = sub(bbox_max, bbox_min);
+    let diag2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+    let threshold = DEGENERATE_AREA_REL * diag2;
+    let pos = |i: u32| positions.get(i as usize).copied().unwrap_or_default();
+    let mut total_area = 0.0;
+    let before = faces.len();
+    let faces: Vec<[u32; 3]> = faces
+        .into_iter()
+        .filter(|&[a, b, c]| {
+            if a == b || b == c || a == c {
+                return false;
+            }
+            let area = triangle_area(pos(a), pos(b), pos(c));
+            if area <= threshold {
+                return false;
+            }
+            total_area += area;
+            true
+        })
+        .collect();
+    let dropped = before - faces.len();
+    if faces.is_empty() {
+        return Err(MeshError::NoFaces {
+            dropped_degenerate: dropped,
+        });
+    }
+    let topo = topology(n, &faces);
+    let report = MeshReport {
+        n_vertices: n,
+        n_faces: faces.len(),
+        format: info.format,
+        degenerate_faces_dropped: dropped,
+        polygons_triangulated: info.polygons_triangulated,
+        vertices_merged: info.vertices_merged,
+        unreferenced_vertices: topo.unreferenced,
+        unreferenced_examples: topo.unreferenced_examples,
+        boundary_edges: topo.boundary_edges,
+        boundary_loops: topo.boundary_loops,
+        non_manifold_edges: topo.non_manifold_edges,
+        non_manifold_vertices: topo.non_manifold_vertices,
+        connected_components: topo.components,
+        duplicate_faces: topo.duplicate_faces,
+        is_closed_manifold: topo.boundary_edges == 0
+            && topo.non_manifold_edges == 0
+            && topo.non_manifold_vertices == 0,
+        total_area,
+        bbox_min,
+        bbox_max,
+    };
+    Ok((TriMesh::new(positions, faces), report))
+}
+
+struct Topology {
+    unreferenced: usize,
+    unreferenced_examples: Vec<usize>,
+    boundary_edges: usize,
+    boundary_loops: usize,
+    non_manifold_edges: usize,
+    non_manifold_vertices: usize,
+    components: usize,
+    duplicate_faces: usize,
+}
+
+/// Disjoint sets with path halving and union by size.
+struct UnionFind {
+    parent: Vec<u32>,
+    size: Vec<u32>,
+}
+
+impl UnionFind {
+    fn new(n: usize) -> Self {
+        Self {
+            parent: (0..n as u32).collect(),
+            size: vec![1; n],
+        }
+    }
+
+    fn find(&mut self, mut x: u32) -> u32 {
+        loop {
+            let p = self.parent.get(x as usize).copied().unwrap_or(x);
+            if p == x {
+                return x;
+            }
+            let gp = self.parent.get(p as usize).copied().unwrap_or(p);
+            if let Some(slot) = self.parent.get_mut(x as usize) {
+                *slot = gp;
+            }
+            x = gp;
+        }
+    }
+
+    fn union(&mut self, a: u32, b: u32) {
+        let (ra, rb) = (self.find(a), self.find(b));
+        if ra == rb {
+            return;
+        }
+        let sa = self.size.get(ra as usize).copied().unwrap_or(1);
+        let sb = self.size.get(rb as usize).copied().unwrap_or(1);
+        let (big, small) = if sa >= sb { (ra, rb) } else { (rb, ra) };
+        if let Some(p) = self.parent.get_mut(small as usize) {
+            *p = big;
+        }
+        if let Some(s) = self.size.get_mut(big as usize) {
+            *s = sa + sb;
+        }
+    }
+}
+
+/// Topology of a mesh whose indices are all `< n` (checked by the caller).
+fn topology(n: usize, faces: &[[u32; 3]]) -> Topology {
+    let mut referenced = vec![false; n];
+    let mut vertex_sets = UnionFind::new(n);
+    // (low, high, corner of `low` = 3 f + k, corner of `high`), one per face edge.
+    let mut edges: Vec<(u32, u32, u32, u32)> = Vec::with_capacity(faces.len() * 3);
+    for (f, tri) in faces.iter().enumerate() {
+        for k in 0..3 {
+            let (a, b) = (tri[k], tri[(k + 1) % 3]);
+            let (ca, cb) = ((3 * f + k) as u32, (3 * f + (k + 1) % 3) as u32);
+            if let Some(r) = referenced.get_mut(a as usize) {
+                *r = true;
+            }
+            vertex_sets.union(a, b);
+            edges.push(if a < b {
+                (a, b, ca, cb)
+            } else {
+                (b, a, cb, ca)
+            });
+        }
+    }
+    edges.sort_unstable();
+    let mut corner_sets = UnionFind::new(faces.len() * 3);
+    let mut boundary_sets = UnionFind::new(n);
+    let mut on_boundary = vec![false; n];
+    let (mut boundary_edges, mut non_manifold_edges) = (0, 0);
+    for group in edges.chunk_by(|x, y| (x.0, x.1) == (y.0, y.1)) {
+        let Some(&(a, b, ca0, cb0)) = group.first() else {
+            continue;
+        };
+        match group.len() {
+            1 => {
+                boundary_edges += 1;
+                boundary_sets.union(a, b);
+                for v in [a, b] {
+                    if let Some(o) = on_boundary.get_mut(v as usize) {
+                        *o = true;
+                    }
+                }
+            }
+            2 => {}
+            _ => non_manifold_edges += 1,
+        }
+        // Faces sharing an edge are neighbours in the fans of both its endpoints.
+        for &(_, _, ca, cb) in group.iter().skip(1) {
+            corner_sets.union(ca0, ca);
+            corner_sets.union(cb0, cb);
+        }
+    }
+    let mut vertex_fans: Vec<(u32, u32)> = faces
+        .iter()
+        .flatten()
+        .enumerate()
+        .map(|(c, &v)| (v, corner_sets.find(c as u32)))
+        .collect();
+    vertex_fans.sort_unstable();
+    vertex_fans.dedup();
+    let non_manifold_vertices = vertex_fans
+        .chunk_by(|x, y| x.0 == y.0)
+        .filter(|g| g.len() > 1)
+        .count();
+
+    let mut roots: Vec<u32> = Vec::new();
+    let mut loop_roots: Vec<u32> = Vec::new();
+    let mut unreferenced_examples = Vec::new();
+    let mut unreferenced = 0;
+    for v in 0..n {
+        if referenced.get(v).copied().unwrap_or(false) {
+            roots.push(vertex_sets.find(v as u32));
+        } else {
+            unreferenced += 1;
+            if unreferenced_examples.len() < EXAMPLES {
+                unreferenced_examples.push(v);
+            }
+        }
+        if on_boundary.get(v).copied().unwrap_or(false) {
+            loop_roots.push(boundary_sets.find(v as u32));
+        }
+    }
+    for r in [&mut roots, &mut loop_roots] {
+        r.sort_unstable();
+        r.dedup();
+    }
+    let mut sorted: Vec<[u32; 3]> = faces
+        .iter()
+        .map(|f| {
+            let mut s = *f;
+            s.sort_unstable();
+            s
+        })
+        .collect();
+    sorted.sort_unstable();
+    let duplicate_faces = sorted.windows(2).filter(|w| w.first() == w.get(1)).count();
+    Topology {
+        unreferenced,
+        unreferenced_examples,
+        boundary_edges,
+        boundary_loops: loop_roots.len(),
+        non_manifold_edges,
+        non_manifold_vertices,
+        components: roots.len(),
+        duplicate_faces,
+    }
+}
