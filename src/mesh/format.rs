@@ -225,21 +225,20 @@ pub(crate) fn check_limit(what: &'static str, value: u64, limit: usize) -> Resul
     Ok(())
 }
 
-/// Fails with `Truncated` when `count` items of at least `min_size` bytes cannot fit in
-/// `remaining` bytes; this is what lets a reader trust a header count for `with_capacity`.
+/// Fails with `Truncated` when `what` (a description of the declared counts) needs at least
+/// `need` bytes but only `remaining` are left; this is what lets a reader trust a header count
+/// for `with_capacity`.
 pub(crate) fn check_fits(
     format: &'static str,
     what: &str,
-    count: u64,
-    min_size: u64,
+    need: u64,
     remaining: usize,
 ) -> Result<(), MeshError> {
-    let need = count.saturating_mul(min_size.max(1));
     if need > remaining as u64 {
         return Err(MeshError::Truncated {
             format,
             message: format!(
-                "header declares {count} {what} (at least {need} bytes) but only {remaining} bytes remain"
+                "header declares {what}, at least {need} bytes, but only {remaining} bytes remain"
             ),
         });
     }

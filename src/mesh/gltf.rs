@@ -333,7 +333,6 @@ impl Gather<'_> {
                 idx.count() as u64,
                 self.limits.max_faces.saturating_mul(3),
             )?;
-            corners.reserve(idx.count());
             for_each_element(&idx, buffers, |b| {
                 let i = match b {
                     [a] => u32::from(*a),
@@ -358,7 +357,8 @@ impl Gather<'_> {
             )?;
             corners.extend(0..n as u32);
         }
-        self.positions.reserve(n);
+        // No reserve from `n`: for_each_element checks the accessor against its bytes first, and
+        // amortized growth then allocates only what the data really holds.
         let positions = &mut self.positions;
         for_each_element(&pos, buffers, |b| {
             let mut p = [0.0; 3];
@@ -402,7 +402,8 @@ impl Gather<'_> {
 
 /// Calls `f` with the bytes of each element of `acc` (little-endian, `acc.size()` bytes), after
 /// checking that the accessor lies inside its buffer view and the view inside its buffer.
-/// Accessors without a buffer view are all zeros (glTF spec); sparse accessors are refused.
+/// Accessors without a buffer view (all zeros, meant for sparse data) and sparse accessors are
+/// refused: neither is useful for a mesh, and a bare count would be unbounded by the input.
 fn for_each_element(
     acc: &gltf::Accessor<'_>,
     buffers: &mut Buffers<'_>,
@@ -422,9 +423,10 @@ fn for_each_element(
     let size = acc.size();
     let count = acc.count();
     let Some(view) = acc.view() else {
-        let zeros = vec![0u8; size];
-        (0..count).for_each(|_| f(&zeros));
-        return Ok(());
+        return Err(MeshError::Gltf(format!(
+            "accessor {} has no bufferView",
+            acc.index()
+        )));
     };
     let data = buffers.get(&view.buffer())?;
     let view_bytes = view

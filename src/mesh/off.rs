@@ -109,9 +109,8 @@ pub fn read_off(bytes: &[u8], limits: &ReadLimits) -> Result<(TriMesh, ReadInfo)
     // Shortest vertex line "0 0 0" is 5 bytes, shortest face "3 0 1 2" 7 bytes.
     check_fits(
         FMT,
-        "vertices and faces",
+        &format!("{nv} vertices and {nf} faces"),
         nv.saturating_mul(5).saturating_add(nf.saturating_mul(7)),
-        1,
         lines.remaining(),
     )?;
     let nv = nv as usize;

@@ -183,6 +183,16 @@ pub fn read_ply(bytes: &[u8], limits: &ReadLimits) -> Result<(TriMesh, ReadInfo)
     check_bytes(bytes, limits)?;
     let header = parse_header(bytes)?;
     let body_bytes = bytes.get(header.body..).unwrap_or_default();
+    let vertex_el = header.elements.iter().position(|e| e.name == b"vertex");
+    let face_el = header.elements.iter().position(|e| e.name == b"face");
+    let nv = vertex_el
+        .and_then(|i| header.elements.get(i))
+        .map_or(0, |e| e.count);
+    check_limit("vertices", nv, limits.max_vertices)?;
+    if let Some(e) = face_el.and_then(|i| header.elements.get(i)) {
+        check_limit("faces", e.count, limits.max_faces)?;
+    }
+
     // Minimum bytes per element: binary = fixed sizes (+ list counts); ASCII = 2 per value
     // (digit + separator). Their sum bounds every element count by the body length, including
     // elements we only skip, so a tiny file cannot make us loop billions of times.
@@ -203,21 +213,11 @@ pub fn read_ply(bytes: &[u8], limits: &ReadLimits) -> Result<(TriMesh, ReadInfo)
     let slack = u64::from(header.encoding == Encoding::Ascii);
     check_fits(
         FMT,
-        "element bytes",
+        "its elements",
         need.saturating_sub(slack),
-        1,
         body_bytes.len(),
     )?;
 
-    let vertex_el = header.elements.iter().position(|e| e.name == b"vertex");
-    let face_el = header.elements.iter().position(|e| e.name == b"face");
-    let nv = vertex_el
-        .and_then(|i| header.elements.get(i))
-        .map_or(0, |e| e.count);
-    check_limit("vertices", nv, limits.max_vertices)?;
-    if let Some(e) = face_el.and_then(|i| header.elements.get(i)) {
-        check_limit("faces", e.count, limits.max_faces)?;
-    }
     let mut body = Body::new(header.encoding, bytes, header.body, header.end_line);
     let mut positions: Vec<[f64; 3]> = Vec::new();
     let mut faces: Vec<[u32; 3]> = Vec::new();

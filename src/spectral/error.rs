@@ -6,7 +6,9 @@ pub enum SpectralError {
     Cancelled,
     #[error("sparse Cholesky factorization failed: {0}")]
     Factorization(String),
-    #[error("eigensolver did not converge: {converged} of {requested} eigenpairs after {iterations} restarts")]
+    #[error(
+        "eigensolver did not converge: {converged} of {requested} eigenpairs after {iterations} restarts"
+    )]
     NotConverged {
         converged: usize,
         requested: usize,
