@@ -16,9 +16,15 @@ pub fn shared_dir(test: &str) -> Option<PathBuf> {
         return Some(dir);
     }
     if std::env::var("PDCMATCH_REQUIRE_SHARED").as_deref() == Ok("1") {
-        panic!("{test}: PDCMATCH_REQUIRE_SHARED=1 but {} is missing", dir.display());
+        panic!(
+            "{test}: PDCMATCH_REQUIRE_SHARED=1 but {} is missing",
+            dir.display()
+        );
     }
-    eprintln!("SKIP {test}: {} not found (data-backed test)", dir.display());
+    eprintln!(
+        "SKIP {test}: {} not found (data-backed test)",
+        dir.display()
+    );
     None
 }
 
@@ -115,8 +121,16 @@ pub fn read_coo(path: &Path) -> Coo {
     Coo {
         n_rows: shape[0] as usize,
         n_cols: shape[1] as usize,
-        rows: read_tensor(path, "rows").i64.iter().map(|&x| x as usize).collect(),
-        cols: read_tensor(path, "cols").i64.iter().map(|&x| x as usize).collect(),
+        rows: read_tensor(path, "rows")
+            .i64
+            .iter()
+            .map(|&x| x as usize)
+            .collect(),
+        cols: read_tensor(path, "cols")
+            .i64
+            .iter()
+            .map(|&x| x as usize)
+            .collect(),
         vals: read_tensor(path, "vals").f64,
     }
 }
