@@ -6,8 +6,10 @@
 
 pub mod cancel;
 pub mod mesh;
+pub mod prepare;
 pub mod shapes;
 pub mod spectral;
+pub mod timing;
 
 pub use cancel::CancelFlag;
 pub use mesh::TriMesh;

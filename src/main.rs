@@ -9,7 +9,11 @@ use clap::{Args, Parser, Subcommand};
 mod cli;
 
 #[derive(Parser)]
-#[command(name = "pdcmatch", version, about = "Dense non-rigid shape correspondence (PDCMatch)")]
+#[command(
+    name = "pdcmatch",
+    version,
+    about = "Dense non-rigid shape correspondence (PDCMatch)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -47,7 +47,11 @@ pub struct BenchArgs {
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
-    if v.is_empty() { f64::NAN } else { v[v.len() / 2] }
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v[v.len() / 2]
+    }
 }
 
 /// Peak resident set size of this process in MiB (Linux `VmHWM`).
@@ -69,7 +73,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         .mesh
         .clone()
         .unwrap_or_else(|| args.shared.join("data/FAUST_r/off/tr_reg_080.off"));
-    let bytes = std::fs::read(&mesh_path).with_context(|| format!("reading {}", mesh_path.display()))?;
+    let bytes =
+        std::fs::read(&mesh_path).with_context(|| format!("reading {}", mesh_path.display()))?;
     let mut params = PrepareParams::default();
     params.eigen.k = args.k;
     params.eigen.threads = args.threads;
@@ -79,7 +84,12 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     }
 }
 
-fn bench_prepare(args: &BenchArgs, path: &Path, bytes: &[u8], params: &PrepareParams) -> anyhow::Result<()> {
+fn bench_prepare(
+    args: &BenchArgs,
+    path: &Path,
+    bytes: &[u8],
+    params: &PrepareParams,
+) -> anyhow::Result<()> {
     let name = path.file_name().and_then(|n| n.to_str());
     let mut stages: Vec<(String, Vec<f64>)> = Vec::new();
     let mut n = 0;
@@ -88,16 +98,31 @@ fn bench_prepare(args: &BenchArgs, path: &Path, bytes: &[u8], params: &PreparePa
         let shape = prepare_bytes(bytes, name, params, &CancelFlag::new())?;
         let total = t.elapsed().as_secs_f64() * 1e3;
         n = shape.n_vertices();
-        for (s, ms) in shape.timings.0.iter().chain(std::iter::once(&("total".to_string(), total))) {
+        for (s, ms) in shape
+            .timings
+            .0
+            .iter()
+            .chain(std::iter::once(&("total".to_string(), total)))
+        {
             match stages.iter_mut().find(|(name, _)| name == s) {
                 Some((_, v)) => v.push(*ms),
                 None => stages.push((s.clone(), vec![*ms])),
             }
         }
     }
-    println!("pdcmatch prepare: {} ({n} vertices, k = {}, threads = {}, {} repeats, medians)", path.display(), args.k, args.threads, args.repeats);
+    println!(
+        "pdcmatch prepare: {} ({n} vertices, k = {}, threads = {}, {} repeats, medians)",
+        path.display(),
+        args.k,
+        args.threads,
+        args.repeats
+    );
     let reference = reference_per_shape(&args.shared);
-    let ref_s = |key: &str| reference.as_ref().and_then(|r| r.get(key)?.get("median_s")?.as_f64());
+    let ref_s = |key: &str| {
+        reference
+            .as_ref()
+            .and_then(|r| r.get(key)?.get("median_s")?.as_f64())
+    };
     // Reference stage names (official PyTorch/scipy code on this machine) for our stages.
     let ref_for = |stage: &str| -> Option<(&str, f64)> {
         match stage {
@@ -112,7 +137,10 @@ fn bench_prepare(args: &BenchArgs, path: &Path, bytes: &[u8], params: &PreparePa
             _ => None,
         }
     };
-    println!("{:<12} {:>10}   {:>28} {:>10} {:>8}", "stage", "ours ms", "reference stage", "ref ms", "speedup");
+    println!(
+        "{:<12} {:>10}   {:>28} {:>10} {:>8}",
+        "stage", "ours ms", "reference stage", "ref ms", "speedup"
+    );
     let mut eigen_ms = f64::NAN;
     for (stage, v) in &stages {
         let ours = median(v.clone());
@@ -120,7 +148,11 @@ fn bench_prepare(args: &BenchArgs, path: &Path, bytes: &[u8], params: &PreparePa
             eigen_ms = ours;
         }
         match ref_for(stage) {
-            Some((rname, rs)) => println!("{stage:<12} {ours:>10.1}   {rname:>28} {:>10.1} {:>7.1}x", rs * 1e3, rs * 1e3 / ours),
+            Some((rname, rs)) => println!(
+                "{stage:<12} {ours:>10.1}   {rname:>28} {:>10.1} {:>7.1}x",
+                rs * 1e3,
+                rs * 1e3 / ours
+            ),
             None => println!("{stage:<12} {ours:>10.1}"),
         }
     }
@@ -131,11 +163,21 @@ fn bench_prepare(args: &BenchArgs, path: &Path, bytes: &[u8], params: &PreparePa
             .arg(path)
             .arg(args.k.to_string())
             .arg(args.repeats.clamp(1, 5).to_string())
-            .env("OMP_NUM_THREADS", if args.threads == 0 { "2".to_string() } else { args.threads.to_string() })
+            .env(
+                "OMP_NUM_THREADS",
+                if args.threads == 0 {
+                    "2".to_string()
+                } else {
+                    args.threads.to_string()
+                },
+            )
             .output()
             .context("running python3 scripts/scipy_eigsh.py")?;
         if !out.status.success() {
-            bail!("scipy benchmark failed (pip install numpy scipy?): {}", String::from_utf8_lossy(&out.stderr));
+            bail!(
+                "scipy benchmark failed (pip install numpy scipy?): {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
         }
         let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
         let scipy_ms = v["median_s"].as_f64().unwrap_or(f64::NAN) * 1e3;
@@ -166,7 +208,12 @@ fn bench_large(args: &BenchArgs, bytes: &[u8], params: &PrepareParams) -> anyhow
         args.k,
         shape.basis.max_residual()
     );
-    let stages: Vec<String> = shape.timings.0.iter().map(|(s, ms)| format!("{s} {:.2} s", ms / 1e3)).collect();
+    let stages: Vec<String> = shape
+        .timings
+        .0
+        .iter()
+        .map(|(s, ms)| format!("{s} {:.2} s", ms / 1e3))
+        .collect();
     println!("stages: {}", stages.join(", "));
     println!(
         "peak RSS: {:.0} MiB (before preparation: {rss_before:.0} MiB)",

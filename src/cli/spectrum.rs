@@ -9,7 +9,9 @@ use pdcmatch::timing::Timings;
 
 pub fn run(path: &Path, k: usize, threads: usize, json: bool) -> anyhow::Result<()> {
     let mut timings = Timings::new();
-    let bytes = timings.time("load", || std::fs::read(path)).with_context(|| format!("reading {}", path.display()))?;
+    let bytes = timings
+        .time("load", || std::fs::read(path))
+        .with_context(|| format!("reading {}", path.display()))?;
     let mut params = PrepareParams::default();
     params.eigen.k = k;
     params.eigen.threads = threads;
@@ -37,9 +39,19 @@ pub fn run(path: &Path, k: usize, threads: usize, json: bool) -> anyhow::Result<
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
     }
-    println!("{}: {} vertices, {} faces", path.display(), shape.n_vertices(), shape.mesh.n_faces());
+    println!(
+        "{}: {} vertices, {} faces",
+        path.display(),
+        shape.n_vertices(),
+        shape.mesh.n_faces()
+    );
     println!("report: {}", serde_json::to_string(&shape.report)?);
-    let shown: Vec<String> = basis.evals.iter().take(10).map(|e| format!("{e:.6}")).collect();
+    let shown: Vec<String> = basis
+        .evals
+        .iter()
+        .take(10)
+        .map(|e| format!("{e:.6}"))
+        .collect();
     println!("first eigenvalues: {}", shown.join(", "));
     if let Some(last) = basis.evals.last() {
         println!("eigenvalue {}: {last:.4}", basis.k() - 1);
@@ -52,7 +64,11 @@ pub fn run(path: &Path, k: usize, threads: usize, json: bool) -> anyhow::Result<
         basis.stats.basis_size,
         basis.stats.block_size
     );
-    let stages: Vec<String> = timings.0.iter().map(|(s, ms)| format!("{s} {ms:.1} ms")).collect();
+    let stages: Vec<String> = timings
+        .0
+        .iter()
+        .map(|(s, ms)| format!("{s} {ms:.1} ms"))
+        .collect();
     println!("timings: {}", stages.join(", "));
     Ok(())
 }

@@ -73,6 +73,8 @@ pub struct EigenStats {
     /// Vertices with at least one incident face (the others are excluded from the problem).
     pub active_vertices: usize,
     pub breakdowns: usize,
+    /// Gram-Schmidt passes over the whole basis (one per block step, two when DGKS asks).
+    pub full_orthogonalization_passes: usize,
     /// Wall time in the shift-invert solves, the Gram-Schmidt passes and the Rayleigh-Ritz
     /// steps (projected eigenproblem and Ritz vectors), in milliseconds.
     pub solve_ms: f64,
@@ -287,11 +289,11 @@ fn col_norm(x: MatRef<'_, f64>, c: usize) -> f64 {
 /// Classical Gram-Schmidt with a second pass when any column lost more than `1/sqrt(2)` of
 /// its norm in the first (the DGKS criterion: one pass is then not enough to reach
 /// orthogonality to working precision, two always are).
-fn project_out(basis: MatRef<'_, f64>, mut w: MatMut<'_, f64>, par: Par) -> Mat<f64> {
+fn project_out(basis: MatRef<'_, f64>, mut w: MatMut<'_, f64>, par: Par) -> (Mat<f64>, usize) {
     let (j, b) = (basis.ncols(), w.ncols());
     let mut h = Mat::<f64>::zeros(j, b);
     if j == 0 {
-        return h;
+        return (h, 0);
     }
     let norms_before: Vec<f64> = (0..b).map(|c| col_norm(w.as_ref(), c)).collect();
     // h^T = w^T basis: this layout runs 2-3x faster in faer than basis^T w for thin w.
@@ -325,7 +327,7 @@ fn project_out(basis: MatRef<'_, f64>, mut w: MatMut<'_, f64>, par: Par) -> Mat<
             }
         }
     }
-    h
+    (h, 1 + usize::from(needs_second))
 }
 
 /// Block thick-restart Lanczos for the `k` largest eigenvalues of the SPD operator `op`.
@@ -389,7 +391,7 @@ fn lanczos(
             let local_start = if j == restart_col { 0 } else { j - b };
             let mut coef = Mat::<f64>::zeros(j + b, b);
             if local_start > 0 {
-                let local = project_out(
+                let (local, _) = project_out(
                     v.as_ref().subcols(local_start, j + b - local_start),
                     w.as_mut(),
                     par,
@@ -398,7 +400,8 @@ fn lanczos(
                     .subrows_mut(local_start, j + b - local_start)
                     .copy_from(local.as_ref());
             }
-            let full = project_out(v.as_ref().subcols(0, j + b), w.as_mut(), par);
+            let (full, passes) = project_out(v.as_ref().subcols(0, j + b), w.as_mut(), par);
+            stats.full_orthogonalization_passes += passes;
             for c in 0..b {
                 for r in 0..j + b {
                     coef[(r, c)] += full[(r, c)];
@@ -558,6 +561,7 @@ fn orthonormalize_block(
                 r[(q, c)] = 0.0;
             }
             let mut fresh = Mat::<f64>::from_fn(n, 1, |_, _| rng.gaussian());
+            project_out(basis, fresh.as_mut(), par);
             project_out(basis, fresh.as_mut(), par);
             project_out(w.as_ref().subcols(0, c), fresh.as_mut(), par);
             let f = col_norm(fresh.as_ref(), 0);
