@@ -7,7 +7,7 @@ use thiserror::Error;
 
 use crate::cancel::CancelFlag;
 use crate::mesh::{
-    MeshError, MeshReport, Normalization, ReadInfo, ReadLimits, TriMesh, normalize, read_mesh,
+    MeshError, MeshReport, Normalization, ReadInfo, ReadLimits, TriMesh, read_mesh, try_normalize,
     validate,
 };
 use crate::spectral::SpectralError;
@@ -103,7 +103,7 @@ pub fn prepare_mesh(
 ) -> Result<PreparedShape, PrepareError> {
     let mut timings = Timings::new();
     let (mesh, report) = timings.time("validate", || validate(mesh, info))?;
-    let (mesh, normalization) = timings.time("normalize", || normalize(&mesh));
+    let (mesh, normalization) = timings.time("normalize", || try_normalize(&mesh))?;
     let (laplacian, mass) = timings.time("operators", || {
         cotan_laplacian(&mesh).map(|l| (l, lumped_mass(&mesh)))
     })?;

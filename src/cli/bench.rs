@@ -216,6 +216,10 @@ fn bench_large(args: &BenchArgs, bytes: &[u8], params: &PrepareParams) -> anyhow
         .collect();
     println!("stages: {}", stages.join(", "));
     println!(
+        "eigensolver: {}",
+        serde_json::to_string(&shape.basis.stats)?
+    );
+    println!(
         "peak RSS: {:.0} MiB (before preparation: {rss_before:.0} MiB)",
         peak_rss_mib().unwrap_or(f64::NAN)
     );

@@ -20,6 +20,7 @@ use faer::{Accum, Mat, MatMut, MatRef, Par, Side};
 use super::SpectralError;
 use super::cholesky::SpdFactor;
 use crate::cancel::CancelFlag;
+use crate::linalg::{add_ab, at_b};
 use faer::sparse::{SparseColMat, Triplet};
 
 /// Parameters of [`eigenbasis`]. Defaults reproduce the reference: k = 200, `eps = 1e-8`.
@@ -295,32 +296,15 @@ fn project_out(basis: MatRef<'_, f64>, mut w: MatMut<'_, f64>, par: Par) -> (Mat
     if j == 0 {
         return (h, 0);
     }
+    let parallel = !matches!(par, Par::Seq);
     let norms_before: Vec<f64> = (0..b).map(|c| col_norm(w.as_ref(), c)).collect();
-    // h^T = w^T basis: this layout runs 2-3x faster in faer than basis^T w for thin w.
-    let mut ht = Mat::<f64>::zeros(b, j);
-    matmul(
-        ht.as_mut(),
-        Accum::Replace,
-        w.as_ref().transpose(),
-        basis,
-        1.0,
-        par,
-    );
-    h.copy_from(ht.as_ref().transpose());
-    matmul(w.as_mut(), Accum::Add, basis, h.as_ref(), -1.0, par);
+    h.copy_from(at_b(basis, w.as_ref(), parallel));
+    add_ab(w.as_mut(), basis, h.as_ref(), -1.0, parallel);
     let needs_second =
         (0..b).any(|c| col_norm(w.as_ref(), c) < std::f64::consts::FRAC_1_SQRT_2 * norms_before[c]);
     if needs_second {
-        matmul(
-            ht.as_mut(),
-            Accum::Replace,
-            w.as_ref().transpose(),
-            basis,
-            1.0,
-            par,
-        );
-        let h2 = ht.as_ref().transpose().to_owned();
-        matmul(w.as_mut(), Accum::Add, basis, h2.as_ref(), -1.0, par);
+        let h2 = at_b(basis, w.as_ref(), parallel);
+        add_ab(w.as_mut(), basis, h2.as_ref(), -1.0, parallel);
         for c in 0..b {
             for r in 0..j {
                 h[(r, c)] += h2[(r, c)];
