@@ -65,9 +65,9 @@ fn eigenpairs_match_reference_fixtures() {
             if gap_lo.min(gap_hi) >= 1e-3 {
                 let s = coef[c].signum();
                 let (mut num, mut den) = (0.0, 0.0);
-                for i in 0..n {
-                    num += (s * basis.evecs[(i, c)] - phi[i]).powi(2);
-                    den += phi[i] * phi[i];
+                for (i, p) in phi.iter().enumerate() {
+                    num += (s * basis.evecs[(i, c)] - p).powi(2);
+                    den += p * p;
                 }
                 worst_col = worst_col.max((num / den).sqrt());
             }

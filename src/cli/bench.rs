@@ -40,6 +40,11 @@ pub struct BenchArgs {
     /// Midpoint subdivisions for `large` (each multiplies the vertex count by about 4).
     #[arg(long, default_value_t = 2)]
     subdivide: u32,
+    /// Eigensolver block size and Krylov basis size (tuning; defaults from `EigenParams`).
+    #[arg(long)]
+    block_size: Option<usize>,
+    #[arg(long)]
+    basis_size: Option<usize>,
     /// Also time scipy's eigsh on the same problem (needs python3 with numpy and scipy).
     #[arg(long)]
     scipy: bool,
@@ -78,6 +83,10 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let mut params = PrepareParams::default();
     params.eigen.k = args.k;
     params.eigen.threads = args.threads;
+    if let Some(b) = args.block_size {
+        params.eigen.block_size = b;
+    }
+    params.eigen.basis_size = args.basis_size.or(params.eigen.basis_size);
     match args.kind {
         BenchKind::Prepare => bench_prepare(args, &mesh_path, &bytes, &params),
         BenchKind::Large => bench_large(args, &bytes, &params),

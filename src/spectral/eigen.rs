@@ -57,7 +57,7 @@ impl Default for EigenParams {
             basis_size: None,
             tol: 1e-9,
             max_restarts: 60,
-            seed: 0x5EED_0F_E16E,
+            seed: 0x5EED_0FE1_6E00,
             threads: 1,
         }
     }
