@@ -7,6 +7,7 @@
 pub mod cancel;
 pub mod linalg;
 pub mod mesh;
+pub mod pipeline;
 pub mod prepare;
 pub mod shapes;
 pub mod spectral;
