@@ -27,9 +27,11 @@ pub struct MatchResult {
     /// `[n_source]` in `[0, 1]`: how consistent the match of each source vertex is with one
     /// smooth deformation (the PDC posterior).
     pub confidence: Vec<f64>,
-    /// `[k_target, k_source]`: maps spectral coefficients of functions on the source to the
-    /// target (the reference's `Cxy` with X = source).
-    pub fmap_target_from_source: Mat<f64>,
+    /// `[k_source, k_target]`: the functional map induced by `target_from_source`: a function
+    /// `g = Phi_t b` on the target pulled back to the source (`g` composed with the map) has
+    /// source coefficients `C b`, with `C = Phi_s^+ Phi_t[target_from_source]`. For an
+    /// evaluation pair (X, Y) with source = Y this is the reference's `Cxy`.
+    pub fmap_source_from_target: Mat<f64>,
     /// `[n_source]`: the source deformed onto the target, in the target's normalized frame,
     /// when the method computes one.
     pub deformed_source: Option<Vec<[f64; 3]>>,

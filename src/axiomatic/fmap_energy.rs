@@ -1,0 +1,235 @@
+//! A functional map from descriptors with descriptor commutativity and an orientation term,
+//! solved exactly as one linear least-squares problem in `vec(C)`.
+//!
+//! `C = fmap_target_from_source: [k_t, k_s]` minimizes
+//!
+//! ```text
+//! w_descr  ||C A - B||^2 / ||B||^2                      descriptor preservation
+//! + w_mask   sum_ij D_ij C_ij^2 / mean(D)               spectral regularizer (resolvent mask)
+//! + w_comm   sum_f ||C X_f - Y_f C||^2 / sum_f ||Y_f||^2   descriptor commutativity
+//! + w_orient sum_f ||C O^s_f - O^t_f C||^2 / sum ||O^t||^2 orientation preservation
+//! ```
+//!
+//! with `A = Phi_s^+ F_s`, `B = Phi_t^+ F_t` (spectral descriptors), `X_f = Phi^+ diag(f) Phi`
+//! (multiplication by descriptor f) and `O_f = Phi^+ <n x grad f, grad .> Phi` (the operator
+//! `g -> <n x grad f, grad g>`, which changes sign under orientation reversal). WKS alone cannot
+//! tell a left hand from a right hand; the orientation term can, because it uses the surface
+//! normal. Every term is quadratic in `C`, so the minimizer solves `H vec(C) = r` with a
+//! `(k_s k_t)^2` SPD `H` built from Kronecker products: exact, deterministic, and fast for the
+//! small `k` (~30) this stage uses (ZoomOut then grows the basis).
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, MatRef, Par, Side};
+
+use crate::fmap::solve::resolvent_mask;
+use crate::pipeline::MatchError;
+use crate::prepare::PreparedShape;
+
+/// Term weights of the energy (each term is normalized to unit scale first, see module doc).
+#[derive(Clone, Debug)]
+pub struct OrientedFmapParams {
+    /// Basis size of the initial map (both shapes).
+    pub k: usize,
+    /// Use every `descriptor_stride`-th WKS channel as a descriptor.
+    pub descriptor_stride: usize,
+    pub w_descr: f64,
+    pub w_mask: f64,
+    pub w_comm: f64,
+    pub w_orient: f64,
+    /// Resolvent mask exponent (the reference's 0.5).
+    pub mask_gamma: f64,
+}
+
+impl Default for OrientedFmapParams {
+    fn default() -> Self {
+        Self {
+            k: 30,
+            descriptor_stride: 4,
+            w_descr: 1.0,
+            w_mask: 1e-1,
+            w_comm: 1.0,
+            w_orient: 1.0,
+            mask_gamma: 0.5,
+        }
+    }
+}
+
+/// Per-shape reduced operators for [`oriented_fmap`]: `[k, p]` spectral descriptors and, per
+/// descriptor, the `[k, k]` multiplication and orientation operators.
+pub struct ReducedOperators {
+    pub spectral_descr: Mat<f64>,
+    pub multiplication: Vec<Mat<f64>>,
+    pub orientation: Vec<Mat<f64>>,
+}
+
+/// `y = G x` for a CSR `g: [n, n]` and dense `x: [n, k]`.
+fn csr_times(g: &faer::sparse::SparseRowMat<usize, f64>, x: MatRef<'_, f64>) -> Mat<f64> {
+    let (n, k) = (g.nrows(), x.ncols());
+    let sym = g.symbolic();
+    let (row_ptr, col_idx, vals) = (sym.row_ptr(), sym.col_idx(), g.val());
+    let mut y = Mat::<f64>::zeros(n, k);
+    for c in 0..k {
+        let xc = x.col(c);
+        for r in 0..n {
+            let mut acc = 0.0;
+            for idx in row_ptr[r]..row_ptr[r + 1] {
+                acc += vals[idx] * xc[col_idx[idx]];
+            }
+            y[(r, c)] = acc;
+        }
+    }
+    y
+}
+
+/// Builds the reduced operators of `shape` for the first `k` eigenpairs.
+pub fn reduced_operators(
+    shape: &PreparedShape,
+    params: &OrientedFmapParams,
+) -> Result<ReducedOperators, MatchError> {
+    let k = params.k.min(shape.basis.k());
+    let n = shape.n_vertices();
+    let phi = shape.basis.evecs.as_ref().subcols(0, k);
+    let phi_t_m = shape.basis.evecs_t_mass.as_ref().subrows(0, k);
+    let grads = shape.gradients.as_ref().ok_or_else(|| {
+        MatchError::InvalidInput("the oriented fmap needs gradient operators (prepare with gradients)".into())
+    })?;
+    let stride = params.descriptor_stride.max(1);
+    let descr_cols: Vec<usize> = (0..shape.wks.ncols()).step_by(stride).collect();
+    let descr = Mat::<f64>::from_fn(n, descr_cols.len(), |r, c| shape.wks[(r, descr_cols[c])]);
+    let mut spectral_descr = Mat::<f64>::zeros(k, descr.ncols());
+    matmul(spectral_descr.as_mut(), Accum::Replace, phi_t_m, descr.as_ref(), 1.0, Par::Seq);
+
+    // Gradients of the basis functions and of the descriptors, per vertex in its frame.
+    let gx_phi = csr_times(&grads.grad_x, phi);
+    let gy_phi = csr_times(&grads.grad_y, phi);
+    let gx_f = csr_times(&grads.grad_x, descr.as_ref());
+    let gy_f = csr_times(&grads.grad_y, descr.as_ref());
+
+    let mut multiplication = Vec::with_capacity(descr.ncols());
+    let mut orientation = Vec::with_capacity(descr.ncols());
+    let mut scaled = Mat::<f64>::zeros(n, k);
+    for f in 0..descr.ncols() {
+        // X_f = Phi^+ diag(f) Phi
+        for c in 0..k {
+            for r in 0..n {
+                scaled[(r, c)] = descr[(r, f)] * phi[(r, c)];
+            }
+        }
+        let mut x = Mat::<f64>::zeros(k, k);
+        matmul(x.as_mut(), Accum::Replace, phi_t_m, scaled.as_ref(), 1.0, Par::Seq);
+        multiplication.push(x);
+        // O_f = Phi^+ (<J grad f, grad phi>), J grad f = (-gy, gx) in the frame (b_x, b_y).
+        for c in 0..k {
+            for r in 0..n {
+                scaled[(r, c)] = -gy_f[(r, f)] * gx_phi[(r, c)] + gx_f[(r, f)] * gy_phi[(r, c)];
+            }
+        }
+        let mut o = Mat::<f64>::zeros(k, k);
+        matmul(o.as_mut(), Accum::Replace, phi_t_m, scaled.as_ref(), 1.0, Par::Seq);
+        orientation.push(o);
+    }
+    Ok(ReducedOperators {
+        spectral_descr,
+        multiplication,
+        orientation,
+    })
+}
+
+fn fro2(m: MatRef<'_, f64>) -> f64 {
+    m.col_iter().map(|c| c.iter().map(|v| v * v).sum::<f64>()).sum()
+}
+
+/// Adds `w * (X X^T (x) I - X (x) Y - X^T (x) Y^T + I (x) Y^T Y)`, the normal matrix of
+/// `||C X - Y C||^2`, to `h` (`vec(C)` column-major: index `i + j k_t` for `C[i, j]`).
+fn add_commutativity(h: &mut Mat<f64>, x: MatRef<'_, f64>, y: MatRef<'_, f64>, w: f64) {
+    let (ks, kt) = (x.nrows(), y.nrows());
+    let xxt = x * x.transpose();
+    let yty = y.transpose() * y;
+    for j1 in 0..ks {
+        for j2 in 0..ks {
+            let (xx, x12, x21) = (xxt[(j1, j2)], x[(j1, j2)], x[(j2, j1)]);
+            for i1 in 0..kt {
+                let row = i1 + j1 * kt;
+                for i2 in 0..kt {
+                    let mut v = -x12 * y[(i1, i2)] - x21 * y[(i2, i1)];
+                    if i1 == i2 {
+                        v += xx;
+                    }
+                    if j1 == j2 {
+                        v += yty[(i1, i2)];
+                    }
+                    h[(row, i2 + j2 * kt)] += w * v;
+                }
+            }
+        }
+    }
+}
+
+/// Solves for `fmap_target_from_source: [k, k]` (see the module doc for the energy).
+pub fn oriented_fmap(
+    source: &ReducedOperators,
+    target: &ReducedOperators,
+    evals_source: &[f64],
+    evals_target: &[f64],
+    params: &OrientedFmapParams,
+) -> Result<Mat<f64>, MatchError> {
+    let (ks, kt) = (source.spectral_descr.nrows(), target.spectral_descr.nrows());
+    if source.spectral_descr.ncols() != target.spectral_descr.ncols() {
+        return Err(MatchError::InvalidInput("descriptor counts differ".into()));
+    }
+    let dim = ks * kt;
+    let mut h = Mat::<f64>::zeros(dim, dim);
+    let mut rhs = vec![0.0; dim];
+
+    // Descriptor preservation: (A A^T (x) I) vec(C) = vec(B A^T).
+    let (a, b) = (source.spectral_descr.as_ref(), target.spectral_descr.as_ref());
+    let w_d = params.w_descr / fro2(b).max(f64::MIN_POSITIVE);
+    let aat = a * a.transpose();
+    let bat = b * a.transpose();
+    for j1 in 0..ks {
+        for j2 in 0..ks {
+            for i in 0..kt {
+                h[(i + j1 * kt, i + j2 * kt)] += w_d * aat[(j1, j2)];
+            }
+        }
+        for i in 0..kt {
+            rhs[i + j1 * kt] += w_d * bat[(i, j1)];
+        }
+    }
+
+    // Spectral regularizer on the entries.
+    let mask = resolvent_mask(&evals_source[..ks], &evals_target[..kt], params.mask_gamma);
+    let mask_mean = (0..ks).flat_map(|j| (0..kt).map(move |i| (i, j))).map(|(i, j)| mask[(i, j)]).sum::<f64>() / dim as f64;
+    let w_m = params.w_mask / mask_mean.max(f64::MIN_POSITIVE);
+    for j in 0..ks {
+        for i in 0..kt {
+            h[(i + j * kt, i + j * kt)] += w_m * mask[(i, j)];
+        }
+    }
+
+    for (ops_s, ops_t, weight) in [
+        (&source.multiplication, &target.multiplication, params.w_comm),
+        (&source.orientation, &target.orientation, params.w_orient),
+    ] {
+        if weight == 0.0 {
+            continue;
+        }
+        let scale: f64 = ops_t.iter().map(|y| fro2(y.as_ref())).sum();
+        let w = weight / scale.max(f64::MIN_POSITIVE);
+        for (x, y) in ops_s.iter().zip(ops_t) {
+            add_commutativity(&mut h, x.as_ref(), y.as_ref(), w);
+        }
+    }
+
+    // A tiny ridge keeps H definite when descriptors are degenerate.
+    let trace: f64 = (0..dim).map(|i| h[(i, i)]).sum();
+    for i in 0..dim {
+        h[(i, i)] += 1e-12 * trace / dim as f64;
+    }
+    let llt = h.llt(Side::Lower).map_err(|e| MatchError::Numerical {
+        stage: "oriented fmap",
+        message: format!("normal equations not positive definite: {e:?}"),
+    })?;
+    let sol = llt.solve(Mat::<f64>::from_fn(dim, 1, |r, _| rhs[r]));
+    Ok(Mat::<f64>::from_fn(kt, ks, |i, j| sol[(i + j * kt, 0)]))
+}

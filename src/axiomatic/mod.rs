@@ -1,0 +1,153 @@
+//! The default, weight-free method `axiomatic`: WKS descriptors -> an orientation-aware
+//! functional map at small k -> ZoomOut to a large basis -> PDC refinement -> confidences.
+//!
+//! All stages map source -> target. Internally the functional maps are
+//! `fmap_source_from_target` (they pull target functions back to the source), because that is
+//! the direction whose point map is `target_from_source`.
+
+pub mod fmap_energy;
+
+use faer::Par;
+
+use crate::cancel::CancelFlag;
+use crate::fmap::zoomout::{ZoomOutParams, zoomout};
+use crate::pdc::refine::{RefineParams, pdc_refine};
+use crate::pipeline::{MatchError, MatchResult, Matcher};
+use crate::prepare::PreparedShape;
+use crate::spectral::eigen::par_for;
+use crate::timing::Timings;
+use fmap_energy::{OrientedFmapParams, oriented_fmap, reduced_operators};
+
+/// Parameters of [`AxiomaticMatcher`].
+#[derive(Clone, Debug)]
+pub struct AxiomaticParams {
+    pub fmap: OrientedFmapParams,
+    /// ZoomOut from `fmap.k` to `zoomout_k_end` in steps of `zoomout_step`.
+    pub zoomout_k_end: usize,
+    pub zoomout_step: usize,
+    /// PDC refinement (and confidences). With `refine = false` the confidences still come from
+    /// one EM on the ZoomOut map.
+    pub refine: bool,
+    pub refine_params: RefineParams,
+    /// Threads for the per-pair kernels (1 = sequential, 0 = all cores).
+    pub threads: usize,
+}
+
+impl Default for AxiomaticParams {
+    fn default() -> Self {
+        Self {
+            fmap: OrientedFmapParams::default(),
+            zoomout_k_end: 120,
+            zoomout_step: 5,
+            refine: true,
+            refine_params: RefineParams::default(),
+            threads: 1,
+        }
+    }
+}
+
+/// WKS + oriented functional map + ZoomOut + PDC refinement.
+#[derive(Clone, Debug, Default)]
+pub struct AxiomaticMatcher {
+    pub params: AxiomaticParams,
+}
+
+impl AxiomaticMatcher {
+    pub fn new(params: AxiomaticParams) -> Self {
+        Self { params }
+    }
+}
+
+fn numerical(stage: &'static str) -> impl Fn(String) -> MatchError {
+    move |message| MatchError::Numerical { stage, message }
+}
+
+impl Matcher for AxiomaticMatcher {
+    fn name(&self) -> &str {
+        "axiomatic"
+    }
+
+    fn match_shapes(
+        &self,
+        source: &PreparedShape,
+        target: &PreparedShape,
+        cancel: &CancelFlag,
+    ) -> Result<MatchResult, MatchError> {
+        let p = &self.params;
+        let par: Par = par_for(p.threads);
+        let mut timings = Timings::new();
+
+        // 1. Oriented fmap at small k, pulling target functions back to the source.
+        let (ops_s, ops_t) = timings.time("fmap_operators", || {
+            Ok::<_, MatchError>((reduced_operators(source, &p.fmap)?, reduced_operators(target, &p.fmap)?))
+        })?;
+        let fmap0 = timings.time("fmap_solve", || {
+            oriented_fmap(&ops_t, &ops_s, &target.basis.evals, &source.basis.evals, &p.fmap)
+        })?;
+        if cancel.is_cancelled() {
+            return Err(MatchError::Cancelled);
+        }
+
+        // 2. ZoomOut. With the shapes' roles exchanged, its "source_from_target" is our
+        //    target_from_source.
+        let k_end = p.zoomout_k_end.min(source.basis.k()).min(target.basis.k());
+        let zo = timings.time("zoomout", || {
+            zoomout(
+                fmap0.as_ref(),
+                &target.basis,
+                &source.basis,
+                &ZoomOutParams {
+                    k_end,
+                    step: p.zoomout_step,
+                    both_directions: false,
+                    par,
+                },
+                cancel,
+            )
+        });
+        let zo = zo.map_err(|e| match e {
+            crate::fmap::FmapError::Cancelled => MatchError::Cancelled,
+            other => MatchError::Numerical { stage: "zoomout", message: other.to_string() },
+        })?;
+
+        // 3. PDC refinement (0 rounds = confidences only).
+        let mut refine_params = p.refine_params.clone();
+        if !p.refine {
+            refine_params.max_rounds = 0;
+        }
+        let refined = timings
+            .time("pdc_refine", || {
+                pdc_refine(source, target, &zo.source_from_target, &refine_params, par, cancel)
+            })
+            .map_err(|e| match e {
+                crate::pdc::PdcError::Cancelled => MatchError::Cancelled,
+                other => numerical("pdc_refine")(other.to_string()),
+            })?;
+
+        let fmap = timings.time("fmap_final", || {
+            crate::fmap::convert::fmap_from_pointmap(
+                &refined.target_from_source,
+                target.basis.evecs.as_ref().subcols(0, k_end),
+                source.basis.evecs_t_mass.as_ref().subrows(0, k_end),
+                par,
+            )
+        });
+        let fmap = fmap.map_err(|e| numerical("fmap_final")(e.to_string()))?;
+        let mut confidence = refined.confidence;
+        // Unreferenced source vertices carry no surface: their match is meaningless.
+        for (i, c) in confidence.iter_mut().enumerate() {
+            if source.basis.evecs.row(i).iter().all(|&v| v == 0.0) {
+                *c = 0.0;
+            }
+        }
+        Ok(MatchResult {
+            target_from_source: refined.target_from_source,
+            confidence,
+            fmap_source_from_target: fmap,
+            deformed_source: Some(refined.deformed_source),
+            timings,
+            method: "axiomatic".into(),
+            model: None,
+        })
+    }
+}
