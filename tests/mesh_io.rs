@@ -450,3 +450,18 @@ fn detection_uses_hint_only_as_fallback() {
         "{got:?}"
     );
 }
+
+/// The committed fuzz seeds are valid meshes (so the fuzzer starts from real structure).
+#[test]
+fn fuzz_seeds_parse_and_validate() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus/read_mesh");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).expect("seed dir") {
+        let path = entry.expect("entry").path();
+        let bytes = std::fs::read(&path).expect("read");
+        let (mesh, info) = read(&bytes, None);
+        pdcmatch::mesh::validate(mesh, &info).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        n += 1;
+    }
+    assert!(n >= 10, "only {n} seeds");
+}
