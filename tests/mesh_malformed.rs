@@ -154,6 +154,9 @@ fn gltf_malformed() {
     expect!("bad_base64.gltf", MeshError::Gltf(_));
     expect!("bad_json.gltf", MeshError::Gltf(_));
     expect!("cyclic_nodes.gltf", MeshError::Gltf(_));
+    // Found by fuzzing: a dangling POSITION accessor index panicked inside gltf-json's validation.
+    expect!("fuzz_dangling_position_1.glb", MeshError::Gltf(_));
+    expect!("fuzz_dangling_position_2.glb", MeshError::Gltf(_));
 }
 
 #[test]

@@ -36,11 +36,7 @@ pub fn read_gltf(bytes: &[u8], limits: &ReadLimits) -> Result<(TriMesh, ReadInfo
     } else {
         (bytes, None, MeshFormat::Gltf)
     };
-    // `Gltf::from_slice` would take a chunk starting with the magic for a nested GLB.
-    if json.starts_with(b"glTF") {
-        return Err(MeshError::Gltf("JSON chunk is not JSON".into()));
-    }
-    let doc = gltf::Gltf::from_slice(json).map_err(|e| MeshError::Gltf(e.to_string()))?;
+    let doc = parse_document(json)?;
     let mut buffers = Buffers {
         bin,
         cache: vec![None; doc.buffers().len()],
@@ -61,6 +57,28 @@ pub fn read_gltf(bytes: &[u8], limits: &ReadLimits) -> Result<(TriMesh, ReadInfo
         ..ReadInfo::default()
     };
     Ok((TriMesh::new(out.positions, out.faces), info))
+}
+
+/// Deserializes and validates the JSON document.
+///
+/// gltf-json 1.4.1's validation hook for primitives indexes `accessors[POSITION]` before the
+/// index itself is checked, and panics on a dangling POSITION index (found by fuzzing); those
+/// indices are therefore checked here first.
+fn parse_document(json: &[u8]) -> Result<gltf::Document, MeshError> {
+    let root: gltf::json::Root = gltf::json::deserialize::from_slice(json)
+        .map_err(|e| MeshError::Gltf(format!("invalid JSON document: {e}")))?;
+    let n_accessors = root.accessors.len();
+    for (m, mesh) in root.meshes.iter().enumerate() {
+        for (p, prim) in mesh.primitives.iter().enumerate() {
+            if let Some(bad) = prim.attributes.values().find(|i| i.value() >= n_accessors) {
+                return Err(MeshError::Gltf(format!(
+                    "mesh {m} primitive {p}: attribute accessor {} does not exist ({n_accessors} accessors)",
+                    bad.value()
+                )));
+            }
+        }
+    }
+    gltf::Document::from_json(root).map_err(|e| MeshError::Gltf(format!("invalid document: {e}")))
 }
 
 fn le_u32(bytes: &[u8], at: usize) -> Option<u32> {
