@@ -1,0 +1,173 @@
+//! Exact nearest neighbours by blocked GEMM against a naive search.
+
+use faer::{Mat, MatRef, Par};
+use pdcmatch::knn::{
+    KnnError, max_inner_product, nearest_neighbors, nearest_neighbors_with_distance,
+};
+
+/// SplitMix64: a seeded, dependency-free generator for test data.
+struct Rng(u64);
+impl Rng {
+    fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+    }
+    fn below(&mut self, n: usize) -> usize {
+        (self.next_u64() % n as u64) as usize
+    }
+}
+
+fn random(rng: &mut Rng, n: usize, d: usize) -> Mat<f64> {
+    Mat::from_fn(n, d, |_, _| rng.uniform())
+}
+
+fn sq_dist(a: MatRef<f64>, i: usize, b: MatRef<f64>, j: usize) -> f64 {
+    (0..a.ncols())
+        .map(|c| (a[(i, c)] - b[(j, c)]).powi(2))
+        .sum()
+}
+
+/// O(n_q n_p d) reference: smallest exact squared distance, first index on ties.
+fn naive(q: MatRef<f64>, p: MatRef<f64>) -> Vec<u32> {
+    (0..q.nrows())
+        .map(|i| {
+            let mut best = (f64::INFINITY, 0);
+            for j in 0..p.nrows() {
+                let d = sq_dist(q, i, p, j);
+                if d < best.0 {
+                    best = (d, j);
+                }
+            }
+            best.1 as u32
+        })
+        .collect()
+}
+
+#[test]
+fn matches_naive_search_on_random_data() {
+    let mut rng = Rng(42);
+    // Sizes chosen so several query blocks (incl. a ragged last one) are exercised.
+    for (d, n_q, n_p) in [
+        (3, 2500, 1800),
+        (16, 1500, 1300),
+        (128, 1100, 900),
+        (256, 700, 1200),
+    ] {
+        let q = random(&mut rng, n_q, d);
+        let p = random(&mut rng, n_p, d);
+        let want = naive(q.as_ref(), p.as_ref());
+        for par in [Par::Seq, Par::rayon(2)] {
+            let got = nearest_neighbors(q.as_ref(), p.as_ref(), par).unwrap();
+            let wrong = got.iter().zip(&want).filter(|(a, b)| a != b).count();
+            // Random continuous data has no near-ties at the 1e-12 level: demand exact equality.
+            assert_eq!(wrong, 0, "d = {d}, par = {par:?}: {wrong} of {n_q} differ");
+        }
+        let (idx, dist) =
+            nearest_neighbors_with_distance(q.as_ref(), p.as_ref(), Par::Seq).unwrap();
+        assert_eq!(idx, want);
+        for (i, (&j, &dd)) in idx.iter().zip(&dist).enumerate() {
+            let exact = sq_dist(q.as_ref(), i, p.as_ref(), j as usize);
+            assert!(
+                (dd - exact).abs() <= 1e-15 * exact.max(1.0),
+                "distance {dd} vs {exact}"
+            );
+        }
+    }
+}
+
+#[test]
+fn ties_and_duplicates_go_to_the_lowest_index() {
+    // Small-integer coordinates make every score exact, so ties are exact ties.
+    let mut rng = Rng(7);
+    let d = 5;
+    let base = Mat::from_fn(300, d, |_, _| (rng.below(5) as f64) - 2.0);
+    // Points: base rows, then duplicates of random base rows (all exact duplicates).
+    let dup: Vec<usize> = (0..200).map(|_| rng.below(300)).collect();
+    let points = Mat::from_fn(500, d, |i, j| {
+        if i < 300 {
+            base[(i, j)]
+        } else {
+            base[(dup[i - 300], j)]
+        }
+    });
+    // Queries: every point itself (distance 0, possibly duplicated) and lattice midpoints, which
+    // are equidistant from many lattice points.
+    let n_q = 500 + 400;
+    let queries = Mat::from_fn(n_q, d, |i, j| {
+        if i < 500 {
+            points[(i, j)]
+        } else {
+            (rng.below(9) as f64) * 0.5 - 2.0
+        }
+    });
+    let want = naive(queries.as_ref(), points.as_ref());
+    for par in [Par::Seq, Par::rayon(2)] {
+        let got = nearest_neighbors(queries.as_ref(), points.as_ref(), par).unwrap();
+        assert_eq!(got, want, "par = {par:?}");
+    }
+    // A duplicated query must resolve to the first copy of its point.
+    let got = nearest_neighbors(queries.as_ref(), points.as_ref(), Par::Seq).unwrap();
+    for i in 300..500 {
+        let first = (0..500)
+            .find(|&j| sq_dist(points.as_ref(), j, points.as_ref(), i) == 0.0)
+            .unwrap();
+        assert_eq!(got[i] as usize, first);
+    }
+    let n_ties = (500..n_q)
+        .filter(|&i| {
+            let best = sq_dist(queries.as_ref(), i, points.as_ref(), want[i] as usize);
+            (0..500)
+                .filter(|&j| sq_dist(queries.as_ref(), i, points.as_ref(), j) == best)
+                .count()
+                > 1
+        })
+        .count();
+    eprintln!("{n_ties} of 400 midpoint queries have exact ties");
+    assert!(n_ties > 100, "the tie case must actually contain ties");
+}
+
+#[test]
+fn max_inner_product_matches_naive_argmax() {
+    let mut rng = Rng(3);
+    let q = random(&mut rng, 700, 64);
+    let p = random(&mut rng, 900, 64);
+    let got = max_inner_product(q.as_ref(), p.as_ref(), Par::rayon(2)).unwrap();
+    for (i, &g) in got.iter().enumerate() {
+        let mut best = (f64::NEG_INFINITY, 0);
+        for j in 0..p.nrows() {
+            let s: f64 = (0..64).map(|c| q[(i, c)] * p[(j, c)]).sum();
+            if s > best.0 {
+                best = (s, j);
+            }
+        }
+        assert_eq!(g as usize, best.1, "query {i}");
+    }
+}
+
+#[test]
+fn rejects_bad_shapes_and_handles_empty_inputs() {
+    let q = Mat::<f64>::zeros(4, 3);
+    let p = Mat::<f64>::zeros(5, 2);
+    assert_eq!(
+        nearest_neighbors(q.as_ref(), p.as_ref(), Par::Seq),
+        Err(KnnError::DimensionMismatch {
+            queries: 3,
+            points: 2
+        })
+    );
+    let empty = Mat::<f64>::zeros(0, 3);
+    assert_eq!(
+        nearest_neighbors(q.as_ref(), empty.as_ref(), Par::Seq),
+        Err(KnnError::NoPoints { n_queries: 4 })
+    );
+    assert_eq!(
+        nearest_neighbors(empty.as_ref(), q.as_ref(), Par::Seq),
+        Ok(vec![])
+    );
+}
