@@ -5,6 +5,8 @@
 //! -> descriptors -> per-pair functional maps -> point map -> PDC EM -> result.
 
 pub mod cancel;
+pub mod fmap;
+pub mod knn;
 pub mod mesh;
 pub mod shapes;
 pub mod spectral;
