@@ -1,0 +1,377 @@
+//! Functional maps on synthetic isometric pairs: a flat rectangle (source) and a bent copy with
+//! permuted vertices (target), so the ground truth is a known permutation and both shapes have
+//! their own, independently computed eigenbases (own signs and degenerate-block rotations).
+
+use faer::{Mat, MatRef, Par};
+use pdcmatch::CancelFlag;
+use pdcmatch::fmap::{
+    FmapError, FmapRegularizer, FmapSolveParams, ZoomOutParams, fmap_from_pointmap,
+    regularized_fmap, source_from_target_from_fmap, spectral_descriptors,
+    target_from_source_from_fmap, zoomout,
+};
+use pdcmatch::mesh::TriMesh;
+use pdcmatch::shapes;
+use pdcmatch::spectral::eigen::{EigenParams, Eigenbasis, eigenbasis};
+use pdcmatch::spectral::laplacian::{cotan_laplacian, lumped_mass};
+
+fn solve_basis(mesh: &TriMesh, k: usize) -> Eigenbasis {
+    let l = cotan_laplacian(mesh).unwrap();
+    let m = lumped_mass(mesh);
+    let params = EigenParams {
+        k,
+        ..Default::default()
+    };
+    eigenbasis(&l, &m, &params, &CancelFlag::new()).unwrap()
+}
+
+/// Seeded Fisher-Yates permutation.
+fn permutation(n: usize, seed: u64) -> Vec<u32> {
+    let mut s = seed;
+    let mut next = || {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (s >> 33) as usize
+    };
+    let mut p: Vec<u32> = (0..n as u32).collect();
+    for i in (1..n).rev() {
+        p.swap(i, next() % (i + 1));
+    }
+    p
+}
+
+struct Pair {
+    source: TriMesh,
+    /// `source_from_target[v]`: ground truth (target vertex v is source vertex perm[v]).
+    gt_source_from_target: Vec<u32>,
+    bs: Eigenbasis,
+    bt: Eigenbasis,
+}
+
+/// Flat `1 x 0.618` grid (golden aspect: no exactly degenerate low eigenvalues) and its bent,
+/// vertex-permuted copy.
+fn pair(nx: usize, ny: usize, k: usize) -> Pair {
+    let source = shapes::grid(nx, ny, 1.0, 0.618);
+    let bent = shapes::bend(&source, 1.5);
+    let perm = permutation(source.n_vertices(), 99);
+    let mut inv = vec![0u32; perm.len()];
+    for (v, &u) in perm.iter().enumerate() {
+        inv[u as usize] = v as u32;
+    }
+    let positions = perm.iter().map(|&u| bent.positions[u as usize]).collect();
+    let faces = bent
+        .faces
+        .iter()
+        .map(|f| f.map(|u| inv[u as usize]))
+        .collect();
+    let target = TriMesh::new(positions, faces);
+    let (bs, bt) = (solve_basis(&source, k), solve_basis(&target, k));
+    Pair {
+        source,
+        gt_source_from_target: perm,
+        bs,
+        bt,
+    }
+}
+
+fn exact_fraction(a: &[u32], b: &[u32]) -> f64 {
+    a.iter().zip(b).filter(|(x, y)| x == y).count() as f64 / a.len() as f64
+}
+
+/// Mean Euclidean error on the flat source (= geodesic error, the rectangle is convex).
+fn mean_error(source: &TriMesh, got: &[u32], truth: &[u32]) -> f64 {
+    let d = |a: u32, b: u32| {
+        let (p, q) = (source.positions[a as usize], source.positions[b as usize]);
+        ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+    };
+    got.iter().zip(truth).map(|(&a, &b)| d(a, b)).sum::<f64>() / got.len() as f64
+}
+
+fn gt_fmap(p: &Pair, k: usize) -> Mat<f64> {
+    fmap_from_pointmap(
+        &p.gt_source_from_target,
+        p.bs.evecs.as_ref().subcols(0, k),
+        p.bt.evecs_t_mass.as_ref().subrows(0, k),
+        Par::Seq,
+    )
+    .unwrap()
+}
+
+#[test]
+fn identity_round_trips_on_one_basis() {
+    let mesh = shapes::grid(40, 25, 1.0, 0.618);
+    let b = solve_basis(&mesh, 30);
+    let id: Vec<u32> = (0..mesh.n_vertices() as u32).collect();
+    let c = fmap_from_pointmap(&id, b.evecs.as_ref(), b.evecs_t_mass.as_ref(), Par::Seq).unwrap();
+    let err = (c.as_ref() - Mat::<f64>::identity(30, 30)).norm_max();
+    let back =
+        source_from_target_from_fmap(c.as_ref(), b.evecs.as_ref(), b.evecs.as_ref(), Par::Seq)
+            .unwrap();
+    eprintln!(
+        "identity map -> fmap: max |C - I| = {err:.1e}; fmap -> map exact {:.2}%",
+        100.0 * exact_fraction(&back, &id)
+    );
+    // Phi^T M Phi = I up to the eigensolver's orthonormality (~1e-12).
+    assert!(err < 1e-9, "{err}");
+    assert_eq!(back, id);
+}
+
+#[test]
+fn ground_truth_fmap_is_signed_diagonal_and_maps_back_exactly() {
+    let p = pair(40, 25, 30);
+    let k_diag = 8; // below the first near-degenerate pair (11.47 vs 11.62 in units of pi^2)
+    let c = gt_fmap(&p, 30);
+    let orth = (c.as_ref().transpose() * c.as_ref() - Mat::<f64>::identity(30, 30)).norm_l2();
+    let min_diag = (0..k_diag).map(|i| c[(i, i)].abs()).fold(1.0, f64::min);
+    eprintln!(
+        "GT fmap (k=30): ||C^T C - I||_F = {orth:.3e}; min |C_ii| over the first {k_diag} = {min_diag:.5}"
+    );
+    // Isometry up to the bend's discretization (chords vs arcs): near-orthogonal, +-1 diagonal.
+    assert!(orth < 0.05, "{orth}");
+    assert!(min_diag > 0.99, "{min_diag}");
+
+    // The rounded sign-diagonal fmap (the identity up to eigenvector signs) recovers the map.
+    let signs = Mat::from_fn(k_diag, k_diag, |i, j| {
+        if i == j { c[(i, i)].signum() } else { 0.0 }
+    });
+    let map = source_from_target_from_fmap(
+        signs.as_ref(),
+        p.bs.evecs.as_ref(),
+        p.bt.evecs.as_ref(),
+        Par::Seq,
+    )
+    .unwrap();
+    let exact_signs = exact_fraction(&map, &p.gt_source_from_target);
+    // The full ground-truth fmap at k = 30, in both directions (C^T as the inverse for X <- Y).
+    let map30 = source_from_target_from_fmap(
+        c.as_ref(),
+        p.bs.evecs.as_ref(),
+        p.bt.evecs.as_ref(),
+        Par::rayon(2),
+    )
+    .unwrap();
+    let exact30 = exact_fraction(&map30, &p.gt_source_from_target);
+    let ct = c.as_ref().transpose().to_owned();
+    let t_from_s = target_from_source_from_fmap(
+        ct.as_ref(),
+        p.bt.evecs.as_ref(),
+        p.bs.evecs.as_ref(),
+        Par::Seq,
+    )
+    .unwrap();
+    let exact_inv = (0..t_from_s.len())
+        .filter(|&u| p.gt_source_from_target[t_from_s[u] as usize] as usize == u)
+        .count() as f64
+        / t_from_s.len() as f64;
+    eprintln!(
+        "sign-diagonal k={k_diag}: {:.2}% exact; GT fmap k=30: {:.2}% exact (target<-source via C^T: {:.2}%)",
+        100.0 * exact_signs,
+        100.0 * exact30,
+        100.0 * exact_inv
+    );
+    assert!(exact_signs >= 0.99, "{exact_signs}");
+    assert!(
+        exact30 >= 0.99 && exact_inv >= 0.99,
+        "{exact30} {exact_inv}"
+    );
+}
+
+#[test]
+fn zoomout_repairs_a_noisy_truncated_fmap() {
+    let p = pair(45, 28, 80);
+    let c = gt_fmap(&p, 20);
+    // Noise of 0.15 per entry (the entries of an orthogonal 20x20 C have rms 0.22).
+    let mut s = 12345u64;
+    let noisy = Mat::from_fn(20, 20, |i, j| {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        c[(i, j)] + 0.15 * (((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0) * 3f64.sqrt()
+    });
+    let before = source_from_target_from_fmap(
+        noisy.as_ref(),
+        p.bs.evecs.as_ref(),
+        p.bt.evecs.as_ref(),
+        Par::Seq,
+    )
+    .unwrap();
+    let params = ZoomOutParams {
+        k_end: 80,
+        step: 5,
+        both_directions: true,
+        par: Par::rayon(2),
+    };
+    let out = zoomout(noisy.as_ref(), &p.bs, &p.bt, &params, &CancelFlag::new()).unwrap();
+    let gt = &p.gt_source_from_target;
+    let (e0, e1) = (
+        mean_error(&p.source, &before, gt),
+        mean_error(&p.source, &out.source_from_target, gt),
+    );
+    let (x0, x1) = (
+        exact_fraction(&before, gt),
+        exact_fraction(&out.source_from_target, gt),
+    );
+    let t_from_s = out.target_from_source.as_ref().unwrap();
+    let x_inv = (0..t_from_s.len())
+        .filter(|&u| gt[t_from_s[u] as usize] as usize == u)
+        .count() as f64
+        / t_from_s.len() as f64;
+    eprintln!(
+        "ZoomOut 20->80 ({} steps, {} vertices): mean error {e0:.4} -> {e1:.5} (edge ~{:.4}), exact {:.1}% -> {:.1}% (target<-source {:.1}%)",
+        out.iterations,
+        gt.len(),
+        1.0 / 44.0,
+        100.0 * x0,
+        100.0 * x1,
+        100.0 * x_inv
+    );
+    assert_eq!(out.fmap_target_from_source.shape(), (80, 80));
+    assert_eq!(out.iterations, 12);
+    assert!(e1 < 0.25 * e0, "ZoomOut must improve the map: {e0} -> {e1}");
+    assert!(x1 >= 0.95 && x_inv >= 0.95, "exact {x1}, inverse {x_inv}");
+    // Deterministic regardless of threads.
+    let seq = zoomout(
+        noisy.as_ref(),
+        &p.bs,
+        &p.bt,
+        &ZoomOutParams {
+            par: Par::Seq,
+            ..params
+        },
+        &CancelFlag::new(),
+    )
+    .unwrap();
+    assert_eq!(seq.source_from_target, out.source_from_target);
+}
+
+#[test]
+fn zoomout_validates_parameters_and_honours_cancel() {
+    let p = pair(12, 8, 20);
+    let c = gt_fmap(&p, 10);
+    let run = |params: ZoomOutParams, cancel: &CancelFlag| {
+        zoomout(c.as_ref(), &p.bs, &p.bt, &params, cancel)
+    };
+    let ok = ZoomOutParams {
+        k_end: 20,
+        step: 5,
+        ..Default::default()
+    };
+    assert!(run(ok, &CancelFlag::new()).is_ok());
+    assert!(matches!(
+        run(ZoomOutParams { step: 0, ..ok }, &CancelFlag::new()),
+        Err(FmapError::InvalidParameter(_))
+    ));
+    assert!(matches!(
+        run(ZoomOutParams { k_end: 21, ..ok }, &CancelFlag::new()),
+        Err(FmapError::InvalidParameter(_))
+    ));
+    assert!(matches!(
+        run(ZoomOutParams { k_end: 8, ..ok }, &CancelFlag::new()),
+        Err(FmapError::InvalidParameter(_))
+    ));
+    let cancel = CancelFlag::new();
+    cancel.cancel();
+    assert_eq!(run(ok, &cancel).unwrap_err(), FmapError::Cancelled);
+    // A bad point map is an error, not a panic.
+    let bad = vec![u32::MAX; p.bt.evecs.nrows()];
+    assert!(matches!(
+        fmap_from_pointmap(
+            &bad,
+            p.bs.evecs.as_ref(),
+            p.bt.evecs_t_mass.as_ref(),
+            Par::Seq
+        ),
+        Err(FmapError::IndexOutOfRange { position: 0, .. })
+    ));
+    assert!(matches!(
+        fmap_from_pointmap(
+            &bad[1..],
+            p.bs.evecs.as_ref(),
+            p.bt.evecs_t_mass.as_ref(),
+            Par::Seq
+        ),
+        Err(FmapError::ShapeMismatch(_))
+    ));
+}
+
+/// Descriptors on the target that are exactly the source's pulled back through the ground truth:
+/// the regularized solve with a small lambda must recover the ground-truth fmap, for both masks.
+#[test]
+fn regularized_fmap_recovers_ground_truth_from_transported_descriptors() {
+    let p = pair(40, 25, 40);
+    let k = 20;
+    let n_s = p.bs.evecs.nrows();
+    // 60 smooth descriptors on the source: fixed combinations of the first 20 eigenfunctions.
+    let mix = Mat::from_fn(k, 60, |i, j| ((i * 7 + j * 13) % 17) as f64 / 17.0 - 0.5);
+    let f_s = p.bs.evecs.as_ref().subcols(0, k) * mix.as_ref();
+    let f_t = Mat::from_fn(p.bt.evecs.nrows(), 60, |v, j| {
+        f_s[(p.gt_source_from_target[v] as usize, j)]
+    });
+    assert_eq!(f_s.nrows(), n_s);
+    let a = spectral_descriptors(&p.bs, k, f_s.as_ref()).unwrap();
+    let b = spectral_descriptors(&p.bt, k, f_t.as_ref()).unwrap();
+    let c_gt = gt_fmap(&p, k);
+    let (es, et) = (&p.bs.evals[..k], &p.bt.evals[..k]);
+    for regularizer in [
+        FmapRegularizer::Resolvent,
+        FmapRegularizer::LaplacianCommutativity,
+    ] {
+        let params = FmapSolveParams {
+            lambda: 1e-3,
+            regularizer,
+            par: Par::rayon(2),
+            ..Default::default()
+        };
+        let c = regularized_fmap(a.as_ref(), b.as_ref(), es, et, &params).unwrap();
+        let err = rel(c.as_ref(), c_gt.as_ref());
+        eprintln!("{regularizer:?}: rel error vs ground-truth fmap {err:.2e}");
+        // Limited by how far the bent copy is from an exact discrete isometry.
+        assert!(err < 1e-2, "{regularizer:?}: {err}");
+    }
+    // With unrelated target descriptors, a larger lambda must trade data fit for a smaller
+    // commutativity penalty sum_ij D_ij C_ij^2 (the exact minimizer is monotone in lambda).
+    let b_other = Mat::from_fn(k, 60, |i, j| ((i * 5 + j * 3) % 11) as f64 / 11.0 - 0.5);
+    let mask = pdcmatch::fmap::resolvent_mask(es, et, 0.5);
+    let mut last = (f64::INFINITY, 0.0);
+    for lambda in [0.1, 10.0, 1000.0] {
+        let params = FmapSolveParams {
+            lambda,
+            ..Default::default()
+        };
+        let c = regularized_fmap(a.as_ref(), b_other.as_ref(), es, et, &params).unwrap();
+        let penalty: f64 = (0..k)
+            .flat_map(|i| (0..k).map(move |j| (i, j)))
+            .map(|(i, j)| mask[(i, j)] * c[(i, j)].powi(2))
+            .sum();
+        let data = (c.as_ref() * a.as_ref() - b_other.as_ref()).squared_norm_l2();
+        eprintln!("lambda {lambda}: penalty {penalty:.4e}, data {data:.4e}");
+        assert!(
+            penalty < last.0 && data > last.1,
+            "lambda {lambda}: {penalty} {data} after {last:?}"
+        );
+        last = (penalty, data);
+    }
+    // Input validation.
+    let bad = FmapSolveParams {
+        lambda: -1.0,
+        ..Default::default()
+    };
+    assert!(matches!(
+        regularized_fmap(a.as_ref(), b.as_ref(), es, et, &bad),
+        Err(FmapError::InvalidParameter(_))
+    ));
+    assert!(matches!(
+        regularized_fmap(a.as_ref(), b.as_ref(), &es[1..], et, &Default::default()),
+        Err(FmapError::ShapeMismatch(_))
+    ));
+    let mut nan = a.clone();
+    nan[(0, 0)] = f64::NAN;
+    assert_eq!(
+        regularized_fmap(nan.as_ref(), b.as_ref(), es, et, &Default::default()).unwrap_err(),
+        FmapError::NonFinite("a_source")
+    );
+}
+
+fn rel(a: MatRef<f64>, b: MatRef<f64>) -> f64 {
+    (a - b).norm_l2() / b.norm_l2()
+}
