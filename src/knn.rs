@@ -139,18 +139,24 @@ fn argmax_scores(
     }
     let threads = par.degree().max(1);
     let b = block_size(n_q, n_p, threads);
-    let run = |scores: &mut Mat<f64>, (bi, chunk): (usize, &mut [u32])| {
+    let d = queries.ncols();
+    // GEMM operands in the layout faer packs fastest here: the points as the row-major view of a
+    // [d, n_p] column-major copy, each query block as a contiguous [d, b] column-major copy.
+    // Both copies are O((n_p + b) d), small next to the O(b n_p) score block.
+    let points_t = points.transpose().to_owned();
+    let run = |(scores, q_t): &mut (Mat<f64>, Mat<f64>), (bi, chunk): (usize, &mut [u32])| {
         let r0 = bi * b;
         let nb = chunk.len();
-        let q_block = queries.subrows(r0, nb);
+        let mut q_t = q_t.as_mut().subcols_mut(0, nb);
+        q_t.copy_from(queries.subrows(r0, nb).transpose());
         let mut dst = scores.as_mut().subcols_mut(0, nb);
         // Inner GEMM is sequential: parallelism is over blocks, which scales better for these
         // shapes and keeps each block's result independent of the thread count.
         matmul(
             dst.as_mut(),
             Accum::Replace,
-            points,
-            q_block.transpose(),
+            points_t.transpose(),
+            q_t.as_ref(),
             scale,
             Par::Seq,
         );
@@ -158,7 +164,7 @@ fn argmax_scores(
             *slot = argmax_column(scores.col_as_slice(j), bias);
         }
     };
-    let alloc = || Mat::<f64>::zeros(n_p, b);
+    let alloc = || (Mat::<f64>::zeros(n_p, b), Mat::<f64>::zeros(d, b));
     if threads > 1 {
         out.par_chunks_mut(b)
             .enumerate()
