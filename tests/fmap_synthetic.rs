@@ -200,6 +200,7 @@ fn zoomout_repairs_a_noisy_truncated_fmap() {
         step: 5,
         both_directions: true,
         par: Par::rayon(2),
+        subsample: None,
     };
     let out = zoomout(noisy.as_ref(), &p.bs, &p.bt, &params, &CancelFlag::new()).unwrap();
     let gt = &p.gt_source_from_target;
@@ -242,6 +243,40 @@ fn zoomout_repairs_a_noisy_truncated_fmap() {
     )
     .unwrap();
     assert_eq!(seq.source_from_target, out.source_from_target);
+    // Fast variant: intermediate steps on 400 of 1260 vertices, final map at full resolution.
+    let fast = zoomout(
+        noisy.as_ref(),
+        &p.bs,
+        &p.bt,
+        &ZoomOutParams {
+            subsample: Some(400),
+            ..params
+        },
+        &CancelFlag::new(),
+    )
+    .unwrap();
+    let (e2, x2) = (
+        mean_error(&p.source, &fast.source_from_target, gt),
+        exact_fraction(&fast.source_from_target, gt),
+    );
+    eprintln!(
+        "ZoomOut subsample 400: mean error {e2:.5}, exact {:.1}%",
+        100.0 * x2
+    );
+    assert!(e2 < 0.25 * e0 && x2 >= 0.95, "subsampled: {e2}, {x2}");
+    assert!(matches!(
+        zoomout(
+            noisy.as_ref(),
+            &p.bs,
+            &p.bt,
+            &ZoomOutParams {
+                subsample: Some(50),
+                ..params
+            },
+            &CancelFlag::new()
+        ),
+        Err(FmapError::InvalidParameter(_))
+    ));
 }
 
 #[test]

@@ -23,6 +23,12 @@ pub struct ZoomOutParams {
     pub both_directions: bool,
     /// Parallelism of the GEMMs and the nearest-neighbour searches.
     pub par: Par,
+    /// `Some(m)`: run the intermediate iterations on `m` seeded-random vertices of each shape
+    /// (fmaps by least squares on the samples, as in the ZoomOut paper's fast variant) and only
+    /// the last two point maps at full resolution. Each intermediate search then costs
+    /// `(m / n)^2` of a full one. `m` must be at least `k_end`; `None` (or `m >= n`) is exact
+    /// full-resolution ZoomOut.
+    pub subsample: Option<usize>,
 }
 
 impl Default for ZoomOutParams {
@@ -32,6 +38,7 @@ impl Default for ZoomOutParams {
             step: 5,
             both_directions: false,
             par: Par::Seq,
+            subsample: None,
         }
     }
 }
@@ -57,7 +64,10 @@ pub struct ZoomOutResult {
 /// [>= k_end, n]`). Sizes go `k0 = min(k0_t, k0_s)`, `k0 + step`, ... capped at `k_end`; at
 /// each size the point map `source_from_target` of the current fmap is computed and the fmap
 /// of the next size is `Phi_t^+[:k] Phi_s[source_from_target, :k]`. The returned point map is
-/// that of the final fmap. Memory `O((n_s + n_t) k_end)` plus one nearest-neighbour block.
+/// that of the final fmap. With `params.subsample = Some(m)` the intermediate steps run on `m`
+/// sampled vertices per shape (least-squares fmaps); then one full-resolution point map and
+/// its M-projected fmap at `k_end`, and the final point map, on all vertices.
+/// Memory `O((n_s + n_t) k_end)` plus one nearest-neighbour block.
 /// `cancel` is checked before every iteration.
 pub fn zoomout(
     fmap_target_from_source: MatRef<'_, f64>,
@@ -95,31 +105,56 @@ pub fn zoomout(
         )));
     }
     let par = params.par;
+    let (n_s, n_t) = (source.evecs.nrows(), target.evecs.nrows());
     let mut fmap = fmap_target_from_source.to_owned();
-    let mut k = k0_t.min(k0_s);
-    let mut iterations = 0;
-    let source_from_target = loop {
-        if cancel.is_cancelled() {
-            return Err(FmapError::Cancelled);
+    let iterations = match params.subsample {
+        Some(m) if m < n_s || m < n_t => {
+            if m < k_end {
+                return Err(FmapError::InvalidParameter(format!(
+                    "subsample = {m} must be at least k_end = {k_end}"
+                )));
+            }
+            let (ss, st) = (sample(n_s, m, 0x5A3_1E5), sample(n_t, m, 0x7A9_6E7));
+            let phi_s = rows(source.evecs.as_ref().subcols(0, k_end), &ss);
+            let phi_t = rows(target.evecs.as_ref().subcols(0, k_end), &st);
+            let sampled = Bases {
+                phi_s: phi_s.as_ref(),
+                phi_t: phi_t.as_ref(),
+                pinv_t: None,
+            };
+            let steps = upsample(&mut fmap, sampled, params, cancel)?;
+            // One full-resolution "map -> fmap" pass at k_end: the sampled least-squares fmap is
+            // noisy in its high frequencies, the full M-projection is not.
+            let map = source_from_target_from_fmap(
+                fmap.as_ref(),
+                source.evecs.as_ref(),
+                target.evecs.as_ref(),
+                par,
+            )?;
+            fmap = fmap_from_pointmap(
+                &map,
+                source.evecs.as_ref().subcols(0, k_end),
+                target.evecs_t_mass.as_ref().subrows(0, k_end),
+                par,
+            )?;
+            steps
         }
-        let map = source_from_target_from_fmap(
-            fmap.as_ref(),
-            source.evecs.as_ref(),
-            target.evecs.as_ref(),
-            par,
-        )?;
-        if fmap.nrows() == k_end && fmap.ncols() == k_end {
-            break map;
+        _ => {
+            let full = Bases {
+                phi_s: source.evecs.as_ref(),
+                phi_t: target.evecs.as_ref(),
+                pinv_t: Some(target.evecs_t_mass.as_ref()),
+            };
+            upsample(&mut fmap, full, params, cancel)?
         }
-        k = (k + params.step).min(k_end);
-        fmap = fmap_from_pointmap(
-            &map,
-            source.evecs.as_ref().subcols(0, k),
-            target.evecs_t_mass.as_ref().subrows(0, k),
-            par,
-        )?;
-        iterations += 1;
     };
+    // The final point map is always at full resolution.
+    let source_from_target = source_from_target_from_fmap(
+        fmap.as_ref(),
+        source.evecs.as_ref(),
+        target.evecs.as_ref(),
+        par,
+    )?;
     let target_from_source = if params.both_directions {
         Some(target_from_source_by_pushforward(
             fmap.as_ref(),
@@ -136,4 +171,90 @@ pub fn zoomout(
         target_from_source,
         iterations,
     })
+}
+
+/// The bases ZoomOut iterates on: full (`pinv_t = Phi_t^T M_t`) or sampled rows (fmaps by least
+/// squares on the samples).
+#[derive(Clone, Copy)]
+struct Bases<'a> {
+    phi_s: MatRef<'a, f64>,
+    phi_t: MatRef<'a, f64>,
+    pinv_t: Option<MatRef<'a, f64>>,
+}
+
+/// The ZoomOut loop: grows `fmap` to `[k_end, k_end]`, returns the number of steps. The last
+/// point map is left to the caller (it is always computed at full resolution).
+fn upsample(
+    fmap: &mut Mat<f64>,
+    bases: Bases<'_>,
+    params: &ZoomOutParams,
+    cancel: &CancelFlag,
+) -> Result<usize, FmapError> {
+    let k_end = params.k_end;
+    let mut k = fmap.nrows().min(fmap.ncols());
+    let mut iterations = 0;
+    while fmap.nrows() != k_end || fmap.ncols() != k_end {
+        if cancel.is_cancelled() {
+            return Err(FmapError::Cancelled);
+        }
+        let map =
+            source_from_target_from_fmap(fmap.as_ref(), bases.phi_s, bases.phi_t, params.par)?;
+        k = (k + params.step).min(k_end);
+        *fmap = match bases.pinv_t {
+            Some(pinv_t) => fmap_from_pointmap(
+                &map,
+                bases.phi_s.subcols(0, k),
+                pinv_t.subrows(0, k),
+                params.par,
+            )?,
+            None => least_squares_fmap(&map, bases.phi_s.subcols(0, k), bases.phi_t.subcols(0, k))?,
+        };
+        iterations += 1;
+    }
+    if cancel.is_cancelled() {
+        return Err(FmapError::Cancelled);
+    }
+    Ok(iterations)
+}
+
+/// The fmap `[k, k]` minimizing `||Phi_t C - Phi_s[map]||_F` on
+/// sampled rows (`phi_t: [m_t, k]`, `phi_s: [m_s, k]`, `map: [m_t]` into the source samples),
+/// by the normal equations `(Phi_t^T Phi_t) C = Phi_t^T Phi_s[map]` and one Cholesky.
+fn least_squares_fmap(
+    map: &[u32],
+    phi_s: MatRef<'_, f64>,
+    phi_t: MatRef<'_, f64>,
+) -> Result<Mat<f64>, FmapError> {
+    let k = phi_t.ncols();
+    let pulled = Mat::from_fn(phi_t.nrows(), phi_s.ncols(), |v, j| {
+        phi_s[(map[v] as usize, j)]
+    });
+    let gram = phi_t.transpose() * phi_t;
+    let mut rhs = phi_t.transpose() * pulled.as_ref();
+    let llt = gram
+        .llt(faer::Side::Lower)
+        .map_err(|_| FmapError::NotPositiveDefinite { row: k })?;
+    faer::linalg::solvers::Solve::solve_in_place(&llt, rhs.as_mut());
+    Ok(rhs)
+}
+
+/// `m` distinct indices of `0..n`, sorted, from a seeded partial Fisher-Yates shuffle.
+fn sample(n: usize, m: usize, seed: u64) -> Vec<usize> {
+    let mut idx: Vec<usize> = (0..n).collect();
+    let mut s = seed;
+    for i in 0..m.min(n) {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let j = i + ((s >> 33) as usize) % (n - i);
+        idx.swap(i, j);
+    }
+    idx.truncate(m.min(n));
+    idx.sort_unstable();
+    idx
+}
+
+/// The rows `idx` of `m`.
+fn rows(m: MatRef<'_, f64>, idx: &[usize]) -> Mat<f64> {
+    Mat::from_fn(idx.len(), m.ncols(), |i, j| m[(idx[i], j)])
 }
