@@ -113,11 +113,11 @@ fn ties_and_duplicates_go_to_the_lowest_index() {
     }
     // A duplicated query must resolve to the first copy of its point.
     let got = nearest_neighbors(queries.as_ref(), points.as_ref(), Par::Seq).unwrap();
-    for i in 300..500 {
+    for (i, &g) in got.iter().enumerate().take(500).skip(300) {
         let first = (0..500)
             .find(|&j| sq_dist(points.as_ref(), j, points.as_ref(), i) == 0.0)
             .unwrap();
-        assert_eq!(got[i] as usize, first);
+        assert_eq!(g as usize, first);
     }
     let n_ties = (500..n_q)
         .filter(|&i| {

@@ -159,3 +159,79 @@ fn test_pipeline_pointmaps_match_reference() {
         "p2p {agree_p2p} / {agree_own}"
     );
 }
+
+/// ZoomOut on the real pair, scored with the reference metric (graph geodesics on X at every
+/// 10th FAUST landmark): starting from the reference test fmap truncated to 20x20, the
+/// subsampled ZoomOut to 200 must clearly improve on its start and land near the reference map
+/// (which uses the network's full 200x200 fmap). Measured (x100): reference 1.070, start 2.596,
+/// subsampled ZoomOut 1.397 (full-resolution ZoomOut: 1.183).
+#[test]
+fn zoomout_on_faust_pair_keeps_or_improves_geodesic_error() {
+    use pdcmatch::CancelFlag;
+    use pdcmatch::fmap::{ZoomOutParams, zoomout};
+    use pdcmatch::spectral::geodesic::EdgeGraph;
+    let Some(shared) = shared_dir("zoomout_on_faust_pair_keeps_or_improves_geodesic_error") else {
+        return;
+    };
+    let read_vts = |name: &str| -> Vec<usize> {
+        let path = shared.join(format!("data/FAUST_r/corres/{name}.vts"));
+        let text = std::fs::read_to_string(path).unwrap();
+        text.split_whitespace()
+            .map(|t| t.parse::<usize>().unwrap() - 1)
+            .collect()
+    };
+    let (corr_x, corr_y) = (read_vts("tr_reg_080"), read_vts("tr_reg_081"));
+    let landmarks: Vec<usize> = (0..corr_x.len()).step_by(10).collect();
+    let graph = EdgeGraph::new(&common::fixture_mesh(&shared, "tr_reg_080")).unwrap();
+    let sources: Vec<usize> = landmarks.iter().map(|&l| corr_x[l]).collect();
+    let dist = graph.distances_from_many(&sources).unwrap();
+    let geo = |p2p: &[u32]| -> f64 {
+        landmarks
+            .iter()
+            .enumerate()
+            .map(|(s, &l)| dist[s][p2p[corr_y[l]] as usize])
+            .sum::<f64>()
+            / landmarks.len() as f64
+    };
+    let (bx, by) = (basis(&shared, "tr_reg_080"), basis(&shared, "tr_reg_081"));
+    let tp = pair_file(&shared, "test_p2p");
+    let ref_p2p: Vec<u32> = read_tensor(&tp, "p2p_yx")
+        .i64
+        .iter()
+        .map(|&v| v as u32)
+        .collect();
+    let cxy = matrix(&read_tensor(&tp, "Cxy_test"));
+    let c20 = cxy.as_ref().submatrix(0, 0, 20, 20);
+    let par = Par::rayon(2);
+    let p2p20 =
+        source_from_target_from_fmap(c20, bx.evecs.as_ref(), by.evecs.as_ref(), par).unwrap();
+    let params = ZoomOutParams {
+        k_end: 200,
+        step: 5,
+        par,
+        subsample: Some(1000),
+        ..Default::default()
+    };
+    let z = zoomout(c20, &bx, &by, &params, &CancelFlag::new()).unwrap();
+    let (e_ref, e20, ez) = (geo(&ref_p2p), geo(&p2p20), geo(&z.source_from_target));
+    eprintln!(
+        "mean geodesic error x100 on {} landmarks: reference p2p {:.3}, Cxy_test[:20,:20] {:.3}, \
+         ZoomOut 20->200 (subsample 1000) {:.3}",
+        landmarks.len(),
+        100.0 * e_ref,
+        100.0 * e20,
+        100.0 * ez
+    );
+    // The metric reproduces the fixture's geo_err on these landmarks (float32 distances there).
+    let ref_err = read_tensor(&tp, "geo_err").f64;
+    let fixture_mean = landmarks.iter().map(|&l| ref_err[l]).sum::<f64>() / landmarks.len() as f64;
+    assert!(
+        (e_ref - fixture_mean).abs() < 1e-5,
+        "{e_ref} vs fixture {fixture_mean}"
+    );
+    assert!(
+        ez < 0.6 * e20,
+        "ZoomOut must improve on its start: {ez} vs {e20}"
+    );
+    assert!(ez < 1.5 * e_ref, "ZoomOut {ez} vs reference {e_ref}");
+}
