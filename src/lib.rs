@@ -2,9 +2,12 @@
 //!
 //! Data flow (see README "Architecture"):
 //! bytes -> [`mesh::TriMesh`] -> validated, normalized -> [`spectral`] operators and eigenbasis
-//! -> descriptors -> per-pair functional maps -> point map -> PDC EM -> result.
+//! -> descriptors -> per-pair functional maps ([`fmap`]) -> point map -> PDC EM ([`pdc`])
+//! -> [`pipeline::MatchResult`].
 
 pub mod cancel;
+pub mod fmap;
+pub mod knn;
 pub mod linalg;
 pub mod mesh;
 pub mod pipeline;
