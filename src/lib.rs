@@ -6,6 +6,7 @@
 
 pub mod cancel;
 pub mod mesh;
+pub mod pdc;
 pub mod shapes;
 pub mod spectral;
 

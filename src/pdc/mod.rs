@@ -1,0 +1,86 @@
+//! Probabilistic deformation consistency (PDC): the paper's linear EM in the spectral basis.
+//!
+//! Pipeline position: a point map `Pi` pulls target positions back onto the source vertices
+//! (`Y = Pi verts_y`, one target point per source vertex). [`norm2`] centres and scales both
+//! point sets as the reference does, then [`pdc_em`] fits a smooth deformation
+//! `X + U W` (`U: [n, k]` Laplace-Beltrami eigenvectors of the source) with a Gaussian/uniform
+//! mixture, so that every correspondence gets a posterior `p_i` of being an inlier.
+//! [`deform_loss`] turns the result into the reference's deformation loss, and [`auroc`]
+//! scores posteriors against known inlier labels.
+//!
+//! Everything is `O(n k^2)` time and `O(n k)` memory: the reference's dense `n x n` `diag(P)`
+//! is never formed (`U^T P U = U^T (p .* U)`).
+
+mod em;
+mod loss;
+mod norm;
+
+pub use em::{EmParams, EmResult, EmTrace, StopReason, pdc_em};
+pub use loss::{DeformLossKind, deform_loss};
+pub use norm::{NormTransform, Normalized, norm2, normalize_points};
+
+use thiserror::Error;
+
+/// Errors of the PDC EM and its helpers.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum PdcError {
+    #[error("shape mismatch: {0}")]
+    ShapeMismatch(String),
+    #[error("non-finite input: {0}")]
+    NonFinite(String),
+    #[error("invalid parameter: {0}")]
+    InvalidParams(String),
+    #[error("degenerate input: {0}")]
+    Degenerate(String),
+    #[error("singular M-step system in pass {pass}: {detail}")]
+    Singular { pass: usize, detail: String },
+    #[error("cancelled")]
+    Cancelled,
+}
+
+/// Area under the ROC curve of `scores` for the binary labels `positives` (`true` = positive):
+/// the probability that a random positive scores higher than a random negative, ties counted
+/// as 0.5 (Mann-Whitney U with average ranks). `O(m log m)`.
+///
+/// Returns NaN when the lengths differ, when either class is empty, or when a score is NaN:
+/// the AUROC is undefined there and a NaN cannot pass a `>=` threshold by accident.
+pub fn auroc(scores: &[f64], positives: &[bool]) -> f64 {
+    if scores.len() != positives.len() || scores.iter().any(|s| s.is_nan()) {
+        return f64::NAN;
+    }
+    let n_pos = positives.iter().filter(|&&b| b).count();
+    let n_neg = positives.len() - n_pos;
+    if n_pos == 0 || n_neg == 0 {
+        return f64::NAN;
+    }
+    let mut order: Vec<usize> = (0..scores.len()).collect();
+    order.sort_by(|&a, &b| scores[a].total_cmp(&scores[b]));
+    // Sum of the (1-based, tie-averaged) ranks of the positives.
+    let mut rank_sum = 0.0;
+    let mut start = 0;
+    while start < order.len() {
+        let mut end = start + 1;
+        while end < order.len() && scores[order[end]] == scores[order[start]] {
+            end += 1;
+        }
+        let avg_rank = 0.5 * ((start + 1) + end) as f64;
+        let pos_in_group = order[start..end].iter().filter(|&&i| positives[i]).count();
+        rank_sum += avg_rank * pos_in_group as f64;
+        start = end;
+    }
+    let (np, nn) = (n_pos as f64, n_neg as f64);
+    (rank_sum - np * (np + 1.0) / 2.0) / (np * nn)
+}
+
+/// Checks that every entry of `m` is finite; `what` names the argument in the error.
+pub(crate) fn check_finite(m: faer::MatRef<'_, f64>, what: &str) -> Result<(), PdcError> {
+    for j in 0..m.ncols() {
+        for i in 0..m.nrows() {
+            let v = m[(i, j)];
+            if !v.is_finite() {
+                return Err(PdcError::NonFinite(format!("{what}[{i}, {j}] = {v}")));
+            }
+        }
+    }
+    Ok(())
+}
