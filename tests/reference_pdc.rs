@@ -51,10 +51,8 @@ fn em_matches_reference_fixture() {
     let evals = read_tensor(&shape_file(&shared, "tr_reg_080", "evals"), "evals").f64;
     assert_eq!(u.shape(), (5000, 200));
 
-    let params = EmParams {
-        threads: 0,
-        ..EmParams::default()
-    };
+    // Sequential (the default): on the shared 2-core machine rayon's split was slower.
+    let params = EmParams::default();
     let t0 = Instant::now();
     let res = pdc_em(
         x.as_ref(),

@@ -8,8 +8,7 @@
 
 use faer::linalg::matmul::matmul;
 use faer::linalg::matmul::triangular::{self as tri, BlockStructure};
-use faer::linalg::solvers::Solve;
-use faer::{Accum, Mat, MatRef, Side};
+use faer::{Accum, Mat, MatRef, Par};
 
 use super::{PdcError, check_finite};
 use crate::cancel::CancelFlag;
@@ -17,6 +16,9 @@ use crate::spectral::eigen::par_for;
 
 /// Bounds of the inlier weight update `gamma = clamp(#{p > theta} / n, ..)` (reference).
 pub const GAMMA_CLAMP: (f64, f64) = (0.05, 0.95);
+
+/// Rows per block of the Gram accumulation: `512 x k` doubles (800 KiB at k = 200) stay in L2.
+const GRAM_BLOCK_ROWS: usize = 512;
 
 /// Parameters of [`pdc_em`]. `Default` is the reference (`GCPD_initial_settings`).
 #[derive(Clone, Debug, PartialEq)]
@@ -77,10 +79,10 @@ impl EmParams {
         if !self.theta.is_finite() {
             return bad("theta", self.theta);
         }
-        if !(self.ecr >= 0.0) {
+        if self.ecr.is_nan() || self.ecr < 0.0 {
             return bad("ecr (must be >= 0)", self.ecr);
         }
-        if !(self.min_sigma2 >= 0.0) {
+        if self.min_sigma2.is_nan() || self.min_sigma2 < 0.0 {
             return bad("min_sigma2 (must be >= 0)", self.min_sigma2);
         }
         Ok(())
@@ -139,9 +141,13 @@ pub struct EmResult {
 /// is the point matched to source vertex `i`; both normally from [`super::norm2`], `d = 3`),
 /// with the source eigenbasis `evecs: [n, k]` (`U`) and `evals: [k]` (`diag K`, >= 0).
 ///
-/// Cost per pass: one `k x k` Gram `U^T (p .* U)` (lower triangle, `n k^2` flops), three
-/// `n x k x d` products and a `k x k` Cholesky; memory `O(n k)`. The cancel flag is checked
-/// before every pass.
+/// Cost per pass: one `k x k` Gram `U^T (p .* U)` (lower triangle, `n k^2` flops), two
+/// `n x k x d` products and a `k x k` Cholesky, i.e. `O(n k^2)`; scratch beyond the inputs is
+/// `O(n d + 512 k + k^2)`. The cancel flag is checked before every pass.
+///
+/// Errors: [`PdcError::ShapeMismatch`], [`PdcError::NonFinite`] (also a negative eigenvalue),
+/// [`PdcError::InvalidParams`], [`PdcError::Singular`] if even the ridge fallback fails,
+/// [`PdcError::Cancelled`].
 pub fn pdc_em(
     x: MatRef<'_, f64>,
     y: MatRef<'_, f64>,
@@ -204,7 +210,7 @@ pub fn pdc_em(
     let mut iter = 1usize;
 
     // Scratch reused by every pass: O(n k + k^2).
-    let mut pu = Mat::<f64>::zeros(n, k);
+    let mut pu = Mat::<f64>::zeros(GRAM_BLOCK_ROWS.min(n), k);
     let mut pd = Mat::<f64>::zeros(n, d);
     let mut gram = Mat::<f64>::zeros(k, k);
     let mut rhs = Mat::<f64>::zeros(k, d);
@@ -258,40 +264,44 @@ pub fn pdc_em(
         trace.tecr.push(tecr);
 
         // M-step: (U^T P U + lambda s2 K) W = U^T P (Y - X), with P never formed.
-        for j in 0..k {
-            for i in 0..n {
-                pu[(i, j)] = p[i] * evecs[(i, j)];
-            }
-        }
         for c in 0..d {
-            for i in 0..n {
-                pd[(i, c)] = p[i] * dxy[(i, c)];
-            }
+            scale_col(pd.col_as_slice_mut(c), &p, dxy.col(c));
         }
-        // Only the lower triangle: the Cholesky reads nothing else, and it halves the flops.
-        tri::matmul(
-            gram.as_mut(),
-            BlockStructure::TriangularLower,
-            Accum::Replace,
-            evecs.transpose(),
-            BlockStructure::Rectangular,
-            pu.as_ref(),
-            BlockStructure::Rectangular,
-            1.0,
-            par,
-        );
-        matmul(
-            rhs.as_mut(),
-            Accum::Replace,
-            evecs.transpose(),
-            pd.as_ref(),
-            1.0,
-            par,
-        );
+        // Gram U^T (p .* U), lower triangle only (the Cholesky reads nothing else; half the
+        // flops), and the right-hand side U^T (p .* (Y - X)), both accumulated over row blocks
+        // so that each block of U is read from memory once for both products and its scaled
+        // copy stays in cache for the GEMM.
+        for (b, i0) in (0..n).step_by(GRAM_BLOCK_ROWS).enumerate() {
+            let m = GRAM_BLOCK_ROWS.min(n - i0);
+            let ub = evecs.subrows(i0, m);
+            let accum = if b == 0 { Accum::Replace } else { Accum::Add };
+            for j in 0..k {
+                scale_col(&mut pu.col_as_slice_mut(j)[..m], &p[i0..i0 + m], ub.col(j));
+            }
+            tri::matmul(
+                gram.as_mut(),
+                BlockStructure::TriangularLower,
+                accum,
+                ub.transpose(),
+                BlockStructure::Rectangular,
+                pu.as_ref().subrows(0, m),
+                BlockStructure::Rectangular,
+                1.0,
+                par,
+            );
+            matmul(
+                rhs.as_mut(),
+                accum,
+                ub.transpose(),
+                pd.as_ref().subrows(i0, m),
+                1.0,
+                par,
+            );
+        }
         for (j, &ev) in evals.iter().enumerate() {
             gram[(j, j)] += params.lambda * s2 * ev;
         }
-        let used_ridge = solve_spd_lower(&mut gram, &mut rhs, pass)?;
+        let used_ridge = solve_spd_lower(&gram, &mut rhs, pass, par)?;
         ridge_passes += used_ridge as usize;
         std::mem::swap(&mut w, &mut rhs);
 
@@ -329,6 +339,20 @@ pub fn pdc_em(
     })
 }
 
+/// `out = p .* col` for one column of length `n`; contiguous columns take the slice path
+/// (the indexed path's bounds checks cost as much as the product at `n k = 10^6`).
+fn scale_col(out: &mut [f64], p: &[f64], col: faer::ColRef<'_, f64>) {
+    if let Some(c) = col.try_as_col_major() {
+        for ((o, &pi), &u) in out.iter_mut().zip(p).zip(c.as_slice()) {
+            *o = pi * u;
+        }
+    } else {
+        for (i, (o, &pi)) in out.iter_mut().zip(p).enumerate() {
+            *o = pi * col[i];
+        }
+    }
+}
+
 #[inline]
 fn row_sq(m: MatRef<'_, f64>, i: usize) -> f64 {
     (0..m.ncols()).map(|c| m[(i, c)] * m[(i, c)]).sum()
@@ -339,7 +363,18 @@ fn row_sq(m: MatRef<'_, f64>, i: usize) -> f64 {
 /// basis with zero eigenvalues, or total outlier rejection), retries with a growing ridge
 /// `delta I`, `delta = 1e-12 .. 1e-6` times the mean diagonal, which perturbs `W` far below the
 /// reference tolerances. Returns whether the ridge was needed.
-fn solve_spd_lower(a: &mut Mat<f64>, b: &mut Mat<f64>, pass: usize) -> Result<bool, PdcError> {
+///
+/// Uses faer's low-level factorization so that `par` is honoured: the convenience `llt()` runs
+/// on the global rayon pool, which cost milliseconds per pass on a busy 2-core machine.
+fn solve_spd_lower(
+    a: &Mat<f64>,
+    b: &mut Mat<f64>,
+    pass: usize,
+    par: Par,
+) -> Result<bool, PdcError> {
+    use faer::dyn_stack::{MemBuffer, MemStack};
+    use faer::linalg::cholesky::llt::{factor, solve};
+
     let k = a.nrows();
     let mean_diag = (0..k).map(|j| a[(j, j)]).sum::<f64>() / k as f64;
     if !mean_diag.is_finite() {
@@ -349,15 +384,28 @@ fn solve_spd_lower(a: &mut Mat<f64>, b: &mut Mat<f64>, pass: usize) -> Result<bo
         });
     }
     let scale = if mean_diag > 0.0 { mean_diag } else { 1.0 };
-    let mut added = 0.0;
+    let mut mem = MemBuffer::new(
+        factor::cholesky_in_place_scratch::<f64>(k, par, Default::default())
+            .or(solve::solve_in_place_scratch::<f64>(k, b.ncols(), par)),
+    );
+    let stack = MemStack::new(&mut mem);
     for rel in [0.0, 1e-12, 1e-10, 1e-8, 1e-6] {
-        // Each ridge replaces the previous one: add only the increment.
+        // The factorization overwrites its input, so every attempt starts from `a`.
+        let mut l = a.clone();
         for j in 0..k {
-            a[(j, j)] += (rel - added) * scale;
+            l[(j, j)] += rel * scale;
         }
-        added = rel;
-        if let Ok(llt) = a.as_ref().llt(Side::Lower) {
-            let x = llt.solve(b.as_ref());
+        let ok = factor::cholesky_in_place(
+            l.as_mut(),
+            Default::default(),
+            par,
+            stack,
+            Default::default(),
+        )
+        .is_ok();
+        if ok {
+            let mut x = b.clone();
+            solve::solve_in_place(l.as_ref(), x.as_mut(), par, stack);
             if x.as_ref().is_all_finite() {
                 *b = x;
                 return Ok(rel > 0.0);
@@ -377,19 +425,19 @@ mod tests {
     #[test]
     fn ridge_rescues_a_singular_system() {
         // [[1, 1], [1, 1]] is singular; the ridge makes it SPD and the solve finite.
-        let mut a = Mat::from_fn(2, 2, |_, _| 1.0);
+        let a = Mat::from_fn(2, 2, |_, _| 1.0);
         let mut b = Mat::from_fn(2, 1, |_, _| 1.0);
-        let ridged = solve_spd_lower(&mut a, &mut b, 0).unwrap();
+        let ridged = solve_spd_lower(&a, &mut b, 0, Par::Seq).unwrap();
         assert!(ridged);
         assert!((b[(0, 0)] + b[(1, 0)] - 1.0).abs() < 1e-4, "{b:?}");
     }
 
     #[test]
     fn nan_system_is_a_typed_error() {
-        let mut a = Mat::from_fn(2, 2, |i, j| if i == j { f64::NAN } else { 0.0 });
+        let a = Mat::from_fn(2, 2, |i, j| if i == j { f64::NAN } else { 0.0 });
         let mut b = Mat::from_fn(2, 1, |_, _| 1.0);
         assert!(matches!(
-            solve_spd_lower(&mut a, &mut b, 3),
+            solve_spd_lower(&a, &mut b, 3, Par::Seq),
             Err(PdcError::Singular { pass: 3, .. })
         ));
     }
