@@ -5,7 +5,8 @@ use std::time::Instant;
 
 use faer::Mat;
 use pdcmatch::pdc::{
-    DeformLossKind, EmParams, PdcError, StopReason, deform_loss, norm2, normalize_points, pdc_em,
+    DeformLossKind, EmParams, GramPrecision, PdcError, StopReason, deform_loss, norm2,
+    normalize_points, pdc_em,
 };
 use pdcmatch::spectral::eigen::{EigenParams, Eigenbasis, eigenbasis};
 use pdcmatch::spectral::laplacian::{cotan_laplacian, lumped_mass};
@@ -230,11 +231,18 @@ fn timing_n5000_k200() {
         }
     }
     let nrm = norm2(x.as_ref(), y.as_ref()).unwrap();
-    for threads in [1, 0] {
+    let modes = [
+        (1, GramPrecision::F64),
+        (0, GramPrecision::F64),
+        (1, GramPrecision::F32),
+        (0, GramPrecision::F32),
+    ];
+    for (threads, gram_precision) in modes {
         // ecr = 0 forces all 19 passes.
         let params = EmParams {
             ecr: 0.0,
             threads,
+            gram_precision,
             ..EmParams::default()
         };
         let (mut best, mut best_cpu) = (f64::INFINITY, f64::INFINITY);
@@ -258,7 +266,7 @@ fn timing_n5000_k200() {
             passes = res.passes;
         }
         eprintln!(
-            "EM n = {n}, k = {k}, threads = {threads}: best of 5 = {best:.1} ms for {passes} \
+            "EM n = {n}, k = {k}, threads = {threads}, {gram_precision:?} Gram: best of 5 = {best:.1} ms for {passes} \
              passes ({:.2} ms/pass); calling thread's CPU time {best_cpu:.1} ms",
             best / passes as f64
         );

@@ -11,7 +11,7 @@ use std::time::Instant;
 use common::{pair_file, read_tensor, shape_file, shared_dir};
 use faer::Mat;
 use pdcmatch::CancelFlag;
-use pdcmatch::pdc::{DeformLossKind, EmParams, deform_loss, norm2, pdc_em};
+use pdcmatch::pdc::{DeformLossKind, EmParams, GramPrecision, deform_loss, norm2, pdc_em};
 
 fn mat(path: &Path, name: &str) -> Mat<f64> {
     let t = read_tensor(path, name);
@@ -41,6 +41,15 @@ fn max_rel(ours: &[f64], reference: &[f64]) -> f64 {
 
 #[test]
 fn em_matches_reference_fixture() {
+    check_fixture(GramPrecision::F64);
+}
+
+#[test]
+fn em_with_f32_gram_matches_reference_fixture() {
+    check_fixture(GramPrecision::F32);
+}
+
+fn check_fixture(gram_precision: GramPrecision) {
     let Some(shared) = shared_dir("em_matches_reference_fixture") else {
         return;
     };
@@ -52,7 +61,10 @@ fn em_matches_reference_fixture() {
     assert_eq!(u.shape(), (5000, 200));
 
     // Sequential (the default): on the shared 2-core machine rayon's split was slower.
-    let params = EmParams::default();
+    let params = EmParams {
+        gram_precision,
+        ..EmParams::default()
+    };
     let t0 = Instant::now();
     let res = pdc_em(
         x.as_ref(),
@@ -65,7 +77,7 @@ fn em_matches_reference_fixture() {
     .expect("EM on the fixture");
     let ms = t0.elapsed().as_secs_f64() * 1e3;
     eprintln!(
-        "fixture EM: {} passes in {ms:.1} ms ({:?}, {} ridge passes)",
+        "fixture EM, {gram_precision:?} Gram: {} passes in {ms:.1} ms ({:?}, {} ridge passes)",
         res.passes, res.stop, res.ridge_passes
     );
 

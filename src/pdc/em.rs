@@ -7,18 +7,16 @@
 //! `(U^T P U + lambda s2 K) W = U^T P (Y - X)` and updates `s2` and `gamma`.
 
 use faer::linalg::matmul::matmul;
-use faer::linalg::matmul::triangular::{self as tri, BlockStructure};
 use faer::{Accum, Mat, MatRef, Par};
 
+pub use super::gram::GramPrecision;
+use super::gram::{NormalEquations, scale_col};
 use super::{PdcError, check_finite};
 use crate::cancel::CancelFlag;
 use crate::spectral::eigen::par_for;
 
 /// Bounds of the inlier weight update `gamma = clamp(#{p > theta} / n, ..)` (reference).
 pub const GAMMA_CLAMP: (f64, f64) = (0.05, 0.95);
-
-/// Rows per block of the Gram accumulation: `512 x k` doubles (800 KiB at k = 200) stay in L2.
-const GRAM_BLOCK_ROWS: usize = 512;
 
 /// Parameters of [`pdc_em`]. `Default` is the reference (`GCPD_initial_settings`).
 #[derive(Clone, Debug, PartialEq)]
@@ -43,6 +41,9 @@ pub struct EmParams {
     /// Threads for the `n x k` products (1 = sequential, 0 = rayon's global pool), as in
     /// [`crate::spectral::eigen::EigenParams::threads`].
     pub threads: usize,
+    /// Arithmetic of the Gram `U^T (p .* U)`, the only `O(n k^2)` step. Everything else
+    /// (right-hand side, Cholesky, residuals, energy) is f64 either way.
+    pub gram_precision: GramPrecision,
 }
 
 impl Default for EmParams {
@@ -57,6 +58,7 @@ impl Default for EmParams {
             min_p: 1e-5,
             min_sigma2: 1e-8,
             threads: 1,
+            gram_precision: GramPrecision::F64,
         }
     }
 }
@@ -209,11 +211,10 @@ pub fn pdc_em(
     let (mut e, mut tecr) = (1.0f64, 1.0f64);
     let mut iter = 1usize;
 
-    // Scratch reused by every pass: O(n k + k^2).
-    let mut pu = Mat::<f64>::zeros(GRAM_BLOCK_ROWS.min(n), k);
+    // Scratch reused by every pass: O(n d + 512 k + k^2) (plus an [n, k] f32 copy of U in
+    // f32 mode).
     let mut pd = Mat::<f64>::zeros(n, d);
-    let mut gram = Mat::<f64>::zeros(k, k);
-    let mut rhs = Mat::<f64>::zeros(k, d);
+    let mut sys = NormalEquations::new(evecs, d, params.gram_precision);
 
     let mut trace = EmTrace::default();
     let mut ridge_passes = 0;
@@ -267,43 +268,14 @@ pub fn pdc_em(
         for c in 0..d {
             scale_col(pd.col_as_slice_mut(c), &p, dxy.col(c));
         }
-        // Gram U^T (p .* U), lower triangle only (the Cholesky reads nothing else; half the
-        // flops), and the right-hand side U^T (p .* (Y - X)), both accumulated over row blocks
-        // so that each block of U is read from memory once for both products and its scaled
-        // copy stays in cache for the GEMM.
-        for (b, i0) in (0..n).step_by(GRAM_BLOCK_ROWS).enumerate() {
-            let m = GRAM_BLOCK_ROWS.min(n - i0);
-            let ub = evecs.subrows(i0, m);
-            let accum = if b == 0 { Accum::Replace } else { Accum::Add };
-            for j in 0..k {
-                scale_col(&mut pu.col_as_slice_mut(j)[..m], &p[i0..i0 + m], ub.col(j));
-            }
-            tri::matmul(
-                gram.as_mut(),
-                BlockStructure::TriangularLower,
-                accum,
-                ub.transpose(),
-                BlockStructure::Rectangular,
-                pu.as_ref().subrows(0, m),
-                BlockStructure::Rectangular,
-                1.0,
-                par,
-            );
-            matmul(
-                rhs.as_mut(),
-                accum,
-                ub.transpose(),
-                pd.as_ref().subrows(i0, m),
-                1.0,
-                par,
-            );
-        }
+        sys.assemble(evecs, &p, pd.as_ref(), par);
+        let (gram, rhs) = (&mut sys.gram, &mut sys.rhs);
         for (j, &ev) in evals.iter().enumerate() {
             gram[(j, j)] += params.lambda * s2 * ev;
         }
-        let used_ridge = solve_spd_lower(&gram, &mut rhs, pass, par)?;
+        let used_ridge = solve_spd_lower(gram, rhs, pass, par)?;
         ridge_passes += used_ridge as usize;
-        std::mem::swap(&mut w, &mut rhs);
+        std::mem::swap(&mut w, rhs);
 
         // T = X + U W, V = Y - T.
         matmul(uw.as_mut(), Accum::Replace, evecs, w.as_ref(), 1.0, par);
@@ -337,20 +309,6 @@ pub fn pdc_em(
         trace,
         ridge_passes,
     })
-}
-
-/// `out = p .* col` for one column of length `n`; contiguous columns take the slice path
-/// (the indexed path's bounds checks cost as much as the product at `n k = 10^6`).
-fn scale_col(out: &mut [f64], p: &[f64], col: faer::ColRef<'_, f64>) {
-    if let Some(c) = col.try_as_col_major() {
-        for ((o, &pi), &u) in out.iter_mut().zip(p).zip(c.as_slice()) {
-            *o = pi * u;
-        }
-    } else {
-        for (i, (o, &pi)) in out.iter_mut().zip(p).enumerate() {
-            *o = pi * col[i];
-        }
-    }
 }
 
 #[inline]

@@ -12,10 +12,11 @@
 //! is never formed (`U^T P U = U^T (p .* U)`).
 
 mod em;
+mod gram;
 mod loss;
 mod norm;
 
-pub use em::{EmParams, EmResult, EmTrace, StopReason, pdc_em};
+pub use em::{EmParams, EmResult, EmTrace, GramPrecision, StopReason, pdc_em};
 pub use loss::{DeformLossKind, deform_loss};
 pub use norm::{NormTransform, Normalized, norm2, normalize_points};
 
