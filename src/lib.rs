@@ -5,11 +5,13 @@
 //! -> descriptors -> per-pair functional maps ([`fmap`]) -> point map -> PDC EM ([`pdc`])
 //! -> [`pipeline::MatchResult`].
 
+pub mod axiomatic;
 pub mod cancel;
 pub mod fmap;
 pub mod knn;
 pub mod linalg;
 pub mod mesh;
+pub mod pdc;
 pub mod pipeline;
 pub mod prepare;
 pub mod shapes;
