@@ -23,6 +23,8 @@ struct Cli {
 enum Command {
     /// Prepare one mesh and print its report, eigenvalues, residuals and stage timings.
     Spectrum(SpectrumArgs),
+    /// Match two meshes: for every source vertex a target vertex and a confidence.
+    Match(cli::matching::MatchArgs),
     /// Benchmarks against the reference figures in ../shared/reference.
     Bench(cli::bench::BenchArgs),
 }
@@ -46,6 +48,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Spectrum(a) => cli::spectrum::run(&a.mesh, a.k, a.threads, a.json),
+        Command::Match(a) => cli::matching::run(&a),
         Command::Bench(a) => cli::bench::run(&a),
     };
     match result {

@@ -52,3 +52,31 @@ pub trait Matcher: Send + Sync {
         cancel: &CancelFlag,
     ) -> Result<MatchResult, MatchError>;
 }
+
+/// The matching methods a caller can pick by name.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// Weight-free: WKS, oriented functional map, ZoomOut, PDC refinement.
+    Axiomatic,
+}
+
+/// The matcher for `method` (`refine`: run the PDC refinement; `threads`: per-pair kernels).
+pub fn matcher_for(method: Method, refine: bool, threads: usize) -> Box<dyn Matcher> {
+    match method {
+        Method::Axiomatic => {
+            let mut params = crate::axiomatic::AxiomaticParams {
+                refine,
+                threads,
+                ..Default::default()
+            };
+            params.refine_params.em.threads = threads;
+            Box::new(crate::axiomatic::AxiomaticMatcher::new(params))
+        }
+    }
+}
+
+/// The default method of this build.
+pub fn default_matcher() -> Box<dyn Matcher> {
+    matcher_for(Method::Axiomatic, true, 1)
+}

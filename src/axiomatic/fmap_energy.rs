@@ -19,9 +19,10 @@
 //! small `k` (~30) this stage uses (ZoomOut then grows the basis).
 
 use faer::linalg::matmul::matmul;
+use faer::linalg::solvers::Solve;
 use faer::{Accum, Mat, MatRef, Par, Side};
 
-use crate::fmap::solve::resolvent_mask;
+use crate::fmap::resolvent_mask;
 use crate::pipeline::MatchError;
 use crate::prepare::PreparedShape;
 
@@ -165,6 +166,51 @@ fn add_commutativity(h: &mut Mat<f64>, x: MatRef<'_, f64>, y: MatRef<'_, f64>, w
     }
 }
 
+/// Natural scales of the energy terms: the expected value of each term for a random orthogonal
+/// `C`, so that unit weights balance the terms whatever the descriptors and operators
+/// (the "canonical taus" of pyFM). `p_eff = (tr G)^2 / ||G||^2` with `G = A^T A` (constant mode
+/// excluded) estimates how many independent descriptors there are.
+struct Taus {
+    descr: f64,
+    comm: f64,
+    orient: f64,
+}
+
+fn effective_p(a: MatRef<'_, f64>) -> f64 {
+    let f = a.subrows(1, a.nrows().saturating_sub(1));
+    let g = f.transpose() * f;
+    let tr: f64 = (0..g.nrows()).map(|i| g[(i, i)]).sum();
+    let fro = fro2(g.as_ref());
+    if fro > 0.0 { tr * tr / fro } else { 1.0 }
+}
+
+fn canonical_taus(source: &ReducedOperators, target: &ReducedOperators, ks: usize, kt: usize) -> Taus {
+    let m = ks.min(kt) as f64;
+    let (k1, k2) = (ks as f64, kt as f64);
+    let p_eff = (0.5 * (effective_p(source.spectral_descr.as_ref()) + effective_p(target.spectral_descr.as_ref()))).max(1e-12);
+    let guard = |v: f64| if v > 0.0 && v.is_finite() { v } else { 1.0 };
+    let a = source.spectral_descr.as_ref();
+    let descr = guard(m * fro2(a.subrows(1, a.nrows().saturating_sub(1))) / k1 / p_eff);
+    let trace = |x: &Mat<f64>| (0..x.nrows()).map(|i| x[(i, i)]).sum::<f64>();
+    let comm_total: f64 = source
+        .multiplication
+        .iter()
+        .zip(&target.multiplication)
+        .map(|(x, y)| k2 * fro2(x.as_ref()) + k1 * fro2(y.as_ref()) - 2.0 * trace(x) * trace(y))
+        .sum();
+    let orient_total: f64 = source
+        .orientation
+        .iter()
+        .zip(&target.orientation)
+        .map(|(x, y)| k2 * fro2(x.as_ref()) + k1 * fro2(y.as_ref()))
+        .sum();
+    Taus {
+        descr,
+        comm: guard(comm_total.max(0.0) * m / (k1 * k2) / p_eff),
+        orient: guard(orient_total * m / (k1 * k2) / p_eff),
+    }
+}
+
 /// Solves for `fmap_target_from_source: [k, k]` (see the module doc for the energy).
 pub fn oriented_fmap(
     source: &ReducedOperators,
@@ -183,7 +229,8 @@ pub fn oriented_fmap(
 
     // Descriptor preservation: (A A^T (x) I) vec(C) = vec(B A^T).
     let (a, b) = (source.spectral_descr.as_ref(), target.spectral_descr.as_ref());
-    let w_d = params.w_descr / fro2(b).max(f64::MIN_POSITIVE);
+    let taus = canonical_taus(source, target, ks, kt);
+    let w_d = params.w_descr / taus.descr;
     let aat = a * a.transpose();
     let bat = b * a.transpose();
     for j1 in 0..ks {
@@ -199,23 +246,23 @@ pub fn oriented_fmap(
 
     // Spectral regularizer on the entries.
     let mask = resolvent_mask(&evals_source[..ks], &evals_target[..kt], params.mask_gamma);
-    let mask_mean = (0..ks).flat_map(|j| (0..kt).map(move |i| (i, j))).map(|(i, j)| mask[(i, j)]).sum::<f64>() / dim as f64;
-    let w_m = params.w_mask / mask_mean.max(f64::MIN_POSITIVE);
+    let mask_sum: f64 = (0..ks).map(|j| (0..kt).map(|i| mask[(i, j)]).sum::<f64>()).sum();
+    let tau_mask = (ks.min(kt) as f64 * mask_sum / dim as f64).max(f64::MIN_POSITIVE);
+    let w_m = params.w_mask / tau_mask;
     for j in 0..ks {
         for i in 0..kt {
             h[(i + j * kt, i + j * kt)] += w_m * mask[(i, j)];
         }
     }
 
-    for (ops_s, ops_t, weight) in [
-        (&source.multiplication, &target.multiplication, params.w_comm),
-        (&source.orientation, &target.orientation, params.w_orient),
+    for (ops_s, ops_t, weight, tau) in [
+        (&source.multiplication, &target.multiplication, params.w_comm, taus.comm),
+        (&source.orientation, &target.orientation, params.w_orient, taus.orient),
     ] {
         if weight == 0.0 {
             continue;
         }
-        let scale: f64 = ops_t.iter().map(|y| fro2(y.as_ref())).sum();
-        let w = weight / scale.max(f64::MIN_POSITIVE);
+        let w = weight / tau;
         for (x, y) in ops_s.iter().zip(ops_t) {
             add_commutativity(&mut h, x.as_ref(), y.as_ref(), w);
         }
@@ -232,4 +279,27 @@ pub fn oriented_fmap(
     })?;
     let sol = llt.solve(Mat::<f64>::from_fn(dim, 1, |r, _| rhs[r]));
     Ok(Mat::<f64>::from_fn(kt, ks, |i, j| sol[(i + j * kt, 0)]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pseudo_random(r: usize, c: usize, seed: usize) -> Mat<f64> {
+        Mat::from_fn(r, c, |i, j| (((i * 7919 + j * 104729 + seed * 13) % 1000) as f64) / 500.0 - 1.0)
+    }
+
+    #[test]
+    fn commutativity_normal_matrix_reproduces_the_energy() {
+        let (ks, kt) = (5, 4);
+        let x = pseudo_random(ks, ks, 1);
+        let y = pseudo_random(kt, kt, 2);
+        let c = pseudo_random(kt, ks, 3);
+        let mut h = Mat::<f64>::zeros(ks * kt, ks * kt);
+        add_commutativity(&mut h, x.as_ref(), y.as_ref(), 1.0);
+        let v = Mat::<f64>::from_fn(ks * kt, 1, |r, _| c[(r % kt, r / kt)]);
+        let quad = (v.transpose() * &h * &v)[(0, 0)];
+        let direct = fro2((&c * &x - &y * &c).as_ref());
+        assert!((quad - direct).abs() < 1e-10 * direct, "{quad} vs {direct}");
+    }
 }

@@ -10,7 +10,7 @@ pub mod fmap_energy;
 use faer::Par;
 
 use crate::cancel::CancelFlag;
-use crate::fmap::zoomout::{ZoomOutParams, zoomout};
+use crate::fmap::{ZoomOutParams, zoomout};
 use crate::pdc::refine::{RefineParams, pdc_refine};
 use crate::pipeline::{MatchError, MatchResult, Matcher};
 use crate::prepare::PreparedShape;
@@ -25,6 +25,8 @@ pub struct AxiomaticParams {
     /// ZoomOut from `fmap.k` to `zoomout_k_end` in steps of `zoomout_step`.
     pub zoomout_k_end: usize,
     pub zoomout_step: usize,
+    /// Intermediate ZoomOut steps on this many sampled vertices per shape (None: all).
+    pub zoomout_subsample: Option<usize>,
     /// PDC refinement (and confidences). With `refine = false` the confidences still come from
     /// one EM on the ZoomOut map.
     pub refine: bool,
@@ -39,6 +41,7 @@ impl Default for AxiomaticParams {
             fmap: OrientedFmapParams::default(),
             zoomout_k_end: 120,
             zoomout_step: 5,
+            zoomout_subsample: Some(1000),
             refine: true,
             refine_params: RefineParams::default(),
             threads: 1,
@@ -101,6 +104,7 @@ impl Matcher for AxiomaticMatcher {
                     step: p.zoomout_step,
                     both_directions: false,
                     par,
+                    subsample: p.zoomout_subsample,
                 },
                 cancel,
             )
@@ -125,7 +129,7 @@ impl Matcher for AxiomaticMatcher {
             })?;
 
         let fmap = timings.time("fmap_final", || {
-            crate::fmap::convert::fmap_from_pointmap(
+            crate::fmap::fmap_from_pointmap(
                 &refined.target_from_source,
                 target.basis.evecs.as_ref().subcols(0, k_end),
                 source.basis.evecs_t_mass.as_ref().subrows(0, k_end),

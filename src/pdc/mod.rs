@@ -15,6 +15,7 @@ mod em;
 mod gram;
 mod loss;
 mod norm;
+pub mod refine;
 
 pub use em::{EmParams, EmResult, EmTrace, GramPrecision, StopReason, pdc_em};
 pub use loss::{DeformLossKind, deform_loss};

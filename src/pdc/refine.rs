@@ -14,11 +14,11 @@
 
 use faer::{Mat, MatRef, Par};
 
-use super::em::{EmParams, EmResult, pdc_em};
-use super::norm::norm2;
+use super::{EmParams, EmResult, pdc_em};
+use super::norm2;
 use super::PdcError;
 use crate::cancel::CancelFlag;
-use crate::fmap::convert::fmap_from_pointmap;
+use crate::fmap::fmap_from_pointmap;
 use crate::knn::nearest_neighbors;
 use crate::prepare::PreparedShape;
 

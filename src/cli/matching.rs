@@ -1,0 +1,188 @@
+//! `pdcmatch match SOURCE TARGET`: prepare both meshes, match, print or write the result.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use faer::Mat;
+use pdcmatch::CancelFlag;
+use pdcmatch::mesh::{PlyEncoding, TriMesh, write::write_ply};
+use pdcmatch::pipeline::{MatchResult, Method, matcher_for};
+use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_bytes};
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum OutputFormat {
+    Json,
+}
+
+#[derive(Args)]
+pub struct MatchArgs {
+    /// Source mesh: the result has one target vertex per source vertex.
+    source: PathBuf,
+    /// Target mesh.
+    target: PathBuf,
+    #[arg(long, value_enum, default_value_t = Method::Axiomatic)]
+    method: Method,
+    /// Eigenpairs per shape.
+    #[arg(long, default_value_t = 200, env = "PDCMATCH_K")]
+    k: usize,
+    /// Skip the PDC refinement (confidences still come from one EM on the map).
+    #[arg(long)]
+    no_refine: bool,
+    /// Threads for the numerical kernels (0 = all cores).
+    #[arg(long, default_value_t = 0, env = "PDCMATCH_THREADS")]
+    threads: usize,
+    /// Write the result here instead of standard output.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    #[arg(long, value_enum, default_value_t = OutputFormat::Json)]
+    format: OutputFormat,
+    /// Include the functional map and the deformed source in the output.
+    #[arg(long)]
+    full: bool,
+    /// Write `source.ply` and `target.ply` with vertex colours transferred through the match.
+    #[arg(long)]
+    export_colors: Option<PathBuf>,
+}
+
+fn prepare(path: &Path, params: &PrepareParams) -> anyhow::Result<PreparedShape> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let name = path.file_name().and_then(|n| n.to_str());
+    prepare_bytes(&bytes, name, params, &CancelFlag::new())
+        .with_context(|| format!("preparing {}", path.display()))
+}
+
+pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
+    let mut params = PrepareParams::default();
+    params.eigen.k = args.k;
+    params.eigen.threads = args.threads;
+    let source = prepare(&args.source, &params)?;
+    let target = prepare(&args.target, &params)?;
+    let matcher = matcher_for(args.method, !args.no_refine, args.threads);
+    let result = matcher
+        .match_shapes(&source, &target, &CancelFlag::new())
+        .context("matching")?;
+    let json = result_json(&source, &target, &result, args.full);
+    let text = serde_json::to_string(&json)?;
+    match &args.out {
+        Some(path) => std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?,
+        None => println!("{text}"),
+    }
+    if let Some(dir) = &args.export_colors {
+        export_colors(dir, &source, &target, &result)?;
+    }
+    Ok(())
+}
+
+/// The documented JSON result (shared with `eval`-style tooling): `target_from_source`,
+/// `confidence`, `timings_ms` (preparation of each shape and the match stages), ...
+pub fn result_json(
+    source: &PreparedShape,
+    target: &PreparedShape,
+    result: &MatchResult,
+    full: bool,
+) -> serde_json::Value {
+    let mut timings = pdcmatch::timing::Timings::new();
+    for (s, ms) in &source.timings.0 {
+        timings.add(&format!("source_{s}"), *ms);
+    }
+    for (s, ms) in &target.timings.0 {
+        timings.add(&format!("target_{s}"), *ms);
+    }
+    timings.extend(&result.timings);
+    let mut v = serde_json::json!({
+        "method": result.method,
+        "model": result.model,
+        "n_source": source.n_vertices(),
+        "n_target": target.n_vertices(),
+        "target_from_source": result.target_from_source,
+        "confidence": result.confidence.iter().map(|&c| c as f32).collect::<Vec<f32>>(),
+        "timings_ms": timings,
+        "source_report": source.report,
+        "target_report": target.report,
+    });
+    if full {
+        let c = &result.fmap_source_from_target;
+        v["fmap_source_from_target"] = serde_json::json!((0..c.nrows())
+            .map(|r| (0..c.ncols()).map(|q| c[(r, q)]).collect::<Vec<f64>>())
+            .collect::<Vec<_>>());
+        // In the caller's target units.
+        v["deformed_source"] = serde_json::json!(result.deformed_source.as_ref().map(|d| d
+            .iter()
+            .map(|&p| target.normalization.to_caller(p))
+            .collect::<Vec<[f64; 3]>>()));
+    }
+    v
+}
+
+/// A smooth colour per source vertex: its normalized position mapped to RGB.
+fn source_colours(mesh: &TriMesh) -> Vec<[f64; 3]> {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in &mesh.positions {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    mesh.positions
+        .iter()
+        .map(|p| [0, 1, 2].map(|a| (p[a] - lo[a]) / (hi[a] - lo[a]).max(1e-12)))
+        .collect()
+}
+
+fn to_u8(c: [f64; 3]) -> [u8; 3] {
+    c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)
+}
+
+/// Writes both meshes as PLY with vertex colours: the source coloured by position, the target
+/// by the colours of the source vertices matched to it (their mean), and, where no source
+/// vertex lands, by the colour field transported through the functional map.
+pub fn export_colors(
+    dir: &Path,
+    source: &PreparedShape,
+    target: &PreparedShape,
+    result: &MatchResult,
+) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let src = source_colours(&source.mesh);
+    let n_t = target.n_vertices();
+    let mut sum = vec![[0.0; 3]; n_t];
+    let mut count = vec![0usize; n_t];
+    for (i, &j) in result.target_from_source.iter().enumerate() {
+        for a in 0..3 {
+            sum[j as usize][a] += src[i][a];
+        }
+        count[j as usize] += 1;
+    }
+    // Transport for uncovered target vertices: f_t = Phi_t C^T Phi_s^+ f_s (C^T inverts an
+    // orthogonal fmap).
+    let c = &result.fmap_source_from_target;
+    let (ks, kt) = (c.nrows(), c.ncols());
+    let f_s = Mat::<f64>::from_fn(source.n_vertices(), 3, |r, a| src[r][a]);
+    let coef_s = source.basis.evecs_t_mass.as_ref().subrows(0, ks) * f_s.as_ref();
+    let coef_t = c.transpose() * coef_s.as_ref();
+    let f_t = target.basis.evecs.as_ref().subcols(0, kt) * coef_t.as_ref();
+    let tgt: Vec<[u8; 3]> = (0..n_t)
+        .map(|j| {
+            if count[j] > 0 {
+                to_u8(sum[j].map(|s| s / count[j] as f64))
+            } else {
+                to_u8([f_t[(j, 0)], f_t[(j, 1)], f_t[(j, 2)]])
+            }
+        })
+        .collect();
+    let src_u8: Vec<[u8; 3]> = src.into_iter().map(to_u8).collect();
+    let write = |name: &str, shape: &PreparedShape, colours: &[[u8; 3]]| -> anyhow::Result<()> {
+        let caller = TriMesh::new(
+            shape.mesh.positions.iter().map(|&p| shape.normalization.to_caller(p)).collect(),
+            shape.mesh.faces.clone(),
+        );
+        let bytes = write_ply(&caller, PlyEncoding::BinaryLe, Some(colours))?;
+        let path = dir.join(name);
+        std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))
+    };
+    write("source.ply", source, &src_u8)?;
+    write("target.ply", target, &tgt)?;
+    Ok(())
+}
