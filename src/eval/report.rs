@@ -1,0 +1,378 @@
+//! Evaluation reports (JSON via serde) and the [`run_evaluation`] driver.
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+use super::dataset::{BenchmarkSet, Split};
+use super::geodesic_error::{DistanceCache, DistanceRows, pair_errors};
+use super::metrics::{self, DecileStat};
+use super::EvalError;
+use crate::cancel::CancelFlag;
+use crate::mesh::{normalize, read_mesh_file};
+use crate::pipeline::{MatchError, Matcher};
+use crate::prepare::{PrepareError, PrepareParams, PreparedShape, prepare_bytes};
+use crate::spectral::SpectralError;
+use crate::timing::Timings;
+
+/// A landmark counts as correct for [`EvalReport::confidence_auroc`] when its error is below this
+/// (normalized units, i.e. 5 in the papers' x100 unit).
+pub const CONFIDENCE_POSITIVE_ERROR: f64 = 0.05;
+
+/// Ordered `stage -> milliseconds`, serialized as a JSON object in stage order (unlike a map
+/// type, it keeps the pipeline's stage order when read back).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct StageMs(pub Vec<(String, f64)>);
+
+impl StageMs {
+    fn add(&mut self, stage: &str, ms: f64) {
+        match self.0.iter_mut().find(|(s, _)| s == stage) {
+            Some((_, v)) => *v += ms,
+            None => self.0.push((stage.to_string(), ms)),
+        }
+    }
+    fn scaled(&self, factor: f64) -> Self {
+        StageMs(self.0.iter().map(|(s, v)| (s.clone(), v * factor)).collect())
+    }
+    pub fn get(&self, stage: &str) -> Option<f64> {
+        self.0.iter().find(|(s, _)| s == stage).map(|(_, v)| *v)
+    }
+}
+
+impl From<&Timings> for StageMs {
+    fn from(t: &Timings) -> Self {
+        StageMs(t.0.clone())
+    }
+}
+
+impl Serialize for StageMs {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeMap;
+        let mut map = serializer.serialize_map(Some(self.0.len()))?;
+        for (k, v) in &self.0 {
+            map.serialize_entry(k, v)?;
+        }
+        map.end()
+    }
+}
+
+impl<'de> Deserialize<'de> for StageMs {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        struct V;
+        impl<'de> serde::de::Visitor<'de> for V {
+            type Value = StageMs;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a map of stage name to milliseconds")
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(self, mut m: A) -> Result<StageMs, A::Error> {
+                let mut out = Vec::new();
+                while let Some((k, v)) = m.next_entry::<String, f64>()? {
+                    out.push((k, v));
+                }
+                Ok(StageMs(out))
+            }
+        }
+        deserializer.deserialize_map(V)
+    }
+}
+
+/// One evaluated pair. The benchmark pair `(X, Y)` is matched with source = Y, target = X.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PairReport {
+    /// Y: the shape whose vertices are mapped.
+    pub source: String,
+    /// X: the shape mapped onto, on which the error is measured.
+    pub target: String,
+    pub n_landmarks: usize,
+    /// Mean over this pair's landmarks, x100 (papers' unit).
+    pub mean_geodesic_error: f64,
+    pub auc: f64,
+    /// The matcher's per-stage timings for this pair.
+    pub timings_ms: StageMs,
+}
+
+/// The result of evaluating one method on one split of one set.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    pub set: String,
+    pub split: Split,
+    pub method: String,
+    pub model: Option<String>,
+    /// How pairs map: documents the direction for readers of the JSON.
+    pub convention: String,
+    pub n_pairs: usize,
+    pub n_landmark_errors: usize,
+    /// Mean over all landmarks of all pairs (self-pairs included, as the reference), **x100**.
+    pub mean_geodesic_error: f64,
+    /// The same over pairs with source != target, x100; `None` when every pair is a self-pair.
+    pub mean_geodesic_error_non_self: Option<f64>,
+    /// `trapz(pck, linspace(0, 1, 40))` over all landmarks.
+    pub auc: f64,
+    /// Normalized units (not x100): `linspace(0, 0.20, 40)`.
+    pub pck_thresholds: Vec<f64>,
+    pub pck: Vec<f64>,
+    /// AUROC of the per-landmark confidence (of the source landmark vertex) for "error <
+    /// [`CONFIDENCE_POSITIVE_ERROR`]"; `None` when the matcher gives no confidences or every
+    /// landmark falls in one class.
+    pub confidence_auroc: Option<f64>,
+    pub confidence_positive_error: f64,
+    /// Errors in normalized units (not x100) by confidence decile; empty without confidences.
+    pub confidence_deciles: Vec<DecileStat>,
+    /// Mean per pair: `prepare.<stage>` = preparation time of all shapes / n_pairs (each shape
+    /// is prepared once), then the matcher's stages averaged over pairs.
+    pub timings_ms: StageMs,
+    /// Mean preparation time per prepared shape, by stage.
+    pub prepare_timings_ms_per_shape: StageMs,
+    pub n_shapes_prepared: usize,
+    /// Wall time of preparation plus matching, divided by n_pairs (distances excluded).
+    pub seconds_per_pair: f64,
+    /// Wall time spent computing or loading geodesic distance rows (evaluation only).
+    pub geodesic_seconds: f64,
+    pub pairs: Vec<PairReport>,
+}
+
+/// Maps a cancellation anywhere below to [`EvalError::Cancelled`].
+fn prepare_err(shape: &str, e: PrepareError) -> EvalError {
+    match e {
+        PrepareError::Spectral(SpectralError::Cancelled) => EvalError::Cancelled,
+        source => EvalError::Prepare {
+            shape: shape.to_string(),
+            source,
+        },
+    }
+}
+
+/// Reads and prepares `name` once; later calls reuse the in-memory shape. Returns the wall ms.
+fn ensure_prepared(
+    set: &BenchmarkSet,
+    name: &str,
+    params: &PrepareParams,
+    cancel: &CancelFlag,
+    prepared: &mut HashMap<String, PreparedShape>,
+) -> Result<f64, EvalError> {
+    if prepared.contains_key(name) {
+        return Ok(0.0);
+    }
+    let entry = set
+        .shape(name)
+        .ok_or_else(|| EvalError::InvalidInput(format!("{}: no shape {name}", set.name)))?;
+    let t = Instant::now();
+    let bytes = std::fs::read(&entry.mesh_path).map_err(|e| EvalError::io(&entry.mesh_path, e))?;
+    let shape = prepare_bytes(&bytes, entry.mesh_path.to_str(), params, cancel)
+        .map_err(|e| prepare_err(name, e))?;
+    prepared.insert(name.to_string(), shape);
+    Ok(t.elapsed().as_secs_f64() * 1e3)
+}
+
+/// Distance rows of target `name` at its landmark vertices, with those landmarks.
+///
+/// The distances use the mesh as read (normalized with [`normalize`]), not the prepared mesh:
+/// validation drops degenerate faces, whose edges the reference's distance graph still has.
+fn target_rows(
+    set: &BenchmarkSet,
+    name: &str,
+    params: &PrepareParams,
+    cache: &DistanceCache,
+    cancel: &CancelFlag,
+) -> Result<(DistanceRows, Vec<u32>), EvalError> {
+    let entry = set
+        .shape(name)
+        .ok_or_else(|| EvalError::InvalidInput(format!("{}: no shape {name}", set.name)))?;
+    let (mesh, _) = read_mesh_file(&entry.mesh_path, &params.limits).map_err(|source| {
+        EvalError::Mesh {
+            path: entry.mesh_path.clone(),
+            source,
+        }
+    })?;
+    let (mesh, _) = normalize(&mesh);
+    let landmarks = entry.correspondence.landmarks(mesh.n_vertices(), name)?;
+    let rows = cache.rows_cancellable(name, &mesh, &landmarks, cancel)?;
+    Ok((rows, landmarks))
+}
+
+/// Evaluates `matcher` on the ordered pairs of `split` ([`BenchmarkSet::pairs`], first `limit`).
+///
+/// For each benchmark pair `(X, Y)`: source = Y, target = X, `err_l = d_X(X.vts[l],
+/// target_from_source[Y.vts[l]])`. Each shape is prepared once and kept in memory for the whole
+/// run (about 10-20 MB per 5k-vertex shape with 200 eigenpairs and gradient operators, so a
+/// 20-shape split holds a few hundred MB). Pairs arrive target-major, so only the current
+/// target's distance rows are in memory (100 MB for a 5k-vertex shape). With `progress`, an
+/// indicatif bar (rate, ETA) is drawn on stderr; it hides itself when stderr is not a terminal.
+/// `cancel` is checked before every pair and inside preparation, distances and matching.
+#[allow(clippy::too_many_arguments)]
+pub fn run_evaluation(
+    set: &BenchmarkSet,
+    split: Split,
+    limit: Option<usize>,
+    matcher: &dyn Matcher,
+    prepare_params: &PrepareParams,
+    cache: &DistanceCache,
+    progress: bool,
+    cancel: &CancelFlag,
+) -> Result<EvalReport, EvalError> {
+    let pairs = set.pairs(split, limit);
+    if pairs.is_empty() {
+        return Err(EvalError::InvalidInput(format!(
+            "{}: split {} has no pairs",
+            set.name,
+            split.name()
+        )));
+    }
+    let bar = if progress {
+        ProgressBar::new(pairs.len() as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    if let Ok(style) =
+        ProgressStyle::with_template("{msg:24} [{bar:30}] {pos}/{len} {per_sec} ETA {eta}")
+    {
+        bar.set_style(style.progress_chars("=> "));
+    }
+
+    let mut prepared: HashMap<String, PreparedShape> = HashMap::new();
+    let mut current: Option<(String, DistanceRows, Vec<u32>)> = None;
+    let (mut all_err, mut all_conf) = (Vec::new(), Vec::new());
+    let mut has_conf = true;
+    let (mut non_self_sum, mut non_self_n) = (0.0, 0usize);
+    let mut match_stage_sum = StageMs::default();
+    let mut work_ms = 0.0;
+    let mut geodesic_s = 0.0;
+    let mut pair_reports = Vec::with_capacity(pairs.len());
+    let mut method = matcher.name().to_string();
+    let mut model = None;
+
+    for (x, y) in &pairs {
+        if cancel.is_cancelled() {
+            return Err(EvalError::Cancelled);
+        }
+        let (target, source) = (x.as_str(), y.as_str());
+        bar.set_message(format!("{source} -> {target}"));
+        if current.as_ref().is_none_or(|c| c.0 != target) {
+            // Free the previous target's rows before loading the next (100 MB each at 5k).
+            drop(current.take());
+            let t = Instant::now();
+            let (rows, lm) = target_rows(set, target, prepare_params, cache, cancel)?;
+            geodesic_s += t.elapsed().as_secs_f64();
+            current = Some((target.to_string(), rows, lm));
+        }
+        let Some((_, rows, corr_target)) = current.as_ref() else {
+            return Err(EvalError::InvalidInput("internal: no target rows".into()));
+        };
+        work_ms += ensure_prepared(set, target, prepare_params, cancel, &mut prepared)?;
+        work_ms += ensure_prepared(set, source, prepare_params, cancel, &mut prepared)?;
+        let (src_shape, tgt_shape) = (&prepared[source], &prepared[target]);
+
+        let t = Instant::now();
+        let result = matcher
+            .match_shapes(src_shape, tgt_shape, cancel)
+            .map_err(|error| match error {
+                MatchError::Cancelled => EvalError::Cancelled,
+                error => EvalError::Match {
+                    source_shape: source.to_string(),
+                    target_shape: target.to_string(),
+                    error,
+                },
+            })?;
+        work_ms += t.elapsed().as_secs_f64() * 1e3;
+        let n_src = src_shape.n_vertices();
+        if result.target_from_source.len() != n_src {
+            return Err(EvalError::InvalidInput(format!(
+                "{source} -> {target}: the map has {} entries, the source has {n_src} vertices",
+                result.target_from_source.len()
+            )));
+        }
+        method = result.method.clone();
+        model = result.model.clone();
+
+        let entry = set
+            .shape(source)
+            .ok_or_else(|| EvalError::InvalidInput(format!("no shape {source}")))?;
+        let corr_source = entry.correspondence.landmarks(n_src, source)?;
+        let errors = pair_errors(rows, corr_target, &corr_source, &result.target_from_source)?;
+        match result.confidence.len() {
+            0 => has_conf = false,
+            n if n == n_src => {
+                all_conf.extend(corr_source.iter().map(|&s| result.confidence[s as usize]))
+            }
+            n => {
+                return Err(EvalError::InvalidInput(format!(
+                    "{source} -> {target}: {n} confidences for {n_src} source vertices"
+                )));
+            }
+        }
+        let pair_mean = metrics::mean(&errors);
+        if source != target {
+            non_self_sum += errors.iter().sum::<f64>();
+            non_self_n += errors.len();
+        }
+        let stages = StageMs::from(&result.timings);
+        for (s, v) in &stages.0 {
+            match_stage_sum.add(s, *v);
+        }
+        pair_reports.push(PairReport {
+            source: source.to_string(),
+            target: target.to_string(),
+            n_landmarks: errors.len(),
+            mean_geodesic_error: 100.0 * pair_mean,
+            auc: metrics::auc(&metrics::pck(&errors, &metrics::pck_thresholds())),
+            timings_ms: stages,
+        });
+        all_err.extend(errors);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+
+    let n_pairs = pairs.len();
+    let mut prep_total = StageMs::default();
+    for shape in prepared.values() {
+        for (s, v) in &shape.timings.0 {
+            prep_total.add(s, *v);
+        }
+    }
+    let mut timings_ms = StageMs::default();
+    for (s, v) in &prep_total.0 {
+        timings_ms.add(&format!("prepare.{s}"), v / n_pairs as f64);
+    }
+    timings_ms.0.extend(match_stage_sum.scaled(1.0 / n_pairs as f64).0);
+    let thresholds = metrics::pck_thresholds();
+    let pck = metrics::pck(&all_err, &thresholds);
+    let (confidence_auroc, confidence_deciles) = if has_conf && !all_conf.is_empty() {
+        let labels: Vec<bool> = all_err.iter().map(|&e| e < CONFIDENCE_POSITIVE_ERROR).collect();
+        let a = metrics::auroc(&all_conf, &labels);
+        (
+            a.is_finite().then_some(a),
+            metrics::error_by_confidence_decile(&all_err, &all_conf),
+        )
+    } else {
+        (None, Vec::new())
+    };
+    Ok(EvalReport {
+        set: set.name.clone(),
+        split,
+        method,
+        model,
+        convention: "benchmark pair (X, Y): source = Y is matched onto target = X; \
+                     err_l = d_X(X.vts[l], target_from_source[Y.vts[l]]) on the unit-area X; \
+                     mean errors x100, pck thresholds and decile errors in normalized units"
+            .into(),
+        n_pairs,
+        n_landmark_errors: all_err.len(),
+        mean_geodesic_error: 100.0 * metrics::mean(&all_err),
+        mean_geodesic_error_non_self: (non_self_n > 0)
+            .then(|| 100.0 * non_self_sum / non_self_n as f64),
+        auc: metrics::auc(&pck),
+        pck_thresholds: thresholds,
+        pck,
+        confidence_auroc,
+        confidence_positive_error: CONFIDENCE_POSITIVE_ERROR,
+        confidence_deciles,
+        timings_ms,
+        prepare_timings_ms_per_shape: prep_total.scaled(1.0 / prepared.len().max(1) as f64),
+        n_shapes_prepared: prepared.len(),
+        seconds_per_pair: work_ms / 1e3 / n_pairs as f64,
+        geodesic_seconds: geodesic_s,
+        pairs: pair_reports,
+    })
+}
