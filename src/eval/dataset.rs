@@ -68,7 +68,10 @@ impl Correspondence {
         match self {
             Correspondence::Identity => Ok((0..n_vertices as u32).collect()),
             Correspondence::Landmarks(v) => {
-                if let Some((k, &bad)) = v.iter().enumerate().find(|(_, i)| **i as usize >= n_vertices)
+                if let Some((k, &bad)) = v
+                    .iter()
+                    .enumerate()
+                    .find(|(_, i)| **i as usize >= n_vertices)
                 {
                     return Err(EvalError::InvalidInput(format!(
                         "{what}: landmark {k} (line {}) is vertex {} (1-based) but the mesh has {n_vertices} vertices",

@@ -195,10 +195,18 @@ impl DistanceCache {
     pub fn file_path(&self, shape_name: &str, normalized_mesh: &TriMesh) -> Option<PathBuf> {
         let safe: String = shape_name
             .chars()
-            .map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' })
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || "-_.".contains(c) {
+                    c
+                } else {
+                    '_'
+                }
+            })
             .collect();
         let key = mesh_key(normalized_mesh);
-        self.dir.as_ref().map(|d| d.join(format!("{safe}-{key:016x}.dist")))
+        self.dir
+            .as_ref()
+            .map(|d| d.join(format!("{safe}-{key:016x}.dist")))
     }
 
     /// Rows `d(s, ·)` on `normalized_mesh` for every `s` in `sources` (any order, repeats
@@ -249,7 +257,9 @@ impl DistanceCache {
             .filter(|s| have_src.binary_search(s).is_err())
             .collect();
         if missing.is_empty() {
-            return Ok(DistanceRows::new(shape_name, n, have_src, have_data, origin));
+            return Ok(DistanceRows::new(
+                shape_name, n, have_src, have_data, origin,
+            ));
         }
         let new_data = compute_rows(shape_name, normalized_mesh, &missing, cancel)?;
         let (all_src, all_data) = merge(n, &have_src, &have_data, &missing, &new_data);
@@ -317,7 +327,8 @@ fn read_cache(path: &Path, key: u64, n: usize) -> Result<(Vec<u32>, Vec<f32>), S
     let mut r = BufReader::with_capacity(1 << 20, file);
     let mut h = Fold64::new();
     let mut header = [0u8; HEADER_BYTES as usize];
-    r.read_exact(&mut header).map_err(|_| "truncated header".to_string())?;
+    r.read_exact(&mut header)
+        .map_err(|_| "truncated header".to_string())?;
     h.update(&header);
     let u64_at = |o: usize| {
         let mut b = [0u8; 8];
@@ -343,10 +354,13 @@ fn read_cache(path: &Path, key: u64, n: usize) -> Result<(Vec<u32>, Vec<f32>), S
         .checked_mul(4 + 4 * n as u64)
         .and_then(|b| b.checked_add(HEADER_BYTES + 8));
     if expected != Some(file_len) || n_src > n as u64 {
-        return Err(format!("length {file_len} does not match the header (truncated?)"));
+        return Err(format!(
+            "length {file_len} does not match the header (truncated?)"
+        ));
     }
     let mut buf = vec![0u8; 4 * n_src as usize];
-    r.read_exact(&mut buf).map_err(|e| format!("read sources: {e}"))?;
+    r.read_exact(&mut buf)
+        .map_err(|e| format!("read sources: {e}"))?;
     h.update(&buf);
     let sources: Vec<u32> = buf
         .chunks_exact(4)
@@ -361,7 +375,8 @@ fn read_cache(path: &Path, key: u64, n: usize) -> Result<(Vec<u32>, Vec<f32>), S
     let mut chunk = vec![0u8; 4 << 20];
     while data.len() < total {
         let take = (4 * (total - data.len())).min(chunk.len());
-        r.read_exact(&mut chunk[..take]).map_err(|e| format!("read rows: {e}"))?;
+        r.read_exact(&mut chunk[..take])
+            .map_err(|e| format!("read rows: {e}"))?;
         h.update(&chunk[..take]);
         data.extend(
             chunk[..take]
@@ -370,7 +385,8 @@ fn read_cache(path: &Path, key: u64, n: usize) -> Result<(Vec<u32>, Vec<f32>), S
         );
     }
     let mut stored = [0u8; 8];
-    r.read_exact(&mut stored).map_err(|e| format!("read checksum: {e}"))?;
+    r.read_exact(&mut stored)
+        .map_err(|e| format!("read checksum: {e}"))?;
     if u64::from_le_bytes(stored) != h.finish() {
         return Err("checksum mismatch (corrupted)".into());
     }
@@ -378,7 +394,13 @@ fn read_cache(path: &Path, key: u64, n: usize) -> Result<(Vec<u32>, Vec<f32>), S
 }
 
 /// Writes a cache file atomically: a unique temporary file in the same directory, then rename.
-fn write_cache(path: &Path, key: u64, n: usize, sources: &[u32], data: &[f32]) -> Result<(), EvalError> {
+fn write_cache(
+    path: &Path,
+    key: u64,
+    n: usize,
+    sources: &[u32],
+    data: &[f32],
+) -> Result<(), EvalError> {
     static COUNTER: AtomicU64 = AtomicU64::new(0);
     let dir = path.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(|e| EvalError::io(dir, e))?;
@@ -449,7 +471,9 @@ pub fn pair_errors(
                 ))
             })?;
             let row = target_rows.row(t).ok_or_else(|| {
-                EvalError::InvalidInput(format!("{shape}: no distance row for landmark {l} (vertex {t})"))
+                EvalError::InvalidInput(format!(
+                    "{shape}: no distance row for landmark {l} (vertex {t})"
+                ))
             })?;
             row.get(mapped as usize).map(|&d| f64::from(d)).ok_or_else(|| {
                 EvalError::InvalidInput(format!(

@@ -41,9 +41,7 @@ use crate::spectral::SpectralError;
 
 pub use dataset::{BenchmarkSet, Correspondence, ShapeEntry, Split};
 pub use geodesic_error::{DistanceCache, DistanceRows, pair_errors};
-pub use metrics::{
-    DecileStat, auc, auroc, error_by_confidence_decile, mean, pck, pck_thresholds,
-};
+pub use metrics::{DecileStat, auc, auroc, error_by_confidence_decile, mean, pck, pck_thresholds};
 pub use plot::write_pck_plot;
 pub use report::{EvalReport, PairReport, StageMs, run_evaluation};
 
@@ -72,7 +70,10 @@ pub enum EvalError {
         error: MatchError,
     },
     #[error("geodesic distances of {shape}: {source}")]
-    Geodesic { shape: String, source: SpectralError },
+    Geodesic {
+        shape: String,
+        source: SpectralError,
+    },
     #[error("invalid input: {0}")]
     InvalidInput(String),
     #[error("cancelled")]

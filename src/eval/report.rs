@@ -6,10 +6,10 @@ use std::time::Instant;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
+use super::EvalError;
 use super::dataset::{BenchmarkSet, Split};
 use super::geodesic_error::{DistanceCache, DistanceRows, pair_errors};
 use super::metrics::{self, DecileStat};
-use super::EvalError;
 use crate::cancel::CancelFlag;
 use crate::mesh::{normalize, read_mesh_file};
 use crate::pipeline::{MatchError, Matcher};
@@ -34,7 +34,12 @@ impl StageMs {
         }
     }
     fn scaled(&self, factor: f64) -> Self {
-        StageMs(self.0.iter().map(|(s, v)| (s.clone(), v * factor)).collect())
+        StageMs(
+            self.0
+                .iter()
+                .map(|(s, v)| (s.clone(), v * factor))
+                .collect(),
+        )
     }
     pub fn get(&self, stage: &str) -> Option<f64> {
         self.0.iter().find(|(s, _)| s == stage).map(|(_, v)| *v)
@@ -66,7 +71,10 @@ impl<'de> Deserialize<'de> for StageMs {
             fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
                 f.write_str("a map of stage name to milliseconds")
             }
-            fn visit_map<A: serde::de::MapAccess<'de>>(self, mut m: A) -> Result<StageMs, A::Error> {
+            fn visit_map<A: serde::de::MapAccess<'de>>(
+                self,
+                mut m: A,
+            ) -> Result<StageMs, A::Error> {
                 let mut out = Vec::new();
                 while let Some((k, v)) = m.next_entry::<String, f64>()? {
                     out.push((k, v));
@@ -180,12 +188,11 @@ fn target_rows(
     let entry = set
         .shape(name)
         .ok_or_else(|| EvalError::InvalidInput(format!("{}: no shape {name}", set.name)))?;
-    let (mesh, _) = read_mesh_file(&entry.mesh_path, &params.limits).map_err(|source| {
-        EvalError::Mesh {
+    let (mesh, _) =
+        read_mesh_file(&entry.mesh_path, &params.limits).map_err(|source| EvalError::Mesh {
             path: entry.mesh_path.clone(),
             source,
-        }
-    })?;
+        })?;
     let (mesh, _) = normalize(&mesh);
     let landmarks = entry.correspondence.landmarks(mesh.n_vertices(), name)?;
     let rows = cache.rows_cancellable(name, &mesh, &landmarks, cancel)?;
@@ -265,16 +272,17 @@ pub fn run_evaluation(
         let (src_shape, tgt_shape) = (&prepared[source], &prepared[target]);
 
         let t = Instant::now();
-        let result = matcher
-            .match_shapes(src_shape, tgt_shape, cancel)
-            .map_err(|error| match error {
-                MatchError::Cancelled => EvalError::Cancelled,
-                error => EvalError::Match {
-                    source_shape: source.to_string(),
-                    target_shape: target.to_string(),
-                    error,
-                },
-            })?;
+        let result =
+            matcher
+                .match_shapes(src_shape, tgt_shape, cancel)
+                .map_err(|error| match error {
+                    MatchError::Cancelled => EvalError::Cancelled,
+                    error => EvalError::Match {
+                        source_shape: source.to_string(),
+                        target_shape: target.to_string(),
+                        error,
+                    },
+                })?;
         work_ms += t.elapsed().as_secs_f64() * 1e3;
         let n_src = src_shape.n_vertices();
         if result.target_from_source.len() != n_src {
@@ -335,11 +343,16 @@ pub fn run_evaluation(
     for (s, v) in &prep_total.0 {
         timings_ms.add(&format!("prepare.{s}"), v / n_pairs as f64);
     }
-    timings_ms.0.extend(match_stage_sum.scaled(1.0 / n_pairs as f64).0);
+    timings_ms
+        .0
+        .extend(match_stage_sum.scaled(1.0 / n_pairs as f64).0);
     let thresholds = metrics::pck_thresholds();
     let pck = metrics::pck(&all_err, &thresholds);
     let (confidence_auroc, confidence_deciles) = if has_conf && !all_conf.is_empty() {
-        let labels: Vec<bool> = all_err.iter().map(|&e| e < CONFIDENCE_POSITIVE_ERROR).collect();
+        let labels: Vec<bool> = all_err
+            .iter()
+            .map(|&e| e < CONFIDENCE_POSITIVE_ERROR)
+            .collect();
         let a = metrics::auroc(&all_conf, &labels);
         (
             a.is_finite().then_some(a),
