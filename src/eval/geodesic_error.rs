@@ -4,8 +4,9 @@
 //! **normalized** target mesh with f64 Euclidean edge lengths ([`EdgeGraph`]), stored as f32
 //! (the reference keeps `dist` as float32). Only the rows of the needed source vertices (the
 //! target's landmark vertices) are computed: `rows[s][v] = d(s, v)`, `[n_sources][n_vertices]`.
-//! A FAUST shape needs almost every row, 5000 x 5000 f32 = 100 MB, so callers keep one shape's
-//! rows at a time.
+//! A FAUST_r shape needs 3400-3600 distinct rows (69 MB at 5000 vertices), a SCAPE shape with
+//! identity ground truth every row (12500^2 f32 = 625 MB in memory and on disk per shape), so
+//! callers keep one shape's rows at a time.
 //!
 //! # Cache file (`<dir>/<shape>-<key>.dist`, little endian)
 //! `b"PDCDIST\0"`, `u32` version, `u32` 0, `u64` key, `u64` n_vertices, `u64` n_sources,
