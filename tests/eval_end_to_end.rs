@@ -227,7 +227,8 @@ fn run_evaluation_synthetic_end_to_end() {
     assert!(json.contains("\"source\": \"s1\""));
     std::fs::write(root.join("report.json"), &json).expect("write json");
 
-    // Second run: every target's rows come from the cache, same numbers.
+    // Second run (first 4 pairs, progress bar on: hidden when stderr is not a terminal): every
+    // target's rows come from the cache, same numbers.
     let again = run_evaluation(
         &set,
         Split::Test,
@@ -235,7 +236,7 @@ fn run_evaluation_synthetic_end_to_end() {
         &IndexMatcher,
         &params(),
         &cache,
-        false,
+        true,
         &cancel,
     )
     .expect("evaluate again");
