@@ -7,6 +7,7 @@
 
 pub mod axiomatic;
 pub mod cancel;
+pub mod eval;
 pub mod fmap;
 pub mod knn;
 pub mod linalg;
