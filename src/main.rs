@@ -25,6 +25,8 @@ enum Command {
     Spectrum(SpectrumArgs),
     /// Match two meshes: for every source vertex a target vertex and a confidence.
     Match(cli::matching::MatchArgs),
+    /// Evaluate a method on a benchmark set (geodesic error, PCK, AUC, confidence AUROC).
+    Eval(cli::eval::EvalArgs),
     /// Benchmarks against the reference figures in ../shared/reference.
     Bench(cli::bench::BenchArgs),
 }
@@ -49,6 +51,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Spectrum(a) => cli::spectrum::run(&a.mesh, a.k, a.threads, a.json),
         Command::Match(a) => cli::matching::run(&a),
+        Command::Eval(a) => cli::eval::run(&a),
         Command::Bench(a) => cli::bench::run(&a),
     };
     match result {

@@ -1,5 +1,6 @@
 //! Subcommand implementations of the `pdcmatch` binary.
 
 pub mod bench;
+pub mod eval;
 pub mod matching;
 pub mod spectrum;
