@@ -5,6 +5,7 @@
 //! -> descriptors -> per-pair functional maps -> point map -> PDC EM -> result.
 
 pub mod cancel;
+pub mod features;
 pub mod linalg;
 pub mod mesh;
 pub mod pipeline;
