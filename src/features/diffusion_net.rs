@@ -22,6 +22,9 @@ use super::inputs::ShapeInputs;
 /// The reference clamps diffusion times from below at this value before every forward.
 pub const MIN_DIFFUSION_TIME: f64 = 1e-8;
 
+/// Spectral coefficients smaller than this are flushed to zero (see `LearnedTimeDiffusion`).
+const SUBNORMAL_GUARD: f64 = 1e-30;
+
 /// Architecture hyper-parameters. [`Default`] is the PDCMatch WKS model.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DiffusionNetConfig {
@@ -152,7 +155,16 @@ impl LearnedTimeDiffusion {
             .neg()?
             .exp()?;
         let spec = inp.evecs_t_mass.matmul(x)?; // [k, C]
-        inp.evecs.matmul(&(spec * decay)?) // [n, C]
+        let damped = (spec * decay)?;
+        // Long times on high modes underflow into subnormal floats, which make the next GEMM
+        // (and the block's later ones) several times slower on x86. Zero every coefficient
+        // below 1e-30 in magnitude (its contribution to x_d is below 1e-29, far under f32
+        // rounding); the mask is a constant, so the kept entries keep their exact gradient.
+        let keep = damped
+            .abs()?
+            .ge(SUBNORMAL_GUARD)?
+            .to_dtype(damped.dtype())?;
+        inp.evecs.matmul(&(damped * keep)?) // [n, C]
     }
 }
 
@@ -449,7 +461,7 @@ impl DiffusionNet {
         x: &Tensor,
         inp: &ShapeInputs,
         train: bool,
-        mut record: Option<&mut Option<Intermediates>>,
+        record: Option<&mut Option<Intermediates>>,
     ) -> candle_core::Result<Tensor> {
         let (n, c_in) = x.dims2()?;
         if c_in != self.cfg.in_channels || n != inp.n_vertices() {
@@ -480,7 +492,7 @@ impl DiffusionNet {
             }
             x = out;
         }
-        if let (Some(slot), Some((d, gx, gy, g))) = (record.as_deref_mut(), trace0) {
+        if let (Some(slot), Some((d, gx, gy, g))) = (record, trace0) {
             *slot = Some(Intermediates {
                 first_linear_out: first,
                 block0_diffused: d,
