@@ -8,6 +8,7 @@
 pub mod axiomatic;
 pub mod cancel;
 pub mod eval;
+pub mod features;
 pub mod fmap;
 pub mod knn;
 pub mod linalg;
