@@ -9,6 +9,7 @@ pub mod linalg;
 pub mod mesh;
 pub mod pipeline;
 pub mod prepare;
+pub mod server;
 pub mod shapes;
 pub mod spectral;
 pub mod timing;

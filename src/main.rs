@@ -25,6 +25,8 @@ enum Command {
     Spectrum(SpectrumArgs),
     /// Benchmarks against the reference figures in ../shared/reference.
     Bench(cli::bench::BenchArgs),
+    /// Run the HTTP matching service.
+    Serve(pdcmatch::server::ServeArgs),
 }
 
 #[derive(Args)]
@@ -47,6 +49,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Spectrum(a) => cli::spectrum::run(&a.mesh, a.k, a.threads, a.json),
         Command::Bench(a) => cli::bench::run(&a),
+        Command::Serve(a) => cli::serve::run(&a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,4 +1,5 @@
 //! Subcommand implementations of the `pdcmatch` binary.
 
 pub mod bench;
+pub mod serve;
 pub mod spectrum;

@@ -1,0 +1,76 @@
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: pdcmatch
+  labels:
+    app: pdcmatch
+spec:
+  replicas: 2
+  selector:
+    matchLabels:
+      app: pdcmatch
+  template:
+    metadata:
+      labels:
+        app: pdcmatch
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/path: /metrics
+        prometheus.io/port: "8080"
+    spec:
+      # Longer than PDCMATCH_SHUTDOWN_GRACE_S so in-flight work drains before SIGKILL.
+      terminationGracePeriodSeconds: 45
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+      containers:
+        - name: pdcmatch
+          image: pdcmatch:latest
+          args: ["--bind", "0.0.0.0:8080"]
+          ports:
+            - name: http
+              containerPort: 8080
+          env:
+            - name: PDCMATCH_WORKERS
+              value: "2"
+            - name: PDCMATCH_QUEUE_SIZE
+              value: "16"
+            - name: PDCMATCH_SHUTDOWN_GRACE_S
+              value: "30"
+            - name: PDCMATCH_CACHE_BYTES
+              value: "1073741824"
+          resources:
+            requests:
+              cpu: "2"
+              memory: 2Gi
+            limits:
+              cpu: "2"
+              memory: 4Gi
+          startupProbe:
+            httpGet:
+              path: /health/ready
+              port: http
+            periodSeconds: 2
+            failureThreshold: 60
+          readinessProbe:
+            httpGet:
+              path: /health/ready
+              port: http
+            periodSeconds: 5
+            failureThreshold: 2
+          livenessProbe:
+            httpGet:
+              path: /health/live
+              port: http
+            periodSeconds: 10
+            failureThreshold: 3
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+          volumeMounts:
+            - name: cache
+              mountPath: /var/lib/pdcmatch/cache
+      volumes:
+        - name: cache
+          emptyDir:
+            sizeLimit: 4Gi

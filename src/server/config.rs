@@ -1,0 +1,141 @@
+//! Service configuration: command-line flags, each also settable as a `PDCMATCH_*` environment
+//! variable, with defaults sized for one small machine.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::Args;
+
+/// Flags of `pdcmatch serve`.
+#[derive(Args, Clone, Debug)]
+pub struct ServeArgs {
+    /// Address to listen on (`127.0.0.1:0` picks a free port; the bound address is logged and
+    /// printed on stdout as `pdcmatch listening on http://ADDR`).
+    #[arg(long, default_value = "127.0.0.1:8080", env = "PDCMATCH_BIND")]
+    pub bind: SocketAddr,
+    /// Worker threads for CPU work (0 = one per core).
+    #[arg(long, default_value_t = 0, env = "PDCMATCH_WORKERS")]
+    pub workers: usize,
+    /// Threads each worker uses inside one job (0 = cores / workers, at least 1).
+    #[arg(long, default_value_t = 0, env = "PDCMATCH_THREADS_PER_WORKER")]
+    pub threads_per_worker: usize,
+    /// Jobs that may wait for a worker; beyond that requests get 503 at once.
+    #[arg(long, default_value_t = 16, env = "PDCMATCH_QUEUE_SIZE")]
+    pub queue_size: usize,
+    /// Largest request body in bytes.
+    #[arg(long, default_value_t = 64 << 20, env = "PDCMATCH_BODY_LIMIT")]
+    pub body_limit: usize,
+    /// Most vertices per mesh (faces: four times this).
+    #[arg(long, default_value_t = 200_000, env = "PDCMATCH_MAX_VERTICES")]
+    pub max_vertices: usize,
+    /// Default eigenpairs per shape when a request gives no `k`.
+    #[arg(long, default_value_t = 50, env = "PDCMATCH_K")]
+    pub k: usize,
+    /// Largest `k` a request may ask for.
+    #[arg(long, default_value_t = 300, env = "PDCMATCH_MAX_K")]
+    pub max_k: usize,
+    /// Default and maximum deadline of one request, in milliseconds.
+    #[arg(long, default_value_t = 120_000, env = "PDCMATCH_DEADLINE_MS")]
+    pub deadline_ms: u64,
+    /// Bytes of prepared shapes kept in memory (LRU by size).
+    #[arg(long, default_value_t = 1 << 30, env = "PDCMATCH_CACHE_BYTES")]
+    pub cache_bytes: u64,
+    /// Directory for the on-disk cache of prepared shapes (off when not given).
+    #[arg(long, env = "PDCMATCH_CACHE_DIR")]
+    pub cache_dir: Option<PathBuf>,
+    /// Uploaded meshes kept (`POST /v1/meshes`); more uploads get 503 until some are deleted.
+    #[arg(long, default_value_t = 4096, env = "PDCMATCH_MAX_MESHES")]
+    pub max_meshes: usize,
+    /// Finished jobs kept for polling; the oldest are forgotten first.
+    #[arg(long, default_value_t = 1024, env = "PDCMATCH_MAX_FINISHED_JOBS")]
+    pub max_finished_jobs: usize,
+    /// Requests handled at once (all routes) before new ones are shed with 503.
+    #[arg(long, default_value_t = 1024, env = "PDCMATCH_MAX_INFLIGHT")]
+    pub max_inflight: usize,
+    /// Seconds to let in-flight work finish after SIGTERM before it is cancelled.
+    #[arg(long, default_value_t = 30, env = "PDCMATCH_SHUTDOWN_GRACE_S")]
+    pub shutdown_grace_s: u64,
+    /// Matching method. Only `wks-nn`, a placeholder (nearest neighbour in WKS descriptor
+    /// space), exists in this build; the real default is wired in by `pipeline`.
+    #[arg(long, default_value = "wks-nn", env = "PDCMATCH_METHOD")]
+    pub method: String,
+    /// Log format: `json` (one object a line) or `text`.
+    #[arg(long, default_value = "json", env = "PDCMATCH_LOG_FORMAT")]
+    pub log_format: String,
+}
+
+/// The runtime subset of [`ServeArgs`] the router and workers need.
+#[derive(Clone, Debug)]
+pub struct ServerConfig {
+    pub workers: usize,
+    pub threads_per_worker: usize,
+    pub queue_size: usize,
+    pub body_limit: usize,
+    pub max_vertices: usize,
+    pub k: usize,
+    pub max_k: usize,
+    pub deadline: Duration,
+    pub cache_bytes: u64,
+    pub cache_dir: Option<PathBuf>,
+    pub max_meshes: usize,
+    pub max_finished_jobs: usize,
+    pub max_inflight: usize,
+    /// Prepare DiffusionNet gradient operators (needed by learned methods only).
+    pub gradients: bool,
+}
+
+impl Default for ServerConfig {
+    /// Small limits for tests and embedding: 2 workers, 4 queued, k = 20.
+    fn default() -> Self {
+        Self {
+            workers: 2,
+            threads_per_worker: 1,
+            queue_size: 4,
+            body_limit: 16 << 20,
+            max_vertices: 50_000,
+            k: 20,
+            max_k: 100,
+            deadline: Duration::from_secs(60),
+            cache_bytes: 256 << 20,
+            cache_dir: None,
+            max_meshes: 256,
+            max_finished_jobs: 256,
+            max_inflight: 256,
+            gradients: false,
+        }
+    }
+}
+
+impl ServeArgs {
+    /// Resolves the `0 = automatic` values against the machine's core count.
+    pub fn to_config(&self) -> ServerConfig {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let workers = if self.workers == 0 {
+            cores
+        } else {
+            self.workers
+        };
+        let threads_per_worker = if self.threads_per_worker == 0 {
+            (cores / workers).max(1)
+        } else {
+            self.threads_per_worker
+        };
+        ServerConfig {
+            workers,
+            threads_per_worker,
+            queue_size: self.queue_size,
+            body_limit: self.body_limit,
+            max_vertices: self.max_vertices,
+            k: self.k,
+            max_k: self.max_k.max(self.k),
+            deadline: Duration::from_millis(self.deadline_ms.max(1)),
+            cache_bytes: self.cache_bytes,
+            cache_dir: self.cache_dir.clone(),
+            max_meshes: self.max_meshes,
+            max_finished_jobs: self.max_finished_jobs,
+            max_inflight: self.max_inflight.max(1),
+            gradients: false,
+        }
+    }
+}

@@ -1,0 +1,248 @@
+//! Every error the service returns, as RFC 9457 `application/problem+json` with a stable `code`.
+//!
+//! Client mistakes are 4xx, overload and draining are 503 with `Retry-After`, and only faults
+//! of the service itself are 500. Each library error variant is mapped explicitly so a new
+//! variant is a compile error here rather than a silent 500.
+
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+
+use crate::mesh::MeshError;
+use crate::pipeline::MatchError;
+use crate::prepare::PrepareError;
+use crate::spectral::SpectralError;
+
+/// Seconds a client should wait before retrying after a 503.
+pub const RETRY_AFTER_S: u64 = 1;
+
+/// HTTP 499 (client closed request): used for work cancelled on purpose.
+const CANCELLED_STATUS: u16 = 499;
+
+/// A service error: HTTP status, stable machine-readable code and a human-readable detail.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AppError {
+    pub status: StatusCode,
+    pub code: &'static str,
+    pub detail: String,
+}
+
+/// The JSON body of a problem response (also stored in failed jobs).
+#[derive(Clone, Debug, Serialize, serde::Deserialize, PartialEq)]
+pub struct Problem {
+    #[serde(rename = "type")]
+    pub kind: String,
+    pub title: String,
+    pub status: u16,
+    pub code: String,
+    pub detail: String,
+}
+
+impl AppError {
+    pub fn new(status: StatusCode, code: &'static str, detail: impl Into<String>) -> Self {
+        Self {
+            status,
+            code,
+            detail: detail.into(),
+        }
+    }
+
+    pub fn bad_request(detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::BAD_REQUEST, "bad_request", detail)
+    }
+
+    pub fn not_found(detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::NOT_FOUND, "not_found", detail)
+    }
+
+    pub fn overloaded(detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::SERVICE_UNAVAILABLE, "overloaded", detail)
+    }
+
+    pub fn payload_too_large(detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large", detail)
+    }
+
+    pub fn mesh_too_large(detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::PAYLOAD_TOO_LARGE, "mesh_too_large", detail)
+    }
+
+    pub fn unsupported_media_type(detail: impl Into<String>) -> Self {
+        Self::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+            detail,
+        )
+    }
+
+    pub fn deadline_exceeded(detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::GATEWAY_TIMEOUT, "deadline_exceeded", detail)
+    }
+
+    pub fn cancelled(detail: impl Into<String>) -> Self {
+        let status = StatusCode::from_u16(CANCELLED_STATUS).unwrap_or(StatusCode::CONFLICT);
+        Self::new(status, "cancelled", detail)
+    }
+
+    pub fn internal(detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", detail)
+    }
+
+    /// The problem document for this error.
+    pub fn problem(&self) -> Problem {
+        Problem {
+            kind: format!("https://pdcmatch.dev/problems/{}", self.code),
+            title: self
+                .status
+                .canonical_reason()
+                .unwrap_or("Client Closed Request")
+                .to_string(),
+            status: self.status.as_u16(),
+            code: self.code.to_string(),
+            detail: self.detail.clone(),
+        }
+    }
+}
+
+impl std::fmt::Display for AppError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} ({}): {}", self.code, self.status, self.detail)
+    }
+}
+
+impl IntoResponse for AppError {
+    fn into_response(self) -> Response {
+        if self.status.is_server_error() && self.status != StatusCode::SERVICE_UNAVAILABLE {
+            tracing::error!(code = self.code, detail = %self.detail, "request failed");
+        }
+        let body = serde_json::to_vec(&self.problem()).unwrap_or_default();
+        let mut res = (self.status, body).into_response();
+        let headers = res.headers_mut();
+        headers.insert(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/problem+json"),
+        );
+        if self.status == StatusCode::SERVICE_UNAVAILABLE {
+            headers.insert(header::RETRY_AFTER, HeaderValue::from(RETRY_AFTER_S));
+        }
+        res
+    }
+}
+
+impl From<MeshError> for AppError {
+    fn from(e: MeshError) -> Self {
+        let detail = e.to_string();
+        let invalid = |d: String| Self::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_mesh", d);
+        match e {
+            MeshError::UnsupportedFormat(_) => Self::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported_format",
+                detail,
+            ),
+            MeshError::LimitExceeded { what, .. } if what.contains("bytes") => {
+                Self::payload_too_large(detail)
+            }
+            MeshError::LimitExceeded { .. } => Self::mesh_too_large(detail),
+            MeshError::Parse { .. }
+            | MeshError::Truncated { .. }
+            | MeshError::CountMismatch { .. }
+            | MeshError::Empty
+            | MeshError::NoFaces { .. }
+            | MeshError::NonFinite { .. }
+            | MeshError::IndexOutOfRange { .. }
+            | MeshError::Gltf(_)
+            | MeshError::ExternalUri { .. }
+            | MeshError::OutOfBounds { .. }
+            | MeshError::ZeroArea { .. } => invalid(detail),
+            // The service reads from memory only; an i/o error is ours, not the client's.
+            MeshError::Io(_) => Self::internal(detail),
+        }
+    }
+}
+
+impl From<SpectralError> for AppError {
+    fn from(e: SpectralError) -> Self {
+        let detail = e.to_string();
+        match e {
+            SpectralError::Cancelled => Self::cancelled(detail),
+            // A singular or non-converging operator comes from the mesh (disconnected slivers,
+            // near-duplicate vertices), so it is reported as unprocessable input.
+            SpectralError::Factorization(_) | SpectralError::NotConverged { .. } => {
+                Self::new(StatusCode::UNPROCESSABLE_ENTITY, "numerical_failure", detail)
+            }
+            SpectralError::TooFewVertices { .. } | SpectralError::InvalidInput(_) => {
+                Self::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_mesh", detail)
+            }
+        }
+    }
+}
+
+impl From<PrepareError> for AppError {
+    fn from(e: PrepareError) -> Self {
+        match e {
+            PrepareError::Mesh(m) => m.into(),
+            PrepareError::Spectral(s) => s.into(),
+        }
+    }
+}
+
+impl From<MatchError> for AppError {
+    fn from(e: MatchError) -> Self {
+        let detail = e.to_string();
+        match e {
+            MatchError::Cancelled => Self::cancelled(detail),
+            MatchError::InvalidInput(_) => {
+                Self::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_input", detail)
+            }
+            MatchError::Numerical { .. } => {
+                Self::new(StatusCode::UNPROCESSABLE_ENTITY, "numerical_failure", detail)
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mesh_errors_are_client_errors_except_io() {
+        let cases = [
+            (MeshError::UnsupportedFormat("x".into()), "unsupported_format"),
+            (MeshError::Empty, "invalid_mesh"),
+            (
+                MeshError::LimitExceeded {
+                    what: "vertices",
+                    value: 10,
+                    limit: 1,
+                },
+                "mesh_too_large",
+            ),
+            (
+                MeshError::LimitExceeded {
+                    what: "input bytes",
+                    value: 10,
+                    limit: 1,
+                },
+                "payload_too_large",
+            ),
+        ];
+        for (e, code) in cases {
+            let a = AppError::from(e);
+            assert_eq!(a.code, code);
+            assert!(a.status.is_client_error());
+        }
+        assert_eq!(AppError::from(MeshError::Io("x".into())).code, "internal");
+    }
+
+    #[test]
+    fn overload_carries_retry_after() {
+        let res = AppError::overloaded("full").into_response();
+        assert_eq!(res.status(), StatusCode::SERVICE_UNAVAILABLE);
+        assert_eq!(res.headers()[header::RETRY_AFTER], "1");
+        assert_eq!(
+            res.headers()[header::CONTENT_TYPE],
+            "application/problem+json"
+        );
+    }
+}
