@@ -10,6 +10,15 @@ use prost::Message;
 use serde_json::{Value, json};
 use support::*;
 
+/// Element-wise equal within 1e-9 (the PLY writer rounds positions, so shapes differ slightly).
+fn close(a: &Value, b: &Value) -> bool {
+    let (a, b) = (a.as_array().unwrap(), b.as_array().unwrap());
+    a.len() == b.len()
+        && a.iter()
+            .zip(b)
+            .all(|(x, y)| (x.as_f64().unwrap() - y.as_f64().unwrap()).abs() < 1e-9)
+}
+
 async fn wait_ready_mesh(client: &reqwest::Client, base: &str, id: &str) -> Value {
     for _ in 0..500 {
         let v: Value = client
@@ -55,8 +64,11 @@ async fn every_request_form_gives_the_same_match() {
     assert!(a["fmap"].is_null(), "fmap only on request");
     assert!(a["timings_ms"]["total"].as_f64().unwrap() > 0.0);
 
-    // 2. Inline JSON, asking for the fmap too: same map.
-    let body = json!({"source": json_mesh(&src), "target": json_mesh(&tgt),
+    // 2. Inline JSON, asking for the fmap too: same map. The source is sent as the positions
+    // the OFF file holds (the writer rounds), so it is the same canonical mesh.
+    let limits = pdcmatch::mesh::ReadLimits::default();
+    let (src_off, _) = pdcmatch::mesh::read_mesh(&off(&src), None, &limits).unwrap();
+    let body = json!({"source": json_mesh(&src_off), "target": json_mesh(&tgt),
                       "options": {"return": ["map", "confidence", "fmap"]}});
     let b: Value = client
         .post(format!("{base}/v1/match"))
@@ -68,11 +80,11 @@ async fn every_request_form_gives_the_same_match() {
         .await
         .unwrap();
     assert_eq!(b["target_from_source"].as_array().unwrap(), &map);
-    assert_eq!(b["confidence"], a["confidence"]);
+    assert!(close(&b["confidence"], &a["confidence"]), "confidences differ");
     let fmap = b["fmap"].as_array().unwrap();
     assert_eq!(fmap.len(), 12);
     assert_eq!(fmap[0].as_array().unwrap().len(), 12);
-    // Same canonical mesh, so the JSON request hit the cache.
+    // Same canonical mesh as the OFF part, so the JSON request hit the cache.
     assert_eq!(b["cache"]["source"], "memory");
 
     // 3. Upload both, then match by id.
@@ -168,7 +180,14 @@ async fn every_request_form_gives_the_same_match() {
         .iter()
         .map(|v| v.as_f64().unwrap())
         .collect();
-    assert_eq!(pb.confidence, json_conf);
+    let c_conf: Vec<f64> = c["confidence"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert_eq!(pb.confidence, c_conf, "protobuf and JSON of the same request");
+    assert!(json_conf.iter().zip(&pb.confidence).all(|(x, y)| (x - y).abs() < 1e-9));
     assert_eq!(pb.n_source as usize, n);
 
     // DELETE forgets the mesh.

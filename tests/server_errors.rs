@@ -19,9 +19,14 @@ async fn problem(res: reqwest::Response) -> (u16, String) {
     (status, v["code"].as_str().unwrap().to_string())
 }
 
-/// The code the library's own error maps to, for a corpus file.
+/// The code the library's own error maps to, for a corpus file, under the server's limits.
 fn expected(name: &str, bytes: &[u8]) -> &'static str {
-    let e = read_mesh(bytes, Some(name), &ReadLimits::default())
+    let limits = ReadLimits {
+        max_vertices: 5_000,
+        max_faces: 20_000,
+        max_bytes: 1 << 20,
+    };
+    let e = read_mesh(bytes, Some(name), &limits)
         .and_then(|(m, i)| validate(m, &i).map(|_| ()));
     match e {
         Err(e) => AppError::from(e).code,

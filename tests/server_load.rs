@@ -22,6 +22,7 @@ fn one_worker() -> ServerConfig {
 async fn excess_requests_get_503_at_once_and_accepted_ones_complete() {
     let slow = SlowMatcher::new(Duration::from_millis(400));
     let state = ready_state(one_worker(), slow.clone()).await;
+    slow.arm();
     let base = serve(state).await;
     let client = reqwest::Client::new();
     let m = shape(16, 10, 0.3);
@@ -55,8 +56,9 @@ async fn excess_requests_get_503_at_once_and_accepted_ones_complete() {
             s => panic!("unexpected status {s}: {v}"),
         }
     }
-    // One running plus one queued at a time; the others are refused.
-    assert!(ok >= 2, "ok {ok}");
+    // At most one running plus one queued at a time (a request that arrives before the worker
+    // took the queued one is refused too); the others are refused.
+    assert!(ok >= 1, "ok {ok}");
     assert_eq!(ok + refused, 6);
     assert!(refused >= 1, "nothing refused");
     assert_eq!(slow.started.load(Ordering::SeqCst), ok, "every accepted one ran once");
@@ -66,6 +68,7 @@ async fn excess_requests_get_503_at_once_and_accepted_ones_complete() {
 async fn deadline_disconnect_and_job_cancel_free_the_worker() {
     let slow = SlowMatcher::new(Duration::from_secs(20));
     let state = ready_state(one_worker(), slow.clone()).await;
+    slow.arm();
     let base = serve(state.clone()).await;
     let client = reqwest::Client::new();
     let m = shape(16, 10, 0.3);

@@ -76,18 +76,25 @@ pub fn form(src: Vec<u8>, src_name: &str, tgt: Vec<u8>, tgt_name: &str) -> reqwe
         .part("target", part(tgt, tgt_name))
 }
 
-/// Sleeps `delay` in 5 ms steps checking the flag, then runs the placeholder. Counts how
-/// often it saw a cancellation.
+/// Once armed, sleeps `delay` in 5 ms steps checking the flag, then runs the placeholder.
+/// Counts runs and cancellations seen while armed (unarmed, e.g. for the self-test, it is the
+/// placeholder).
 pub struct SlowMatcher {
     pub delay: Duration,
+    pub armed: std::sync::atomic::AtomicBool,
     pub cancelled: AtomicUsize,
     pub started: AtomicUsize,
 }
 
 impl SlowMatcher {
+    pub fn arm(&self) {
+        self.armed.store(true, Ordering::SeqCst);
+    }
+
     pub fn new(delay: Duration) -> Arc<Self> {
         Arc::new(Self {
             delay,
+            armed: std::sync::atomic::AtomicBool::new(false),
             cancelled: AtomicUsize::new(0),
             started: AtomicUsize::new(0),
         })
@@ -105,6 +112,9 @@ impl Matcher for SlowMatcher {
         target: &PreparedShape,
         cancel: &CancelFlag,
     ) -> Result<MatchResult, MatchError> {
+        if !self.armed.load(Ordering::SeqCst) {
+            return WksNearestNeighbour.match_shapes(source, target, cancel);
+        }
         self.started.fetch_add(1, Ordering::SeqCst);
         let t = std::time::Instant::now();
         while t.elapsed() < self.delay {
