@@ -15,7 +15,10 @@ pub enum MatchError {
     #[error("invalid input: {0}")]
     InvalidInput(String),
     #[error("numerical failure in {stage}: {message}")]
-    Numerical { stage: &'static str, message: String },
+    Numerical {
+        stage: &'static str,
+        message: String,
+    },
 }
 
 /// A dense correspondence from `source` to `target`.

@@ -80,7 +80,10 @@ async fn every_request_form_gives_the_same_match() {
         .await
         .unwrap();
     assert_eq!(b["target_from_source"].as_array().unwrap(), &map);
-    assert!(close(&b["confidence"], &a["confidence"]), "confidences differ");
+    assert!(
+        close(&b["confidence"], &a["confidence"]),
+        "confidences differ"
+    );
     let fmap = b["fmap"].as_array().unwrap();
     assert_eq!(fmap.len(), 12);
     assert_eq!(fmap[0].as_array().unwrap().len(), 12);
@@ -97,7 +100,11 @@ async fn every_request_form_gives_the_same_match() {
             .send()
             .await
             .unwrap();
-        assert!(res.status() == 202 || res.status() == 200, "{}", res.status());
+        assert!(
+            res.status() == 202 || res.status() == 200,
+            "{}",
+            res.status()
+        );
         let v: Value = res.json().await.unwrap();
         let id = v["mesh_id"].as_str().unwrap().to_string();
         let done = wait_ready_mesh(&client, &base, &id).await;
@@ -158,7 +165,10 @@ async fn every_request_form_gives_the_same_match() {
     assert_eq!(job["status"], "succeeded", "{job}");
     assert!(job["created_at"].as_str().unwrap().ends_with('Z'));
     assert!(job["finished_at"].is_string());
-    assert_eq!(job["result"]["target_from_source"].as_array().unwrap(), &map);
+    assert_eq!(
+        job["result"]["target_from_source"].as_array().unwrap(),
+        &map
+    );
 
     // 5. Protobuf decodes to the same result as JSON.
     let bytes = client
@@ -186,8 +196,16 @@ async fn every_request_form_gives_the_same_match() {
         .iter()
         .map(|v| v.as_f64().unwrap())
         .collect();
-    assert_eq!(pb.confidence, c_conf, "protobuf and JSON of the same request");
-    assert!(json_conf.iter().zip(&pb.confidence).all(|(x, y)| (x - y).abs() < 1e-9));
+    assert_eq!(
+        pb.confidence, c_conf,
+        "protobuf and JSON of the same request"
+    );
+    assert!(
+        json_conf
+            .iter()
+            .zip(&pb.confidence)
+            .all(|(x, y)| (x - y).abs() < 1e-9)
+    );
     assert_eq!(pb.n_source as usize, n);
 
     // DELETE forgets the mesh.
@@ -246,10 +264,7 @@ async fn faust_pair_over_http_equals_the_library() {
         return;
     }
     let (sa, sb) = (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
-    let cfg = pdcmatch::server::ServerConfig {
-        k: 30,
-        ..config()
-    };
+    let cfg = pdcmatch::server::ServerConfig { k: 30, ..config() };
     let state = ready_state(cfg.clone(), placeholder()).await;
     let base = serve(state.clone()).await;
     let res = reqwest::Client::new()
@@ -277,6 +292,8 @@ async fn faust_pair_over_http_equals_the_library() {
     assert_eq!(http, direct.target_from_source);
     eprintln!(
         "FAUST pair over HTTP: prepare {:.0}+{:.0} ms, total {:.0} ms",
-        v["timings_ms"]["prepare_source"], v["timings_ms"]["prepare_target"], v["timings_ms"]["total"]
+        v["timings_ms"]["prepare_source"],
+        v["timings_ms"]["prepare_target"],
+        v["timings_ms"]["total"]
     );
 }

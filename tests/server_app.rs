@@ -14,11 +14,17 @@ async fn get(state: &AppState, uri: &str, headers: &[(&str, &str)]) -> axum::res
     for (k, v) in headers {
         req = req.header(*k, *v);
     }
-    app(state.clone()).oneshot(req.body(Body::empty()).unwrap()).await.unwrap()
+    app(state.clone())
+        .oneshot(req.body(Body::empty()).unwrap())
+        .await
+        .unwrap()
 }
 
 async fn body(res: axum::response::Response) -> Vec<u8> {
-    axum::body::to_bytes(res.into_body(), usize::MAX).await.unwrap().to_vec()
+    axum::body::to_bytes(res.into_body(), usize::MAX)
+        .await
+        .unwrap()
+        .to_vec()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -28,15 +34,24 @@ async fn readiness_follows_self_test_and_draining() {
         assert_eq!(get(&state, p, &[]).await.status(), StatusCode::OK);
     }
     for p in ["/health/ready", "/v2/health/ready"] {
-        assert_eq!(get(&state, p, &[]).await.status(), StatusCode::SERVICE_UNAVAILABLE);
+        assert_eq!(
+            get(&state, p, &[]).await.status(),
+            StatusCode::SERVICE_UNAVAILABLE
+        );
     }
     state.self_test().await.unwrap();
     for p in ["/health/ready", "/v2/health/ready"] {
         assert_eq!(get(&state, p, &[]).await.status(), StatusCode::OK);
     }
     state.begin_drain();
-    assert_eq!(get(&state, "/health/ready", &[]).await.status(), StatusCode::SERVICE_UNAVAILABLE);
-    assert_eq!(get(&state, "/health/live", &[]).await.status(), StatusCode::OK);
+    assert_eq!(
+        get(&state, "/health/ready", &[]).await.status(),
+        StatusCode::SERVICE_UNAVAILABLE
+    );
+    assert_eq!(
+        get(&state, "/health/live", &[]).await.status(),
+        StatusCode::OK
+    );
     // New work is refused while draining.
     let req = Request::post("/v1/match")
         .header("content-type", "application/json")
@@ -66,7 +81,12 @@ async fn request_ids_compression_metrics_and_openapi() {
     assert!(paths.len() >= 11);
     for (path, ops) in paths {
         let uri = path.replace("{id}", "0");
-        for method in ops.as_object().unwrap().keys().filter(|m| *m != "parameters") {
+        for method in ops
+            .as_object()
+            .unwrap()
+            .keys()
+            .filter(|m| *m != "parameters")
+        {
             let req = Request::builder()
                 .method(method.to_uppercase().as_str())
                 .uri(&uri)

@@ -19,7 +19,14 @@ async fn match_files(client: &reqwest::Client, base: &str, a: &[u8], b: &[u8]) -
 }
 
 async fn metrics(client: &reqwest::Client, base: &str) -> String {
-    client.get(format!("{base}/metrics")).send().await.unwrap().text().await.unwrap()
+    client
+        .get(format!("{base}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -28,7 +35,8 @@ async fn second_request_is_a_memory_hit_and_faster() {
     let base = serve(state).await;
     let client = reqwest::Client::new();
     let template = off(&shape(60, 24, 0.3));
-    let hits_before = support::metric_sum(&metrics(&client, &base).await, "pdcmatch_cache_hits_total");
+    let hits_before =
+        support::metric_sum(&metrics(&client, &base).await, "pdcmatch_cache_hits_total");
     let first = match_files(&client, &base, &off(&shape(40, 20, 0.5)), &template).await;
     let second = match_files(&client, &base, &off(&shape(40, 20, 0.7)), &template).await;
     assert_eq!(first["cache"]["target"], "computed");
@@ -40,7 +48,10 @@ async fn second_request_is_a_memory_hit_and_faster() {
     assert!(t2 * 10.0 < t1, "cached template took {t2} ms vs {t1} ms");
     let text = metrics(&client, &base).await;
     let hits_after = support::metric_sum(&text, "pdcmatch_cache_hits_total");
-    assert!(hits_after >= hits_before + 1.0, "{hits_before} -> {hits_after}");
+    assert!(
+        hits_after >= hits_before + 1.0,
+        "{hits_before} -> {hits_after}"
+    );
     assert!(support::metric_sum(&text, "pdcmatch_cache_bytes") > 0.0);
 }
 
@@ -48,7 +59,10 @@ async fn second_request_is_a_memory_hit_and_faster() {
 async fn disk_cache_survives_restart_and_recomputes_corrupt_entries() {
     let dir = std::env::temp_dir().join(format!("pdcm-cache-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let cfg = ServerConfig { cache_dir: Some(dir.clone()), ..config() };
+    let cfg = ServerConfig {
+        cache_dir: Some(dir.clone()),
+        ..config()
+    };
     let (a, b) = (off(&shape(30, 14, 0.3)), off(&shape(30, 14, 0.6)));
     let client = reqwest::Client::new();
 

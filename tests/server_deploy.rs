@@ -52,7 +52,13 @@ async fn manifests_point_at_real_routes_and_ports() {
     assert!(docker.contains("PDCMATCH_BIND=0.0.0.0:8080"));
     assert!(docker.contains("ENTRYPOINT [\"/usr/local/bin/pdcmatch\", \"serve\"]"));
     let hc = docker.lines().find(|l| l.contains("CMD curl")).unwrap();
-    let hc_path = hc.split("127.0.0.1:8080").nth(1).unwrap().split_whitespace().next().unwrap();
+    let hc_path = hc
+        .split("127.0.0.1:8080")
+        .nth(1)
+        .unwrap()
+        .split_whitespace()
+        .next()
+        .unwrap();
     routed(hc_path.to_string()).await;
 
     // Kubernetes Deployment: probes on the named port, which is the image's port.
@@ -70,16 +76,28 @@ async fn manifests_point_at_real_routes_and_ports() {
     assert!(c["resources"]["requests"]["cpu"].is_string());
     assert!(c["resources"]["limits"]["memory"].is_string());
     let labels = s(&dep, &["spec", "template", "metadata", "labels"]).clone();
-    let grace = s(&dep, &["spec", "template", "spec", "terminationGracePeriodSeconds"]);
-    assert!(grace.as_u64().unwrap() > 30, "grace must exceed the drain bound");
+    let grace = s(
+        &dep,
+        &["spec", "template", "spec", "terminationGracePeriodSeconds"],
+    );
+    assert!(
+        grace.as_u64().unwrap() > 30,
+        "grace must exceed the drain bound"
+    );
 
     let svc = yaml("deploy/k8s/service.yaml");
-    assert_eq!(s(&svc, &["spec", "ports", "0", "targetPort"]).as_str(), Some(port_name));
+    assert_eq!(
+        s(&svc, &["spec", "ports", "0", "targetPort"]).as_str(),
+        Some(port_name)
+    );
     assert_eq!(s(&svc, &["spec", "selector"]), &labels);
 
     let hpa = yaml("deploy/k8s/hpa.yaml");
     assert_eq!(hpa["kind"], Value::from("HorizontalPodAutoscaler"));
-    assert_eq!(s(&hpa, &["spec", "scaleTargetRef", "name"]), &dep["metadata"]["name"]);
+    assert_eq!(
+        s(&hpa, &["spec", "scaleTargetRef", "name"]),
+        &dep["metadata"]["name"]
+    );
 
     let pdb = yaml("deploy/k8s/pdb.yaml");
     assert_eq!(pdb["kind"], Value::from("PodDisruptionBudget"));
@@ -95,5 +113,8 @@ async fn manifests_point_at_real_routes_and_ports() {
     let prom = yaml("deploy/prometheus.yml");
     let job = &prom["scrape_configs"][0];
     routed(job["metrics_path"].as_str().unwrap().to_string()).await;
-    assert_eq!(job["static_configs"][0]["targets"][0].as_str(), Some("pdcmatch:8080"));
+    assert_eq!(
+        job["static_configs"][0]["targets"][0].as_str(),
+        Some("pdcmatch:8080")
+    );
 }

@@ -26,8 +26,7 @@ fn expected(name: &str, bytes: &[u8]) -> &'static str {
         max_faces: 20_000,
         max_bytes: 1 << 20,
     };
-    let e = read_mesh(bytes, Some(name), &limits)
-        .and_then(|(m, i)| validate(m, &i).map(|_| ()));
+    let e = read_mesh(bytes, Some(name), &limits).and_then(|(m, i)| validate(m, &i).map(|_| ()));
     match e {
         Err(e) => AppError::from(e).code,
         Ok(()) => "ok",
@@ -64,7 +63,10 @@ async fn bad_inputs_get_the_right_problem_and_the_server_keeps_serving() {
 
     // Every malformed mesh of the geometry tests, as the source part.
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/corpus/malformed");
-    let mut files: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
+    let mut files: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
     files.sort();
     assert!(files.len() > 20);
     let mut seen = std::collections::BTreeMap::new();

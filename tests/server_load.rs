@@ -45,7 +45,10 @@ async fn excess_requests_get_503_at_once_and_accepted_ones_complete() {
         match status {
             200 => {
                 ok += 1;
-                assert_eq!(v["target_from_source"].as_array().unwrap().len(), m.n_vertices());
+                assert_eq!(
+                    v["target_from_source"].as_array().unwrap().len(),
+                    m.n_vertices()
+                );
             }
             503 => {
                 refused += 1;
@@ -61,7 +64,11 @@ async fn excess_requests_get_503_at_once_and_accepted_ones_complete() {
     assert!(ok >= 1, "ok {ok}");
     assert_eq!(ok + refused, 6);
     assert!(refused >= 1, "nothing refused");
-    assert_eq!(slow.started.load(Ordering::SeqCst), ok, "every accepted one ran once");
+    assert_eq!(
+        slow.started.load(Ordering::SeqCst),
+        ok,
+        "every accepted one ran once"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -74,9 +81,15 @@ async fn deadline_disconnect_and_job_cancel_free_the_worker() {
     let m = shape(16, 10, 0.3);
 
     // 1. Deadline: 504 at about the deadline, and the worker is free right after.
-    let body = json!({"source": json_mesh(&m), "target": json_mesh(&m), "options": {"deadline_ms": 300}});
+    let body =
+        json!({"source": json_mesh(&m), "target": json_mesh(&m), "options": {"deadline_ms": 300}});
     let t = Instant::now();
-    let res = client.post(format!("{base}/v1/match")).json(&body).send().await.unwrap();
+    let res = client
+        .post(format!("{base}/v1/match"))
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(res.status(), 504);
     let v: Value = res.json().await.unwrap();
     assert_eq!(v["code"], "deadline_exceeded");
@@ -86,17 +99,51 @@ async fn deadline_disconnect_and_job_cancel_free_the_worker() {
 
     // 2. Client disconnect: the dropped request cancels its work.
     let body = json!({"source": json_mesh(&m), "target": json_mesh(&m)});
-    let quick = reqwest::Client::builder().timeout(Duration::from_millis(300)).build().unwrap();
-    assert!(quick.post(format!("{base}/v1/match")).json(&body).send().await.is_err());
-    assert!(eventually(Duration::from_secs(2), || slow.cancelled.load(Ordering::SeqCst) == 2).await);
+    let quick = reqwest::Client::builder()
+        .timeout(Duration::from_millis(300))
+        .build()
+        .unwrap();
+    assert!(
+        quick
+            .post(format!("{base}/v1/match"))
+            .json(&body)
+            .send()
+            .await
+            .is_err()
+    );
+    assert!(
+        eventually(Duration::from_secs(2), || slow
+            .cancelled
+            .load(Ordering::SeqCst)
+            == 2)
+        .await
+    );
     assert!(eventually(Duration::from_secs(1), || state.pool.busy() == 0).await);
 
     // 3. DELETE on a running job cancels it.
-    let res = client.post(format!("{base}/v1/jobs")).json(&body).send().await.unwrap();
+    let res = client
+        .post(format!("{base}/v1/jobs"))
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(res.status(), 202);
     let loc = res.headers()["location"].to_str().unwrap().to_string();
-    assert!(eventually(Duration::from_secs(5), || slow.started.load(Ordering::SeqCst) == 3).await);
-    let v: Value = client.get(format!("{base}{loc}")).send().await.unwrap().json().await.unwrap();
+    assert!(
+        eventually(Duration::from_secs(5), || slow
+            .started
+            .load(Ordering::SeqCst)
+            == 3)
+        .await
+    );
+    let v: Value = client
+        .get(format!("{base}{loc}"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(v["status"], "running", "{v}");
     assert_eq!(v["stage"], "match");
     assert!(v["started_at"].is_string());
@@ -104,7 +151,14 @@ async fn deadline_disconnect_and_job_cancel_free_the_worker() {
     assert_eq!(res.status(), 200);
     let mut last = Value::Null;
     for _ in 0..200 {
-        last = client.get(format!("{base}{loc}")).send().await.unwrap().json().await.unwrap();
+        last = client
+            .get(format!("{base}{loc}"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
         if last["status"] == "cancelled" {
             break;
         }

@@ -91,7 +91,10 @@ impl DiskCache {
         let tensors = [
             ("evals", TensorView::new(Dtype::F64, vec![k], &evals)?),
             ("evecs", TensorView::new(Dtype::F64, vec![n, k], &evecs)?),
-            ("residuals", TensorView::new(Dtype::F64, vec![k], &residuals)?),
+            (
+                "residuals",
+                TensorView::new(Dtype::F64, vec![k], &residuals)?,
+            ),
         ];
         let data = safetensors::serialize(tensors, Some(meta))?;
         let tmp = self.dir.join(format!(
@@ -166,8 +169,9 @@ fn rebuild(
     let mut timings = Timings::new();
     let (m, report) = timings.time("validate", || validate(mesh.mesh.clone(), &mesh.info))?;
     let (m, normalization) = timings.time("normalize", || try_normalize(&m))?;
-    let (laplacian, mass) =
-        timings.time("operators", || cotan_laplacian(&m).map(|l| (l, lumped_mass(&m))))?;
+    let (laplacian, mass) = timings.time("operators", || {
+        cotan_laplacian(&m).map(|l| (l, lumped_mass(&m)))
+    })?;
     let (n, k) = (evecs.nrows(), evecs.ncols());
     let evecs_t_mass = Mat::from_fn(k, n, |c, g| evecs[(g, c)] * mass[g]);
     let basis = Eigenbasis {
@@ -228,13 +232,8 @@ mod tests {
         params.eigen.k = 12;
         params.k_descriptor = 12;
         let key = shape_key(&mesh.mesh, &params);
-        let fresh = prepare_mesh(
-            mesh.mesh.clone(),
-            &mesh.info,
-            &params,
-            &CancelFlag::new(),
-        )
-        .unwrap();
+        let fresh =
+            prepare_mesh(mesh.mesh.clone(), &mesh.info, &params, &CancelFlag::new()).unwrap();
         assert!(disk.load(&key, &mesh, &params).is_none());
         disk.store(&key, &fresh);
         let back = disk.load(&key, &mesh, &params).expect("entry loads");

@@ -167,9 +167,11 @@ impl From<SpectralError> for AppError {
             SpectralError::Cancelled => Self::cancelled(detail),
             // A singular or non-converging operator comes from the mesh (disconnected slivers,
             // near-duplicate vertices), so it is reported as unprocessable input.
-            SpectralError::Factorization(_) | SpectralError::NotConverged { .. } => {
-                Self::new(StatusCode::UNPROCESSABLE_ENTITY, "numerical_failure", detail)
-            }
+            SpectralError::Factorization(_) | SpectralError::NotConverged { .. } => Self::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "numerical_failure",
+                detail,
+            ),
             SpectralError::TooFewVertices { .. } | SpectralError::InvalidInput(_) => {
                 Self::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_mesh", detail)
             }
@@ -194,9 +196,11 @@ impl From<MatchError> for AppError {
             MatchError::InvalidInput(_) => {
                 Self::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_input", detail)
             }
-            MatchError::Numerical { .. } => {
-                Self::new(StatusCode::UNPROCESSABLE_ENTITY, "numerical_failure", detail)
-            }
+            MatchError::Numerical { .. } => Self::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "numerical_failure",
+                detail,
+            ),
         }
     }
 }
@@ -208,7 +212,10 @@ mod tests {
     #[test]
     fn mesh_errors_are_client_errors_except_io() {
         let cases = [
-            (MeshError::UnsupportedFormat("x".into()), "unsupported_format"),
+            (
+                MeshError::UnsupportedFormat("x".into()),
+                "unsupported_format",
+            ),
             (MeshError::Empty, "invalid_mesh"),
             (
                 MeshError::LimitExceeded {

@@ -126,7 +126,8 @@ pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, App
 /// multi-threaded runtime go through `block_in_place`, so other tasks move off this thread.
 pub fn cpu_inline<T>(bytes: usize, f: impl FnOnce() -> T) -> T {
     use tokio::runtime::{Handle, RuntimeFlavor};
-    let multi = Handle::try_current().is_ok_and(|h| h.runtime_flavor() == RuntimeFlavor::MultiThread);
+    let multi =
+        Handle::try_current().is_ok_and(|h| h.runtime_flavor() == RuntimeFlavor::MultiThread);
     if bytes > (256 << 10) && multi {
         tokio::task::block_in_place(f)
     } else {
@@ -181,7 +182,10 @@ pub async fn match_request(req: Request) -> Result<MatchRequest, AppError> {
                 options: j.options,
             })
         }
-        other => Err(unsupported(other, "multipart/form-data or application/json")),
+        other => Err(unsupported(
+            other,
+            "multipart/form-data or application/json",
+        )),
     }
 }
 

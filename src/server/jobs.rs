@@ -242,11 +242,7 @@ impl JobStore {
 
     /// Drops the oldest finished jobs beyond the bound (unfinished ones are never dropped).
     fn evict(&self, jobs: &mut Jobs) {
-        let finished = jobs
-            .by_id
-            .values()
-            .filter(|j| j.state().is_final())
-            .count();
+        let finished = jobs.by_id.values().filter(|j| j.state().is_final()).count();
         let mut excess = finished.saturating_sub(self.max_finished);
         let mut i = 0;
         while excess > 0 && i < jobs.order.len() {

@@ -81,7 +81,11 @@ impl Matcher for WksNearestNeighbour {
                     0.0
                 };
                 map.push(arg as u32);
-                confidence.push(if c.is_finite() { c.clamp(0.0, 1.0) } else { 0.0 });
+                confidence.push(if c.is_finite() {
+                    c.clamp(0.0, 1.0)
+                } else {
+                    0.0
+                });
             }
         }
         timings.add("p2p", started.elapsed().as_secs_f64() * 1e3);

@@ -137,7 +137,9 @@ impl WorkerPool {
         let flag = cancel.clone();
         self.submit(Box::new(move || {
             let out = if flag.is_cancelled() {
-                Err(AppError::cancelled("cancelled before a worker picked it up"))
+                Err(AppError::cancelled(
+                    "cancelled before a worker picked it up",
+                ))
             } else {
                 work(&flag)
             };

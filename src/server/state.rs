@@ -48,16 +48,13 @@ impl AppState {
     /// Builds the state and starts the workers. Not ready until [`AppState::self_test`] passes.
     pub fn new(config: ServerConfig, matcher: Arc<dyn Matcher>) -> anyhow::Result<Self> {
         let disk = match &config.cache_dir {
-            Some(dir) => Some(DiskCache::open(dir).map_err(|e| {
-                anyhow::anyhow!("cache dir {}: {e}", dir.display())
-            })?),
+            Some(dir) => Some(
+                DiskCache::open(dir)
+                    .map_err(|e| anyhow::anyhow!("cache dir {}: {e}", dir.display()))?,
+            ),
             None => None,
         };
-        let pool = WorkerPool::new(
-            config.workers,
-            config.threads_per_worker,
-            config.queue_size,
-        );
+        let pool = WorkerPool::new(config.workers, config.threads_per_worker, config.queue_size);
         Ok(Self(Arc::new(Inner {
             cache: ShapeCache::new(config.cache_bytes, disk),
             meshes: MeshStore::new(config.max_meshes),
@@ -116,7 +113,9 @@ impl AppState {
             })
             .await?;
         if res.n_source != 288 || res.target_from_source.as_ref().map(Vec::len) != Some(288) {
-            return Err(AppError::internal("self-test produced a wrong-sized result"));
+            return Err(AppError::internal(
+                "self-test produced a wrong-sized result",
+            ));
         }
         self.ready.store(true, Ordering::Relaxed);
         tracing::info!(method = %res.method, ms = res.timings_ms.get("total"), "self-test passed; ready");

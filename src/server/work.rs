@@ -216,8 +216,7 @@ fn check_result(
             .iter()
             .all(|&j| (j as usize) < n_target)
         && r.confidence.iter().all(|c| c.is_finite())
-        && r
-            .deformed_source
+        && r.deformed_source
             .as_ref()
             .is_none_or(|d| d.len() == n_source);
     if ok {

@@ -70,7 +70,12 @@ pub fn part(bytes: Vec<u8>, name: &str) -> reqwest::multipart::Part {
     reqwest::multipart::Part::bytes(bytes).file_name(name.to_string())
 }
 
-pub fn form(src: Vec<u8>, src_name: &str, tgt: Vec<u8>, tgt_name: &str) -> reqwest::multipart::Form {
+pub fn form(
+    src: Vec<u8>,
+    src_name: &str,
+    tgt: Vec<u8>,
+    tgt_name: &str,
+) -> reqwest::multipart::Form {
     reqwest::multipart::Form::new()
         .part("source", part(src, src_name))
         .part("target", part(tgt, tgt_name))
