@@ -16,6 +16,7 @@ pub mod mesh;
 pub mod pdc;
 pub mod pipeline;
 pub mod prepare;
+pub mod server;
 pub mod shapes;
 pub mod spectral;
 pub mod timing;

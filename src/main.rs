@@ -29,6 +29,8 @@ enum Command {
     Eval(cli::eval::EvalArgs),
     /// Benchmarks against the reference figures in ../shared/reference.
     Bench(cli::bench::BenchArgs),
+    /// Run the HTTP matching service.
+    Serve(pdcmatch::server::ServeArgs),
 }
 
 #[derive(Args)]
@@ -53,6 +55,7 @@ fn main() -> ExitCode {
         Command::Match(a) => cli::matching::run(&a),
         Command::Eval(a) => cli::eval::run(&a),
         Command::Bench(a) => cli::bench::run(&a),
+        Command::Serve(a) => cli::serve::run(&a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -3,4 +3,5 @@
 pub mod bench;
 pub mod eval;
 pub mod matching;
+pub mod serve;
 pub mod spectrum;
