@@ -57,7 +57,9 @@ pub trait Matcher: Send + Sync {
 }
 
 /// The matching methods a caller can pick by name.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Method {
     /// Weight-free: WKS, oriented functional map, ZoomOut, PDC refinement.

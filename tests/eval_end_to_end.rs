@@ -52,7 +52,7 @@ impl Matcher for IndexMatcher {
         Ok(MatchResult {
             target_from_source: map,
             confidence: conf,
-            fmap_target_from_source: faer::Mat::zeros(0, 0),
+            fmap_source_from_target: faer::Mat::zeros(0, 0),
             deformed_source: None,
             timings,
             method: "index".into(),
@@ -77,7 +77,7 @@ impl Matcher for ConstantMatcher {
         Ok(MatchResult {
             target_from_source: vec![0; source.n_vertices() + self.0],
             confidence: Vec::new(),
-            fmap_target_from_source: faer::Mat::zeros(0, 0),
+            fmap_source_from_target: faer::Mat::zeros(0, 0),
             deformed_source: None,
             timings: Timings::new(),
             method: "constant".into(),

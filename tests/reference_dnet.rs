@@ -263,6 +263,7 @@ fn smal_xyz_model_runs_on_xyz_inputs() {
 }
 
 #[test]
+#[ignore = "benchmark: run with --ignored on an idle machine"]
 fn forward_timing_5k_vertices() {
     let Some(shared) = shared_dir("forward_timing_5k_vertices") else {
         return;

@@ -39,7 +39,7 @@ async fn wait_ready_mesh(client: &reqwest::Client, base: &str, id: &str) -> Valu
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_request_form_gives_the_same_match() {
-    let state = ready_state(config(), placeholder()).await;
+    let state = ready_state(config(), default_method()).await;
     let base = serve(state).await;
     let client = reqwest::Client::new();
     let (src, tgt) = (shape(30, 14, 0.3), shape(28, 15, 0.6));
@@ -225,7 +225,7 @@ async fn every_request_form_gives_the_same_match() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn idempotency_key_returns_the_same_job_and_refuses_a_different_body() {
-    let state = ready_state(config(), placeholder()).await;
+    let state = ready_state(config(), default_method()).await;
     let base = serve(state).await;
     let client = reqwest::Client::new();
     let (src, tgt) = (shape(20, 10, 0.3), shape(20, 10, 0.5));
@@ -265,7 +265,7 @@ async fn faust_pair_over_http_equals_the_library() {
     }
     let (sa, sb) = (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
     let cfg = pdcmatch::server::ServerConfig { k: 30, ..config() };
-    let state = ready_state(cfg.clone(), placeholder()).await;
+    let state = ready_state(cfg.clone(), default_method()).await;
     let base = serve(state.clone()).await;
     let res = reqwest::Client::new()
         .post(format!("{base}/v1/match"))
@@ -279,8 +279,8 @@ async fn faust_pair_over_http_equals_the_library() {
     let flag = pdcmatch::CancelFlag::new();
     let pa = pdcmatch::prepare::prepare_bytes(&sa, Some("a.off"), &params, &flag).unwrap();
     let pb = pdcmatch::prepare::prepare_bytes(&sb, Some("b.off"), &params, &flag).unwrap();
-    use pdcmatch::pipeline::Matcher;
-    let direct = pdcmatch::server::placeholder::WksNearestNeighbour
+    let direct = pdcmatch::server::matcher_by_name("axiomatic")
+        .unwrap()
         .match_shapes(&pa, &pb, &flag)
         .unwrap();
     let http: Vec<u32> = v["target_from_source"]

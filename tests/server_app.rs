@@ -29,7 +29,7 @@ async fn body(res: axum::response::Response) -> Vec<u8> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn readiness_follows_self_test_and_draining() {
-    let state = AppState::new(config(), placeholder()).unwrap();
+    let state = AppState::new(config(), default_method()).unwrap();
     for p in ["/health/live", "/v2/health/live"] {
         assert_eq!(get(&state, p, &[]).await.status(), StatusCode::OK);
     }
@@ -64,7 +64,7 @@ async fn readiness_follows_self_test_and_draining() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn request_ids_compression_metrics_and_openapi() {
-    let state = ready_state(config(), placeholder()).await;
+    let state = ready_state(config(), default_method()).await;
     // x-request-id: echoed when given, generated otherwise.
     let res = get(&state, "/health/live", &[("x-request-id", "abc-42")]).await;
     assert_eq!(res.headers()["x-request-id"], "abc-42");

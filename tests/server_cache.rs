@@ -31,7 +31,7 @@ async fn metrics(client: &reqwest::Client, base: &str) -> String {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn second_request_is_a_memory_hit_and_faster() {
-    let state = ready_state(ServerConfig { k: 30, ..config() }, placeholder()).await;
+    let state = ready_state(ServerConfig { k: 30, ..config() }, default_method()).await;
     let base = serve(state).await;
     let client = reqwest::Client::new();
     let template = off(&shape(60, 24, 0.3));
@@ -66,7 +66,7 @@ async fn disk_cache_survives_restart_and_recomputes_corrupt_entries() {
     let (a, b) = (off(&shape(30, 14, 0.3)), off(&shape(30, 14, 0.6)));
     let client = reqwest::Client::new();
 
-    let base = serve(ready_state(cfg.clone(), placeholder()).await).await;
+    let base = serve(ready_state(cfg.clone(), default_method()).await).await;
     let first = match_files(&client, &base, &a, &b).await;
     assert_eq!(first["cache"]["source"], "computed");
     let entries: Vec<_> = std::fs::read_dir(&dir)
@@ -79,7 +79,7 @@ async fn disk_cache_survives_restart_and_recomputes_corrupt_entries() {
     assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 4);
 
     // "Restart": a fresh state (empty memory cache) over the same directory.
-    let base2 = serve(ready_state(cfg.clone(), placeholder()).await).await;
+    let base2 = serve(ready_state(cfg.clone(), default_method()).await).await;
     let second = match_files(&client, &base2, &a, &b).await;
     assert_eq!(second["cache"]["source"], "disk");
     assert_eq!(second["cache"]["target"], "disk");
@@ -92,7 +92,7 @@ async fn disk_cache_survives_restart_and_recomputes_corrupt_entries() {
         bytes[n - 20] ^= 0xff;
         std::fs::write(p, &bytes).unwrap();
     }
-    let base3 = serve(ready_state(cfg, placeholder()).await).await;
+    let base3 = serve(ready_state(cfg, default_method()).await).await;
     let third = match_files(&client, &base3, &a, &b).await;
     assert_eq!(third["cache"]["source"], "computed");
     assert_eq!(third["target_from_source"], first["target_from_source"]);

@@ -30,7 +30,7 @@ fn s<'a>(v: &'a Value, path: &[&str]) -> &'a Value {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn manifests_point_at_real_routes_and_ports() {
-    let state = ready_state(config(), placeholder()).await;
+    let state = ready_state(config(), default_method()).await;
     let routed = |path: String| {
         let state = state.clone();
         async move {

@@ -40,7 +40,7 @@ async fn bad_inputs_get_the_right_problem_and_the_server_keeps_serving() {
         max_vertices: 5_000,
         ..config()
     };
-    let state = ready_state(cfg, placeholder()).await;
+    let state = ready_state(cfg, default_method()).await;
     let base = serve(state).await;
     let client = reqwest::Client::new();
     let good = shape(16, 10, 0.3);
@@ -174,8 +174,17 @@ async fn bad_inputs_get_the_right_problem_and_the_server_keeps_serving() {
         ),
     ];
     for (i, (req, status, code)) in cases.into_iter().enumerate() {
-        let (s, c) = problem(req.send().await.unwrap()).await;
-        assert_eq!((s, c.as_str()), (status, code), "case {i}");
+        match req.send().await {
+            Ok(res) => {
+                let (s, c) = problem(res).await;
+                assert_eq!((s, c.as_str()), (status, code), "case {i}");
+            }
+            // The server answers an oversized body with 413 and closes the connection; a client
+            // still writing the body can see the reset before it reads the answer (a transport
+            // race, not a server failure: `valid()` below proves the server kept serving).
+            Err(e) if code == "payload_too_large" => eprintln!("case {i}: connection reset ({e})"),
+            Err(e) => panic!("case {i}: {e}"),
+        }
     }
     valid().await;
 }

@@ -92,13 +92,22 @@ pub fn reduced_operators(
     let phi = shape.basis.evecs.as_ref().subcols(0, k);
     let phi_t_m = shape.basis.evecs_t_mass.as_ref().subrows(0, k);
     let grads = shape.gradients.as_ref().ok_or_else(|| {
-        MatchError::InvalidInput("the oriented fmap needs gradient operators (prepare with gradients)".into())
+        MatchError::InvalidInput(
+            "the oriented fmap needs gradient operators (prepare with gradients)".into(),
+        )
     })?;
     let stride = params.descriptor_stride.max(1);
     let descr_cols: Vec<usize> = (0..shape.wks.ncols()).step_by(stride).collect();
     let descr = Mat::<f64>::from_fn(n, descr_cols.len(), |r, c| shape.wks[(r, descr_cols[c])]);
     let mut spectral_descr = Mat::<f64>::zeros(k, descr.ncols());
-    matmul(spectral_descr.as_mut(), Accum::Replace, phi_t_m, descr.as_ref(), 1.0, Par::Seq);
+    matmul(
+        spectral_descr.as_mut(),
+        Accum::Replace,
+        phi_t_m,
+        descr.as_ref(),
+        1.0,
+        Par::Seq,
+    );
 
     // Gradients of the basis functions and of the descriptors, per vertex in its frame.
     let gx_phi = csr_times(&grads.grad_x, phi);
@@ -117,7 +126,14 @@ pub fn reduced_operators(
             }
         }
         let mut x = Mat::<f64>::zeros(k, k);
-        matmul(x.as_mut(), Accum::Replace, phi_t_m, scaled.as_ref(), 1.0, Par::Seq);
+        matmul(
+            x.as_mut(),
+            Accum::Replace,
+            phi_t_m,
+            scaled.as_ref(),
+            1.0,
+            Par::Seq,
+        );
         multiplication.push(x);
         // O_f = Phi^+ (<J grad f, grad phi>), J grad f = (-gy, gx) in the frame (b_x, b_y).
         for c in 0..k {
@@ -126,7 +142,14 @@ pub fn reduced_operators(
             }
         }
         let mut o = Mat::<f64>::zeros(k, k);
-        matmul(o.as_mut(), Accum::Replace, phi_t_m, scaled.as_ref(), 1.0, Par::Seq);
+        matmul(
+            o.as_mut(),
+            Accum::Replace,
+            phi_t_m,
+            scaled.as_ref(),
+            1.0,
+            Par::Seq,
+        );
         orientation.push(o);
     }
     Ok(ReducedOperators {
@@ -137,7 +160,9 @@ pub fn reduced_operators(
 }
 
 fn fro2(m: MatRef<'_, f64>) -> f64 {
-    m.col_iter().map(|c| c.iter().map(|v| v * v).sum::<f64>()).sum()
+    m.col_iter()
+        .map(|c| c.iter().map(|v| v * v).sum::<f64>())
+        .sum()
 }
 
 /// Adds `w * (X X^T (x) I - X (x) Y - X^T (x) Y^T + I (x) Y^T Y)`, the normal matrix of
@@ -184,10 +209,18 @@ fn effective_p(a: MatRef<'_, f64>) -> f64 {
     if fro > 0.0 { tr * tr / fro } else { 1.0 }
 }
 
-fn canonical_taus(source: &ReducedOperators, target: &ReducedOperators, ks: usize, kt: usize) -> Taus {
+fn canonical_taus(
+    source: &ReducedOperators,
+    target: &ReducedOperators,
+    ks: usize,
+    kt: usize,
+) -> Taus {
     let m = ks.min(kt) as f64;
     let (k1, k2) = (ks as f64, kt as f64);
-    let p_eff = (0.5 * (effective_p(source.spectral_descr.as_ref()) + effective_p(target.spectral_descr.as_ref()))).max(1e-12);
+    let p_eff = (0.5
+        * (effective_p(source.spectral_descr.as_ref())
+            + effective_p(target.spectral_descr.as_ref())))
+    .max(1e-12);
     let guard = |v: f64| if v > 0.0 && v.is_finite() { v } else { 1.0 };
     let a = source.spectral_descr.as_ref();
     let descr = guard(m * fro2(a.subrows(1, a.nrows().saturating_sub(1))) / k1 / p_eff);
@@ -228,7 +261,10 @@ pub fn oriented_fmap(
     let mut rhs = vec![0.0; dim];
 
     // Descriptor preservation: (A A^T (x) I) vec(C) = vec(B A^T).
-    let (a, b) = (source.spectral_descr.as_ref(), target.spectral_descr.as_ref());
+    let (a, b) = (
+        source.spectral_descr.as_ref(),
+        target.spectral_descr.as_ref(),
+    );
     let taus = canonical_taus(source, target, ks, kt);
     let w_d = params.w_descr / taus.descr;
     let aat = a * a.transpose();
@@ -246,7 +282,9 @@ pub fn oriented_fmap(
 
     // Spectral regularizer on the entries.
     let mask = resolvent_mask(&evals_source[..ks], &evals_target[..kt], params.mask_gamma);
-    let mask_sum: f64 = (0..ks).map(|j| (0..kt).map(|i| mask[(i, j)]).sum::<f64>()).sum();
+    let mask_sum: f64 = (0..ks)
+        .map(|j| (0..kt).map(|i| mask[(i, j)]).sum::<f64>())
+        .sum();
     let tau_mask = (ks.min(kt) as f64 * mask_sum / dim as f64).max(f64::MIN_POSITIVE);
     let w_m = params.w_mask / tau_mask;
     for j in 0..ks {
@@ -256,8 +294,18 @@ pub fn oriented_fmap(
     }
 
     for (ops_s, ops_t, weight, tau) in [
-        (&source.multiplication, &target.multiplication, params.w_comm, taus.comm),
-        (&source.orientation, &target.orientation, params.w_orient, taus.orient),
+        (
+            &source.multiplication,
+            &target.multiplication,
+            params.w_comm,
+            taus.comm,
+        ),
+        (
+            &source.orientation,
+            &target.orientation,
+            params.w_orient,
+            taus.orient,
+        ),
     ] {
         if weight == 0.0 {
             continue;
@@ -286,7 +334,9 @@ mod tests {
     use super::*;
 
     fn pseudo_random(r: usize, c: usize, seed: usize) -> Mat<f64> {
-        Mat::from_fn(r, c, |i, j| (((i * 7919 + j * 104729 + seed * 13) % 1000) as f64) / 500.0 - 1.0)
+        Mat::from_fn(r, c, |i, j| {
+            (((i * 7919 + j * 104729 + seed * 13) % 1000) as f64) / 500.0 - 1.0
+        })
     }
 
     #[test]

@@ -82,10 +82,19 @@ impl Matcher for AxiomaticMatcher {
 
         // 1. Oriented fmap at small k, pulling target functions back to the source.
         let (ops_s, ops_t) = timings.time("fmap_operators", || {
-            Ok::<_, MatchError>((reduced_operators(source, &p.fmap)?, reduced_operators(target, &p.fmap)?))
+            Ok::<_, MatchError>((
+                reduced_operators(source, &p.fmap)?,
+                reduced_operators(target, &p.fmap)?,
+            ))
         })?;
         let fmap0 = timings.time("fmap_solve", || {
-            oriented_fmap(&ops_t, &ops_s, &target.basis.evals, &source.basis.evals, &p.fmap)
+            oriented_fmap(
+                &ops_t,
+                &ops_s,
+                &target.basis.evals,
+                &source.basis.evals,
+                &p.fmap,
+            )
         })?;
         if cancel.is_cancelled() {
             return Err(MatchError::Cancelled);
@@ -111,7 +120,10 @@ impl Matcher for AxiomaticMatcher {
         });
         let zo = zo.map_err(|e| match e {
             crate::fmap::FmapError::Cancelled => MatchError::Cancelled,
-            other => MatchError::Numerical { stage: "zoomout", message: other.to_string() },
+            other => MatchError::Numerical {
+                stage: "zoomout",
+                message: other.to_string(),
+            },
         })?;
 
         // 3. PDC refinement (0 rounds = confidences only).
@@ -121,7 +133,14 @@ impl Matcher for AxiomaticMatcher {
         }
         let refined = timings
             .time("pdc_refine", || {
-                pdc_refine(source, target, &zo.source_from_target, &refine_params, par, cancel)
+                pdc_refine(
+                    source,
+                    target,
+                    &zo.source_from_target,
+                    &refine_params,
+                    par,
+                    cancel,
+                )
             })
             .map_err(|e| match e {
                 crate::pdc::PdcError::Cancelled => MatchError::Cancelled,

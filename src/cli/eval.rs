@@ -43,7 +43,11 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 0, env = "PDCMATCH_THREADS")]
     threads: usize,
     /// Where Dijkstra distance rows are cached between runs.
-    #[arg(long, default_value = "target/pdcmatch-cache/geodesics", env = "PDCMATCH_GEODESIC_CACHE")]
+    #[arg(
+        long,
+        default_value = "target/pdcmatch-cache/geodesics",
+        env = "PDCMATCH_GEODESIC_CACHE"
+    )]
     cache_dir: PathBuf,
     /// Write the full JSON report here.
     #[arg(long)]
@@ -55,7 +59,8 @@ pub struct EvalArgs {
 
 pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let dir = args.data.join(&args.set);
-    let set = BenchmarkSet::open(&dir, Some(&args.set)).with_context(|| format!("opening {}", dir.display()))?;
+    let set = BenchmarkSet::open(&dir, Some(&args.set))
+        .with_context(|| format!("opening {}", dir.display()))?;
     let split = match args.split {
         SplitArg::Train => Split::Train,
         SplitArg::Test => Split::Test,
@@ -67,14 +72,26 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let matcher = matcher_for(args.method, !args.no_refine, args.threads);
     let cache = DistanceCache::new(Some(args.cache_dir.clone()));
     let progress = std::io::stderr().is_terminal();
-    let report = run_evaluation(&set, split, args.limit, matcher.as_ref(), &params, &cache, progress, &CancelFlag::new())?;
+    let report = run_evaluation(
+        &set,
+        split,
+        args.limit,
+        matcher.as_ref(),
+        &params,
+        &cache,
+        progress,
+        &CancelFlag::new(),
+    )?;
     if let Some(path) = &args.report {
         std::fs::write(path, serde_json::to_string_pretty(&report)?)
             .with_context(|| format!("writing {}", path.display()))?;
     }
     if let Some(path) = &args.plot {
         let label = format!("{} ({})", report.method, args.set);
-        write_pck_plot(path, &[(label.as_str(), &report.pck_thresholds, &report.pck)])?;
+        write_pck_plot(
+            path,
+            &[(label.as_str(), &report.pck_thresholds, &report.pck)],
+        )?;
     }
     println!(
         "{} {:?}: {} pairs, mean geodesic error x100 {:.3} (non-self {}), AUC {:.4}, confidence AUROC {}, {:.3} s/pair",
@@ -82,9 +99,13 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         split,
         report.n_pairs,
         report.mean_geodesic_error,
-        report.mean_geodesic_error_non_self.map_or("-".into(), |v| format!("{v:.3}")),
+        report
+            .mean_geodesic_error_non_self
+            .map_or("-".into(), |v| format!("{v:.3}")),
         report.auc,
-        report.confidence_auroc.map_or("-".into(), |v| format!("{v:.3}")),
+        report
+            .confidence_auroc
+            .map_or("-".into(), |v| format!("{v:.3}")),
         report.seconds_per_pair
     );
     Ok(())

@@ -65,7 +65,9 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
     let json = result_json(&source, &target, &result, args.full);
     let text = serde_json::to_string(&json)?;
     match &args.out {
-        Some(path) => std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?,
+        Some(path) => {
+            std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?
+        }
         None => println!("{text}"),
     }
     if let Some(dir) = &args.export_colors {
@@ -103,14 +105,17 @@ pub fn result_json(
     });
     if full {
         let c = &result.fmap_source_from_target;
-        v["fmap_source_from_target"] = serde_json::json!((0..c.nrows())
-            .map(|r| (0..c.ncols()).map(|q| c[(r, q)]).collect::<Vec<f64>>())
-            .collect::<Vec<_>>());
+        v["fmap_source_from_target"] = serde_json::json!(
+            (0..c.nrows())
+                .map(|r| (0..c.ncols()).map(|q| c[(r, q)]).collect::<Vec<f64>>())
+                .collect::<Vec<_>>()
+        );
         // In the caller's target units.
-        v["deformed_source"] = serde_json::json!(result.deformed_source.as_ref().map(|d| d
-            .iter()
-            .map(|&p| target.normalization.to_caller(p))
-            .collect::<Vec<[f64; 3]>>()));
+        v["deformed_source"] = serde_json::json!(result.deformed_source.as_ref().map(|d| {
+            d.iter()
+                .map(|&p| target.normalization.to_caller(p))
+                .collect::<Vec<[f64; 3]>>()
+        }));
     }
     v
 }
@@ -175,7 +180,12 @@ pub fn export_colors(
     let src_u8: Vec<[u8; 3]> = src.into_iter().map(to_u8).collect();
     let write = |name: &str, shape: &PreparedShape, colours: &[[u8; 3]]| -> anyhow::Result<()> {
         let caller = TriMesh::new(
-            shape.mesh.positions.iter().map(|&p| shape.normalization.to_caller(p)).collect(),
+            shape
+                .mesh
+                .positions
+                .iter()
+                .map(|&p| shape.normalization.to_caller(p))
+                .collect(),
             shape.mesh.faces.clone(),
         );
         let bytes = write_ply(&caller, PlyEncoding::BinaryLe, Some(colours))?;

@@ -14,9 +14,9 @@
 
 use faer::{Mat, MatRef, Par};
 
-use super::{EmParams, EmResult, pdc_em};
-use super::norm2;
 use super::PdcError;
+use super::norm2;
+use super::{EmParams, EmResult, pdc_em};
 use crate::cancel::CancelFlag;
 use crate::fmap::fmap_from_pointmap;
 use crate::knn::nearest_neighbors;
@@ -96,7 +96,11 @@ fn em_for_map(
         &params.em,
         cancel,
     )?;
-    Ok((result, normalized.y_transform.center.clone(), normalized.y_transform.scale))
+    Ok((
+        result,
+        normalized.y_transform.center.clone(),
+        normalized.y_transform.scale,
+    ))
 }
 
 /// Spatial + spectral features of both shapes for one re-matching round:
@@ -115,17 +119,28 @@ fn joint_features(
     let (mut d_sp, mut d_spec) = (0.0, 0.0);
     for i in 0..n_s {
         let j = target_from_source[i] as usize;
-        d_sp += (0..3).map(|c| (deformed[(i, c)] - target_points[(j, c)]).powi(2)).sum::<f64>();
-        d_spec += (0..k).map(|c| (source_embed[(i, c)] - target_embed[(j, c)]).powi(2)).sum::<f64>();
+        d_sp += (0..3)
+            .map(|c| (deformed[(i, c)] - target_points[(j, c)]).powi(2))
+            .sum::<f64>();
+        d_spec += (0..k)
+            .map(|c| (source_embed[(i, c)] - target_embed[(j, c)]).powi(2))
+            .sum::<f64>();
     }
     let s_sp = 1.0 / (d_sp / n_s as f64).sqrt().max(1e-12);
     let s_spec = spectral_weight.sqrt() / (d_spec / n_s as f64).sqrt().max(1e-12);
     let build = |pts: MatRef<'_, f64>, emb: MatRef<'_, f64>| {
         Mat::from_fn(pts.nrows(), 3 + k, |r, c| {
-            if c < 3 { s_sp * pts[(r, c)] } else { s_spec * emb[(r, c - 3)] }
+            if c < 3 {
+                s_sp * pts[(r, c)]
+            } else {
+                s_spec * emb[(r, c - 3)]
+            }
         })
     };
-    (build(deformed, source_embed), build(target_points, target_embed))
+    (
+        build(deformed, source_embed),
+        build(target_points, target_embed),
+    )
 }
 
 /// Refines `target_from_source: [n_s]` with the PDC EM (see the module doc).
@@ -145,7 +160,9 @@ pub fn pdc_refine(
         )));
     }
     if let Some(&bad) = target_from_source.iter().find(|&&j| j as usize >= n_t) {
-        return Err(PdcError::ShapeMismatch(format!("map entry {bad} >= {n_t} target vertices")));
+        return Err(PdcError::ShapeMismatch(format!(
+            "map entry {bad} >= {n_t} target vertices"
+        )));
     }
     let k_embed = params.k_embed.min(source.basis.k()).min(target.basis.k());
     let target_all = positions(&target.mesh);

@@ -93,7 +93,7 @@ impl AppState {
 
     /// Runs the configured matcher on a built-in pair (a bent torus against itself, bent
     /// further) through the whole worker path, and marks the server ready when the result is
-    /// well formed. (The placeholder method is not accurate on symmetric shapes, so only the
+    /// well formed. (Accuracy is measured by `pdcmatch eval`; here only the
     /// shape of the result is checked.)
     pub async fn self_test(&self) -> Result<(), AppError> {
         let base = shapes::torus(24, 12, 1.0, 0.4);

@@ -22,7 +22,7 @@ pub fn config() -> ServerConfig {
     }
 }
 
-/// A ready state with the placeholder matcher.
+/// A ready state with the default matcher.
 pub async fn ready_state(config: ServerConfig, matcher: Arc<dyn Matcher>) -> AppState {
     let state = AppState::new(config, matcher).expect("state");
     state.self_test().await.expect("self-test");
@@ -40,7 +40,7 @@ pub async fn serve(state: AppState) -> String {
 }
 
 /// The default method, as the server runs it.
-pub fn placeholder() -> Arc<dyn Matcher> {
+pub fn default_method() -> Arc<dyn Matcher> {
     pdcmatch::server::matcher_by_name("axiomatic").expect("axiomatic matcher")
 }
 
@@ -81,9 +81,9 @@ pub fn form(
         .part("target", part(tgt, tgt_name))
 }
 
-/// Once armed, sleeps `delay` in 5 ms steps checking the flag, then runs the placeholder.
+/// Once armed, sleeps `delay` in 5 ms steps checking the flag, then runs the default method.
 /// Counts runs and cancellations seen while armed (unarmed, e.g. for the self-test, it is the
-/// placeholder).
+/// default method).
 pub struct SlowMatcher {
     pub delay: Duration,
     pub armed: std::sync::atomic::AtomicBool,
@@ -108,7 +108,7 @@ impl SlowMatcher {
 
 impl Matcher for SlowMatcher {
     fn name(&self) -> &str {
-        "wks-nn"
+        "axiomatic"
     }
 
     fn match_shapes(
@@ -118,7 +118,7 @@ impl Matcher for SlowMatcher {
         cancel: &CancelFlag,
     ) -> Result<MatchResult, MatchError> {
         if !self.armed.load(Ordering::SeqCst) {
-            return WksNearestNeighbour.match_shapes(source, target, cancel);
+            return default_method().match_shapes(source, target, cancel);
         }
         self.started.fetch_add(1, Ordering::SeqCst);
         let t = std::time::Instant::now();
@@ -129,7 +129,7 @@ impl Matcher for SlowMatcher {
             }
             std::thread::sleep(Duration::from_millis(5));
         }
-        WksNearestNeighbour.match_shapes(source, target, cancel)
+        default_method().match_shapes(source, target, cancel)
     }
 }
 
