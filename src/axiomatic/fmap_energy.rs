@@ -115,43 +115,43 @@ pub fn reduced_operators(
     let gx_f = csr_times(&grads.grad_x, descr.as_ref());
     let gy_f = csr_times(&grads.grad_y, descr.as_ref());
 
-    let mut multiplication = Vec::with_capacity(descr.ncols());
-    let mut orientation = Vec::with_capacity(descr.ncols());
-    let mut scaled = Mat::<f64>::zeros(n, k);
-    for f in 0..descr.ncols() {
-        // X_f = Phi^+ diag(f) Phi
+    // All operators in two GEMMs: Phi^+ [f_1 .* Phi | f_2 .* Phi | ...] (and the same for the
+    // orientation integrands), split into [k, k] blocks afterwards.
+    let nf = descr.ncols();
+    let mut mult_in = Mat::<f64>::zeros(n, nf * k);
+    let mut orient_in = Mat::<f64>::zeros(n, nf * k);
+    for f in 0..nf {
         for c in 0..k {
+            let col = f * k + c;
             for r in 0..n {
-                scaled[(r, c)] = descr[(r, f)] * phi[(r, c)];
+                mult_in[(r, col)] = descr[(r, f)] * phi[(r, c)];
+                // <J grad f, grad phi_c>, J grad f = (-gy, gx) in the frame (b_x, b_y).
+                orient_in[(r, col)] =
+                    -gy_f[(r, f)] * gx_phi[(r, c)] + gx_f[(r, f)] * gy_phi[(r, c)];
             }
         }
-        let mut x = Mat::<f64>::zeros(k, k);
-        matmul(
-            x.as_mut(),
-            Accum::Replace,
-            phi_t_m,
-            scaled.as_ref(),
-            1.0,
-            Par::Seq,
-        );
-        multiplication.push(x);
-        // O_f = Phi^+ (<J grad f, grad phi>), J grad f = (-gy, gx) in the frame (b_x, b_y).
-        for c in 0..k {
-            for r in 0..n {
-                scaled[(r, c)] = -gy_f[(r, f)] * gx_phi[(r, c)] + gx_f[(r, f)] * gy_phi[(r, c)];
-            }
-        }
-        let mut o = Mat::<f64>::zeros(k, k);
-        matmul(
-            o.as_mut(),
-            Accum::Replace,
-            phi_t_m,
-            scaled.as_ref(),
-            1.0,
-            Par::Seq,
-        );
-        orientation.push(o);
     }
+    let mut mult_all = Mat::<f64>::zeros(k, nf * k);
+    let mut orient_all = Mat::<f64>::zeros(k, nf * k);
+    matmul(
+        mult_all.as_mut(),
+        Accum::Replace,
+        phi_t_m,
+        mult_in.as_ref(),
+        1.0,
+        Par::Seq,
+    );
+    matmul(
+        orient_all.as_mut(),
+        Accum::Replace,
+        phi_t_m,
+        orient_in.as_ref(),
+        1.0,
+        Par::Seq,
+    );
+    let block = |all: &Mat<f64>, f: usize| all.as_ref().subcols(f * k, k).to_owned();
+    let multiplication = (0..nf).map(|f| block(&mult_all, f)).collect();
+    let orientation = (0..nf).map(|f| block(&orient_all, f)).collect();
     Ok(ReducedOperators {
         spectral_descr,
         multiplication,
@@ -167,6 +167,7 @@ fn fro2(m: MatRef<'_, f64>) -> f64 {
 
 /// Adds `w * (X X^T (x) I - X (x) Y - X^T (x) Y^T + I (x) Y^T Y)`, the normal matrix of
 /// `||C X - Y C||^2`, to `h` (`vec(C)` column-major: index `i + j k_t` for `C[i, j]`).
+#[cfg(test)]
 fn add_commutativity(h: &mut Mat<f64>, x: MatRef<'_, f64>, y: MatRef<'_, f64>, w: f64) {
     let (ks, kt) = (x.nrows(), y.nrows());
     let xxt = x * x.transpose();
@@ -244,6 +245,47 @@ fn canonical_taus(
     }
 }
 
+/// `sum_f` of [`add_commutativity`] for all operator pairs at once. The cross terms
+/// `sum_f X_f (x) Y_f` are one GEMM of the stacked `vec(X_f)` and `vec(Y_f)` (`[F, ks^2]^T x
+/// [F, kt^2]`), instead of F passes over the `(ks kt)^2` matrix.
+fn add_commutativity_sum(h: &mut Mat<f64>, xs: &[Mat<f64>], ys: &[Mat<f64>], w: f64) {
+    let Some((x0, y0)) = xs.first().zip(ys.first()) else {
+        return;
+    };
+    let (ks, kt, nf) = (x0.nrows(), y0.nrows(), xs.len().min(ys.len()));
+    let vx = Mat::<f64>::from_fn(nf, ks * ks, |f, c| xs[f][(c % ks, c / ks)]);
+    let vy = Mat::<f64>::from_fn(nf, kt * kt, |f, c| ys[f][(c % kt, c / kt)]);
+    // cross[(j1 + j2 ks), (i1 + i2 kt)] = sum_f X_f[j1, j2] Y_f[i1, i2]
+    let cross = vx.transpose() * &vy;
+    let mut sxx = Mat::<f64>::zeros(ks, ks);
+    let mut syy = Mat::<f64>::zeros(kt, kt);
+    for (x, y) in xs.iter().zip(ys) {
+        sxx += x * x.transpose();
+        syy += y.transpose() * y;
+    }
+    for j1 in 0..ks {
+        for j2 in 0..ks {
+            let col_j = j2 * kt;
+            for i2 in 0..kt {
+                let col = i2 + col_j;
+                let c12 = j1 + j2 * ks;
+                let c21 = j2 + j1 * ks;
+                for i1 in 0..kt {
+                    // X (x) Y at (i1 + j1 kt, i2 + j2 kt) and X^T (x) Y^T (= the transpose).
+                    let mut v = -cross[(c12, i1 + i2 * kt)] - cross[(c21, i2 + i1 * kt)];
+                    if i1 == i2 {
+                        v += sxx[(j1, j2)];
+                    }
+                    if j1 == j2 {
+                        v += syy[(i1, i2)];
+                    }
+                    h[(i1 + j1 * kt, col)] += w * v;
+                }
+            }
+        }
+    }
+}
+
 /// Solves for `fmap_target_from_source: [k, k]` (see the module doc for the energy).
 pub fn oriented_fmap(
     source: &ReducedOperators,
@@ -311,9 +353,7 @@ pub fn oriented_fmap(
             continue;
         }
         let w = weight / tau;
-        for (x, y) in ops_s.iter().zip(ops_t) {
-            add_commutativity(&mut h, x.as_ref(), y.as_ref(), w);
-        }
+        add_commutativity_sum(&mut h, ops_s, ops_t, w);
     }
 
     // A tiny ridge keeps H definite when descriptors are degenerate.
@@ -351,5 +391,11 @@ mod tests {
         let quad = (v.transpose() * &h * &v)[(0, 0)];
         let direct = fro2((&c * &x - &y * &c).as_ref());
         assert!((quad - direct).abs() < 1e-10 * direct, "{quad} vs {direct}");
+        let x2 = pseudo_random(ks, ks, 4);
+        let y2 = pseudo_random(kt, kt, 5);
+        add_commutativity(&mut h, x2.as_ref(), y2.as_ref(), 1.0);
+        let mut h_sum = Mat::<f64>::zeros(ks * kt, ks * kt);
+        add_commutativity_sum(&mut h_sum, &[x.clone(), x2], &[y.clone(), y2], 1.0);
+        assert!((&h - &h_sum).norm_max() < 1e-12 * h.norm_max());
     }
 }
