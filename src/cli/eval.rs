@@ -55,6 +55,24 @@ pub struct EvalArgs {
     /// Write a PNG of the PCK curve here.
     #[arg(long)]
     plot: Option<PathBuf>,
+    /// The reference run's results (`reference-results.json`): its PCK curve for this set is
+    /// drawn next to ours and its mean error printed.
+    #[arg(long)]
+    reference: Option<PathBuf>,
+}
+
+/// `(mean error x100, pck thresholds, pck)` of the reference run for `set`, if present.
+fn reference_curve(path: &std::path::Path, set: &str) -> anyhow::Result<Option<(f64, Vec<f64>, Vec<f64>)>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text)?;
+    let Some(d) = v.get("datasets").and_then(|d| d.get(set)) else {
+        return Ok(None);
+    };
+    let nums = |key: &str| -> Vec<f64> {
+        d.get(key).and_then(|a| a.as_array()).map(|a| a.iter().filter_map(|x| x.as_f64()).collect()).unwrap_or_default()
+    };
+    let mean = d.get("mean_geodesic_error_x100").and_then(|m| m.as_f64()).unwrap_or(f64::NAN);
+    Ok(Some((mean, nums("pck_thresholds"), nums("pck"))))
 }
 
 pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
