@@ -11,6 +11,7 @@ pub mod eval;
 pub mod features;
 pub mod fmap;
 pub mod knn;
+pub mod learned;
 pub mod linalg;
 pub mod mesh;
 pub mod pdc;

@@ -1,6 +1,8 @@
 //! The per-pair matcher: two prepared shapes in, a dense correspondence with per-vertex
 //! confidences out. The CLI, evaluation, training and the server all call [`Matcher`].
 
+use std::path::Path;
+
 use faer::Mat;
 use thiserror::Error;
 
@@ -64,24 +66,62 @@ pub trait Matcher: Send + Sync {
 pub enum Method {
     /// Weight-free: WKS, oriented functional map, ZoomOut, PDC refinement.
     Axiomatic,
+    /// DiffusionNet features (needs weights) -> the reference's inference path -> optional PDC
+    /// refinement.
+    Learned,
 }
 
-/// The matcher for `method` (`refine`: run the PDC refinement; `threads`: per-pair kernels).
-pub fn matcher_for(method: Method, refine: bool, threads: usize) -> Box<dyn Matcher> {
-    match method {
-        Method::Axiomatic => {
-            let mut params = crate::axiomatic::AxiomaticParams {
+/// Why a matcher could not be built from the caller's choices.
+#[derive(Debug, Error)]
+pub enum MatcherError {
+    #[error("method learned needs a weights file (--weights FILE)")]
+    MissingWeights,
+    #[error("method axiomatic takes no weights (got {0})")]
+    UnexpectedWeights(String),
+    #[error(transparent)]
+    Learned(#[from] crate::learned::LearnedError),
+}
+
+/// The matcher for `method` (`weights`: the checkpoint of a learned method, required there and
+/// rejected for the weight-free one; `refine`: run the PDC refinement; `threads`: per-pair
+/// kernels).
+pub fn matcher_for(
+    method: Method,
+    weights: Option<&Path>,
+    refine: bool,
+    threads: usize,
+) -> Result<Box<dyn Matcher>, MatcherError> {
+    match (method, weights) {
+        (Method::Axiomatic, None) => Ok(Box::new(axiomatic(refine, threads))),
+        (Method::Axiomatic, Some(w)) => {
+            Err(MatcherError::UnexpectedWeights(w.display().to_string()))
+        }
+        (Method::Learned, None) => Err(MatcherError::MissingWeights),
+        (Method::Learned, Some(w)) => {
+            let mut params = crate::learned::LearnedParams {
                 refine,
                 threads,
                 ..Default::default()
             };
             params.refine_params.em.threads = threads;
-            Box::new(crate::axiomatic::AxiomaticMatcher::new(params))
+            Ok(Box::new(crate::learned::LearnedMatcher::from_safetensors(
+                w, params,
+            )?))
         }
     }
 }
 
-/// The default method of this build.
+fn axiomatic(refine: bool, threads: usize) -> crate::axiomatic::AxiomaticMatcher {
+    let mut params = crate::axiomatic::AxiomaticParams {
+        refine,
+        threads,
+        ..Default::default()
+    };
+    params.refine_params.em.threads = threads;
+    crate::axiomatic::AxiomaticMatcher::new(params)
+}
+
+/// The default method of this build (axiomatic: needs no weights, so it cannot fail).
 pub fn default_matcher() -> Box<dyn Matcher> {
-    matcher_for(Method::Axiomatic, true, 1)
+    Box::new(axiomatic(true, 1))
 }

@@ -18,6 +18,8 @@ pub enum BenchKind {
     Prepare,
     /// A large mesh made by midpoint-subdividing a benchmark mesh: time and peak memory.
     Large,
+    /// The learned method: DiffusionNet forward and the whole uncached pair (FAUST_r 080/081).
+    Learned,
 }
 
 #[derive(Args)]
@@ -48,6 +50,10 @@ pub struct BenchArgs {
     /// Also time scipy's eigsh on the same problem (needs python3 with numpy and scipy).
     #[arg(long)]
     scipy: bool,
+    /// Weights for `learned` (default: reference/weights/pdcmatch_faust.safetensors under
+    /// --shared).
+    #[arg(long)]
+    weights: Option<PathBuf>,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -90,6 +96,13 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     match args.kind {
         BenchKind::Prepare => bench_prepare(args, &mesh_path, &bytes, &params),
         BenchKind::Large => bench_large(args, &bytes, &params),
+        BenchKind::Learned => super::bench_learned::run(
+            &args.shared,
+            args.weights.clone(),
+            &params,
+            args.repeats,
+            args.threads,
+        ),
     }
 }
 

@@ -32,6 +32,9 @@ pub struct EvalArgs {
     split: SplitArg,
     #[arg(long, value_enum, default_value_t = Method::Axiomatic)]
     method: Method,
+    /// Weights (`.safetensors`) of the `learned` method (required there).
+    #[arg(long)]
+    weights: Option<PathBuf>,
     /// Evaluate only the first N pairs of the (X outer, Y inner) ordered pair list.
     #[arg(long)]
     limit: Option<usize>,
@@ -69,7 +72,12 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let mut params = PrepareParams::default();
     params.eigen.k = args.k;
     params.eigen.threads = args.threads;
-    let matcher = matcher_for(args.method, !args.no_refine, args.threads);
+    let matcher = matcher_for(
+        args.method,
+        args.weights.as_deref(),
+        !args.no_refine,
+        args.threads,
+    )?;
     let cache = DistanceCache::new(Some(args.cache_dir.clone()));
     let progress = std::io::stderr().is_terminal();
     let report = run_evaluation(

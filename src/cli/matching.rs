@@ -23,6 +23,9 @@ pub struct MatchArgs {
     target: PathBuf,
     #[arg(long, value_enum, default_value_t = Method::Axiomatic)]
     method: Method,
+    /// Weights (`.safetensors`) of the `learned` method (required there).
+    #[arg(long)]
+    weights: Option<PathBuf>,
     /// Eigenpairs per shape.
     #[arg(long, default_value_t = 200, env = "PDCMATCH_K")]
     k: usize,
@@ -58,7 +61,12 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
     params.eigen.threads = args.threads;
     let source = prepare(&args.source, &params)?;
     let target = prepare(&args.target, &params)?;
-    let matcher = matcher_for(args.method, !args.no_refine, args.threads);
+    let matcher = matcher_for(
+        args.method,
+        args.weights.as_deref(),
+        !args.no_refine,
+        args.threads,
+    )?;
     let result = matcher
         .match_shapes(&source, &target, &CancelFlag::new())
         .context("matching")?;

@@ -56,9 +56,13 @@ pub struct ServeArgs {
     /// Seconds to let in-flight work finish after SIGTERM before it is cancelled.
     #[arg(long, default_value_t = 30, env = "PDCMATCH_SHUTDOWN_GRACE_S")]
     pub shutdown_grace_s: u64,
-    /// Matching method (`axiomatic`: WKS, oriented functional map, ZoomOut, PDC refinement).
+    /// Matching method (`axiomatic`: WKS, oriented functional map, ZoomOut, PDC refinement;
+    /// `learned`: DiffusionNet features, needs `--weights`).
     #[arg(long, default_value = "axiomatic", env = "PDCMATCH_METHOD")]
     pub method: String,
+    /// Weights (`.safetensors`) of the `learned` method.
+    #[arg(long, env = "PDCMATCH_WEIGHTS")]
+    pub weights: Option<PathBuf>,
     /// Log format: `json` (one object a line) or `text`.
     #[arg(long, default_value = "json", env = "PDCMATCH_LOG_FORMAT")]
     pub log_format: String,

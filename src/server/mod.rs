@@ -109,13 +109,23 @@ async fn openapi() -> impl IntoResponse {
     )
 }
 
-/// The matcher named on the command line.
+/// The weight-free matcher named on the command line.
 pub fn matcher_by_name(name: &str) -> anyhow::Result<Arc<dyn Matcher>> {
+    matcher_by_name_with_weights(name, None)
+}
+
+/// The matcher named on the command line, with the weights of a learned method.
+pub fn matcher_by_name_with_weights(
+    name: &str,
+    weights: Option<&std::path::Path>,
+) -> anyhow::Result<Arc<dyn Matcher>> {
     use clap::ValueEnum;
     let method = crate::pipeline::Method::from_str(name, true)
         .map_err(|e| anyhow::anyhow!("unknown --method {name:?}: {e}"))?;
     // threads 0: the kernels use the worker's own rayon pool.
-    Ok(Arc::from(crate::pipeline::matcher_for(method, true, 0)))
+    Ok(Arc::from(crate::pipeline::matcher_for(
+        method, weights, true, 0,
+    )?))
 }
 
 /// Resolves on SIGTERM or Ctrl-C.
@@ -143,7 +153,7 @@ async fn shutdown_signal() {
 pub async fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     telemetry::init_logging(&args.log_format);
     let config = args.to_config();
-    let matcher = matcher_by_name(&args.method)?;
+    let matcher = matcher_by_name_with_weights(&args.method, args.weights.as_deref())?;
     let state = AppState::new(config.clone(), matcher)?;
     let listener = tokio::net::TcpListener::bind(args.bind).await?;
     let addr = listener.local_addr()?;

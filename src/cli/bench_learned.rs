@@ -1,0 +1,148 @@
+//! `pdcmatch bench learned`: the learned method's costs on FAUST_r next to the reference's CPU
+//! figures (`timings` in ../shared/reference/reference-results.json, same machine):
+//! DiffusionNet forward on one prepared 5k-vertex shape, the per-pair stages, and the whole
+//! pair with nothing cached (read + prepare both shapes + features + matching, no refinement,
+//! as the reference's `end_to_end_per_pair.uncached_measured`).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use candle_core::Device;
+use pdcmatch::CancelFlag;
+use pdcmatch::features::{DiffusionNet, InputKind, ShapeInputs};
+use pdcmatch::learned::{LearnedMatcher, LearnedParams};
+use pdcmatch::pipeline::Matcher;
+use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_bytes};
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v[v.len() / 2]
+    }
+}
+
+fn prepare(path: &Path, params: &PrepareParams) -> anyhow::Result<PreparedShape> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let name = path.file_name().and_then(|n| n.to_str());
+    Ok(prepare_bytes(&bytes, name, params, &CancelFlag::new())?)
+}
+
+/// `timings.<path>.median_s` of the reference results, in ms.
+fn reference_ms(shared: &Path, path: &[&str]) -> Option<f64> {
+    let text = std::fs::read_to_string(shared.join("reference/reference-results.json")).ok()?;
+    let root: serde_json::Value = serde_json::from_str(&text).ok()?;
+    let mut cur = root.get("timings")?;
+    for p in path {
+        cur = cur.get(*p)?;
+    }
+    Some(cur.get("median_s")?.as_f64()? * 1e3)
+}
+
+fn row(stage: &str, ours: f64, reference: Option<(&str, f64)>) {
+    match reference {
+        Some((name, r)) => println!(
+            "{stage:<22} {ours:>10.1}   {name:>34} {r:>10.1} {:>7.2}x",
+            r / ours
+        ),
+        None => println!("{stage:<22} {ours:>10.1}"),
+    }
+}
+
+pub fn run(
+    shared: &Path,
+    weights: Option<PathBuf>,
+    params: &PrepareParams,
+    repeats: usize,
+    threads: usize,
+) -> anyhow::Result<()> {
+    let weights =
+        weights.unwrap_or_else(|| shared.join("reference/weights/pdcmatch_faust.safetensors"));
+    let x_path = shared.join("data/FAUST_r/off/tr_reg_080.off");
+    let y_path = shared.join("data/FAUST_r/off/tr_reg_081.off");
+    let repeats = repeats.max(1);
+
+    // 1. Forward on one prepared shape (operators and WKS given, as the reference's figure).
+    let x = prepare(&x_path, params)?;
+    let net = DiffusionNet::load_safetensors(&weights, &Device::Cpu)?;
+    let t = Instant::now();
+    let inputs = ShapeInputs::from_prepared(&x, 128, InputKind::Wks, &Device::Cpu)?;
+    let to_tensors_ms = t.elapsed().as_secs_f64() * 1e3;
+    let _ = net.forward(&inputs, false)?; // warm-up
+    let fwd: Vec<f64> = (0..repeats)
+        .map(|_| {
+            let t = Instant::now();
+            let out = net.forward(&inputs, false);
+            (t.elapsed().as_secs_f64() * 1e3, out.is_ok())
+        })
+        .map(|(ms, ok)| if ok { ms } else { f64::NAN })
+        .collect();
+
+    // 2. The whole pair, nothing cached, refinement off (the reference's measured pair).
+    let matcher = LearnedMatcher::from_safetensors(
+        &weights,
+        LearnedParams {
+            refine: false,
+            threads,
+            ..Default::default()
+        },
+    )?;
+    let mut total = Vec::new();
+    let mut stages: Vec<(String, Vec<f64>)> = Vec::new();
+    for _ in 0..repeats {
+        let t = Instant::now();
+        let target = prepare(&x_path, params)?;
+        let source = prepare(&y_path, params)?;
+        let r = matcher.match_shapes(&source, &target, &CancelFlag::new())?;
+        total.push(t.elapsed().as_secs_f64() * 1e3);
+        for (s, ms) in &r.timings.0 {
+            match stages.iter_mut().find(|(n, _)| n == s) {
+                Some((_, v)) => v.push(*ms),
+                None => stages.push((s.clone(), vec![*ms])),
+            }
+        }
+    }
+
+    println!(
+        "pdcmatch learned: {} ({} vertices), weights {}, threads = {threads}, {repeats} repeats, medians",
+        x_path.display(),
+        x.n_vertices(),
+        matcher.model()
+    );
+    println!(
+        "{:<22} {:>10}   {:>34} {:>10} {:>8}",
+        "stage", "ours ms", "reference stage", "ref ms", "speedup"
+    );
+    let r = |p: &[&str]| reference_ms(shared, p);
+    row("inputs_to_tensors", to_tensors_ms, None);
+    row(
+        "dnet_forward",
+        median(fwd),
+        r(&["per_shape", "dnet_forward"]).map(|v| ("per_shape.dnet_forward", v)),
+    );
+    for (s, v) in &stages {
+        let reference = match s.as_str() {
+            "similarity" => {
+                r(&["per_pair", "similarity_softmax"]).map(|v| ("similarity_softmax", v))
+            }
+            "fmap" => r(&["per_pair", "fmap"]).map(|v| ("fmap", v)),
+            "pointmap" => {
+                r(&["per_pair", "p2p_nearest_neighbour"]).map(|v| ("p2p_nearest_neighbour", v))
+            }
+            "features_source" | "features_target" => {
+                r(&["per_shape", "dnet_forward"]).map(|v| ("dnet_forward (+ our to-tensor)", v))
+            }
+            _ => None,
+        };
+        row(s, median(v.clone()), reference);
+    }
+    row(
+        "pair_uncached_total",
+        median(total),
+        r(&["end_to_end_per_pair", "uncached_measured"])
+            .map(|v| ("end_to_end_per_pair.uncached", v)),
+    );
+    Ok(())
+}

@@ -1,0 +1,300 @@
+//! The `learned` method: DiffusionNet features of both shapes -> the reference's test-time
+//! inference path ([`pair::reference_pair`], SPEC section 8) -> optional PDC refinement ->
+//! confidences from the PDC EM.
+//!
+//! Directions: `source` = the reference's Y, `target` = X, so the point map is the reference's
+//! `p2p` (Y -> X) and, in the evaluation harness (source = Y, target = X), the errors are the
+//! reference's. Nothing is cached across calls: each `match_shapes` runs the network on both
+//! shapes (f32, eval mode).
+
+pub mod pair;
+
+use std::path::Path;
+
+use candle_core::Device;
+use faer::{Mat, Par};
+
+use crate::cancel::CancelFlag;
+use crate::features::{DiffusionNet, FeatureError, InputKind, ShapeInputs};
+use crate::pdc::refine::{RefineParams, pdc_refine};
+use crate::pipeline::{MatchError, MatchResult, Matcher};
+use crate::prepare::PreparedShape;
+use crate::spectral::eigen::par_for;
+use crate::timing::Timings;
+pub use pair::{BasisRef, Branch, PairMaps, normalized_rows, reference_pair};
+
+/// Parameters of [`LearnedMatcher`].
+#[derive(Clone, Debug)]
+pub struct LearnedParams {
+    /// Inference branch; `None` = from the weights: non-isometric for xyz-input weights (the
+    /// SMAL checkpoint), isometric otherwise. The DT4D checkpoint's reference setting is
+    /// non-isometric too, so pass it explicitly there.
+    pub branch: Option<Branch>,
+    /// Network input; `None` = from the weights' first layer (3 channels: xyz, else WKS). An
+    /// explicit choice that contradicts the weights is an error.
+    pub input: Option<InputKind>,
+    /// Eigenpairs of the functional map (the reference: 200); clipped to the basis sizes.
+    pub k_fmap: usize,
+    /// Eigenpairs DiffusionNet diffuses with (the reference: 128).
+    pub k_eig: usize,
+    /// Run the PDC refinement from the network's map. Off: confidences are the EM posteriors
+    /// of the unrefined map (`max_rounds = 0`).
+    pub refine: bool,
+    pub refine_params: RefineParams,
+    /// Threads for the per-pair kernels (1 = sequential, 0 = all cores).
+    pub threads: usize,
+}
+
+impl Default for LearnedParams {
+    fn default() -> Self {
+        Self {
+            branch: None,
+            input: None,
+            k_fmap: 200,
+            k_eig: 128,
+            refine: true,
+            refine_params: RefineParams::default(),
+            threads: 1,
+        }
+    }
+}
+
+/// Configuration errors of the learned method (raised before any matching).
+#[derive(Debug, thiserror::Error)]
+pub enum LearnedError {
+    #[error("reading weights {path}: {message}")]
+    Io { path: String, message: String },
+    #[error(transparent)]
+    Weights(#[from] FeatureError),
+    #[error("weights {path} take {in_channels} input channels, which does not fit {input:?} input")]
+    InputMismatch {
+        path: String,
+        in_channels: usize,
+        input: InputKind,
+    },
+}
+
+/// DiffusionNet + the reference inference path (+ PDC refinement).
+#[derive(Debug)]
+pub struct LearnedMatcher {
+    net: DiffusionNet,
+    input: InputKind,
+    branch: Branch,
+    model: String,
+    pub params: LearnedParams,
+}
+
+impl LearnedMatcher {
+    /// Loads converted reference weights (`pdcmatch_<name>.safetensors`). The model id is the
+    /// file stem and the first 12 hex digits of the blake3 hash of the file's bytes.
+    pub fn from_safetensors(path: &Path, params: LearnedParams) -> Result<Self, LearnedError> {
+        let bytes = std::fs::read(path).map_err(|e| LearnedError::Io {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        let hash = blake3::hash(&bytes).to_hex();
+        let stem = path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "weights".into());
+        let model = format!("{stem}-{}", &hash.as_str()[..12]);
+        let net = DiffusionNet::load_safetensors(path, &Device::Cpu)?;
+        Self::from_net(net, model, path, params)
+    }
+
+    /// From an already built network (tests, training). `origin` only labels errors.
+    pub fn from_net(
+        net: DiffusionNet,
+        model: String,
+        origin: &Path,
+        params: LearnedParams,
+    ) -> Result<Self, LearnedError> {
+        let in_channels = net.config().in_channels;
+        let auto = if in_channels == 3 {
+            InputKind::Xyz
+        } else {
+            InputKind::Wks
+        };
+        let input = params.input.unwrap_or(auto);
+        if input != auto {
+            return Err(LearnedError::InputMismatch {
+                path: origin.display().to_string(),
+                in_channels,
+                input,
+            });
+        }
+        let branch = params.branch.unwrap_or(match input {
+            InputKind::Xyz => Branch::NonIsometric,
+            InputKind::Wks => Branch::Isometric,
+        });
+        Ok(Self {
+            net,
+            input,
+            branch,
+            model,
+            params,
+        })
+    }
+
+    pub fn model(&self) -> &str {
+        &self.model
+    }
+
+    pub fn branch(&self) -> Branch {
+        self.branch
+    }
+
+    pub fn input(&self) -> InputKind {
+        self.input
+    }
+
+    /// L2-normalized DiffusionNet features `[n, 256]` of one shape.
+    pub fn features(&self, shape: &PreparedShape) -> Result<Mat<f64>, MatchError> {
+        let invalid = |e: FeatureError| MatchError::InvalidInput(format!("features: {e}"));
+        let k_eig = self.params.k_eig.min(shape.basis.k());
+        let inputs =
+            ShapeInputs::from_prepared(shape, k_eig, self.input, &Device::Cpu).map_err(invalid)?;
+        let in_channels = inputs.features.dims().get(1).copied().unwrap_or(0);
+        if in_channels != self.net.config().in_channels {
+            return Err(MatchError::InvalidInput(format!(
+                "the shape's {:?} input has {in_channels} channels, the network takes {}",
+                self.input,
+                self.net.config().in_channels
+            )));
+        }
+        let f = self.net.forward(&inputs, false).map_err(invalid)?;
+        let (n, d) = f
+            .dims2()
+            .map_err(|e| MatchError::InvalidInput(format!("features: {e}")))?;
+        let values = f
+            .flatten_all()
+            .and_then(|t| t.to_vec1::<f32>())
+            .map_err(|e| MatchError::InvalidInput(format!("features: {e}")))?;
+        if values.iter().any(|v| !v.is_finite()) {
+            return Err(MatchError::Numerical {
+                stage: "features",
+                message: "non-finite network output".into(),
+            });
+        }
+        normalized_rows(&values, n, d).map_err(|e| MatchError::InvalidInput(e.to_string()))
+    }
+
+    /// The reference path on two prepared shapes without refinement (exposed for parity
+    /// tests): features, hard argmax, `Cxy`, point map. Records the stage timings in `timings`.
+    pub fn pair_maps(
+        &self,
+        source: &PreparedShape,
+        target: &PreparedShape,
+        timings: &mut Timings,
+        cancel: &CancelFlag,
+    ) -> Result<PairMaps, MatchError> {
+        let f_s = timings.time("features_source", || self.features(source))?;
+        if cancel.is_cancelled() {
+            return Err(MatchError::Cancelled);
+        }
+        let f_t = timings.time("features_target", || self.features(target))?;
+        if cancel.is_cancelled() {
+            return Err(MatchError::Cancelled);
+        }
+        let par: Par = par_for(self.params.threads);
+        let k = self
+            .params
+            .k_fmap
+            .min(source.basis.k())
+            .min(target.basis.k());
+        let maps = reference_pair(
+            f_s.as_ref(),
+            f_t.as_ref(),
+            BasisRef {
+                evecs: source.basis.evecs.as_ref(),
+                evecs_t_mass: source.basis.evecs_t_mass.as_ref(),
+            },
+            BasisRef {
+                evecs: target.basis.evecs.as_ref(),
+                evecs_t_mass: target.basis.evecs_t_mass.as_ref(),
+            },
+            k,
+            self.branch,
+            par,
+            timings,
+        )
+        .map_err(|e| MatchError::InvalidInput(format!("learned pair: {e}")))?;
+        Ok(maps)
+    }
+}
+
+impl Matcher for LearnedMatcher {
+    fn name(&self) -> &str {
+        "learned"
+    }
+
+    fn match_shapes(
+        &self,
+        source: &PreparedShape,
+        target: &PreparedShape,
+        cancel: &CancelFlag,
+    ) -> Result<MatchResult, MatchError> {
+        let p = &self.params;
+        let par = par_for(p.threads);
+        let mut timings = Timings::new();
+        let maps = self.pair_maps(source, target, &mut timings, cancel)?;
+        if cancel.is_cancelled() {
+            return Err(MatchError::Cancelled);
+        }
+        let mut refine_params = p.refine_params.clone();
+        if !p.refine {
+            refine_params.max_rounds = 0;
+        }
+        let refined = timings
+            .time("pdc_refine", || {
+                pdc_refine(
+                    source,
+                    target,
+                    &maps.target_from_source,
+                    &refine_params,
+                    par,
+                    cancel,
+                )
+            })
+            .map_err(|e| match e {
+                crate::pdc::PdcError::Cancelled => MatchError::Cancelled,
+                other => MatchError::Numerical {
+                    stage: "pdc_refine",
+                    message: other.to_string(),
+                },
+            })?;
+        // The documented fmap of the result is the one induced by the final map; without
+        // refinement (and for the non-isometric branch) that differs from the reference's
+        // Cxy only through p2p vs pyx, so it is recomputed rather than reused.
+        let k = maps.cxy.nrows();
+        let fmap = timings
+            .time("fmap_final", || {
+                crate::fmap::fmap_from_pointmap(
+                    &refined.target_from_source,
+                    target.basis.evecs.as_ref().subcols(0, k),
+                    source.basis.evecs_t_mass.as_ref().subrows(0, k),
+                    par,
+                )
+            })
+            .map_err(|e| MatchError::Numerical {
+                stage: "fmap_final",
+                message: e.to_string(),
+            })?;
+        let mut confidence = refined.confidence;
+        // Unreferenced source vertices carry no surface: their match is meaningless.
+        for (i, c) in confidence.iter_mut().enumerate() {
+            if source.basis.evecs.row(i).iter().all(|&v| v == 0.0) {
+                *c = 0.0;
+            }
+        }
+        Ok(MatchResult {
+            target_from_source: refined.target_from_source,
+            confidence,
+            fmap_source_from_target: fmap,
+            deformed_source: Some(refined.deformed_source),
+            timings,
+            method: "learned".into(),
+            model: Some(self.model.clone()),
+        })
+    }
+}

@@ -1,0 +1,195 @@
+//! Configuration and input errors of the learned method are typed errors, never panics; a
+//! randomly initialized network exercises the whole matcher without ../shared.
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device};
+use candle_nn::{VarBuilder, VarMap};
+use pdcmatch::CancelFlag;
+use pdcmatch::features::{DiffusionNet, DiffusionNetConfig, InputKind};
+use pdcmatch::learned::{Branch, LearnedError, LearnedMatcher, LearnedParams};
+use pdcmatch::mesh::ReadInfo;
+use pdcmatch::pipeline::{MatchError, Matcher, MatcherError, Method, matcher_for};
+use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_mesh};
+use pdcmatch::shapes;
+
+fn temp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("pdcmatch-learned-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    dir.join(name)
+}
+
+/// Random (PyTorch-init) weights with `in_channels` inputs, saved as safetensors.
+fn random_weights(in_channels: usize, name: &str) -> PathBuf {
+    let vm = VarMap::new();
+    let cfg = DiffusionNetConfig::pdcmatch(in_channels);
+    DiffusionNet::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu), &cfg).expect("net");
+    let path = temp(name);
+    vm.save(&path).expect("save");
+    path
+}
+
+fn sphere(k: usize, gradients: bool) -> PreparedShape {
+    let mut p = PrepareParams::default();
+    p.eigen.k = k;
+    p.gradients = gradients;
+    prepare_mesh(
+        shapes::icosphere(3, 1.0),
+        &ReadInfo::default(),
+        &p,
+        &CancelFlag::new(),
+    )
+    .expect("prepare")
+}
+
+#[test]
+fn learned_without_weights_and_axiomatic_with_weights_are_rejected() {
+    assert!(matches!(
+        matcher_for(Method::Learned, None, true, 1),
+        Err(MatcherError::MissingWeights)
+    ));
+    assert!(matches!(
+        matcher_for(Method::Axiomatic, Some(Path::new("w.safetensors")), true, 1),
+        Err(MatcherError::UnexpectedWeights(_))
+    ));
+    assert!(matcher_for(Method::Axiomatic, None, true, 1).is_ok());
+}
+
+#[test]
+fn missing_and_malformed_weights_are_typed_errors() {
+    let missing = temp("does-not-exist.safetensors");
+    assert!(matches!(
+        matcher_for(Method::Learned, Some(&missing), false, 1),
+        Err(MatcherError::Learned(LearnedError::Io { .. }))
+    ));
+    let garbage = temp("garbage.safetensors");
+    std::fs::write(&garbage, b"\xff\xff\xff\xff not a safetensors file").expect("write");
+    let e = LearnedMatcher::from_safetensors(&garbage, LearnedParams::default());
+    assert!(matches!(e, Err(LearnedError::Weights(_))), "{e:?}");
+    // A valid safetensors file with the wrong tensors.
+    let vm = VarMap::new();
+    vm.get(
+        (2, 2),
+        "unrelated",
+        candle_nn::Init::Const(0.0),
+        DType::F32,
+        &Device::Cpu,
+    )
+    .expect("var");
+    let wrong = temp("wrong-keys.safetensors");
+    vm.save(&wrong).expect("save");
+    let e = LearnedMatcher::from_safetensors(&wrong, LearnedParams::default());
+    assert!(matches!(e, Err(LearnedError::Weights(_))), "{e:?}");
+}
+
+#[test]
+fn input_kind_contradicting_the_weights_is_rejected() {
+    let xyz = random_weights(3, "xyz.safetensors");
+    let e = LearnedMatcher::from_safetensors(
+        &xyz,
+        LearnedParams {
+            input: Some(InputKind::Wks),
+            ..Default::default()
+        },
+    );
+    assert!(
+        matches!(e, Err(LearnedError::InputMismatch { in_channels: 3, .. })),
+        "{e:?}"
+    );
+    let auto = LearnedMatcher::from_safetensors(&xyz, LearnedParams::default()).expect("auto");
+    assert_eq!(auto.input(), InputKind::Xyz);
+    assert_eq!(auto.branch(), Branch::NonIsometric);
+
+    let wks = random_weights(128, "wks.safetensors");
+    let e = LearnedMatcher::from_safetensors(
+        &wks,
+        LearnedParams {
+            input: Some(InputKind::Xyz),
+            ..Default::default()
+        },
+    );
+    assert!(
+        matches!(
+            e,
+            Err(LearnedError::InputMismatch {
+                in_channels: 128,
+                ..
+            })
+        ),
+        "{e:?}"
+    );
+
+    // The reference's SMAL checkpoint (xyz input) forced onto the WKS path.
+    if let Some(shared) = common::shared_dir("input_kind_contradicting_the_weights_is_rejected") {
+        let smal = shared.join("reference/weights/pdcmatch_smal.safetensors");
+        let e = LearnedMatcher::from_safetensors(
+            &smal,
+            LearnedParams {
+                input: Some(InputKind::Wks),
+                ..Default::default()
+            },
+        );
+        assert!(
+            matches!(e, Err(LearnedError::InputMismatch { in_channels: 3, .. })),
+            "{e:?}"
+        );
+    }
+}
+
+#[test]
+fn random_network_matches_both_branches_and_bad_inputs_are_typed() {
+    let wks = random_weights(128, "wks-run.safetensors");
+    let m = LearnedMatcher::from_safetensors(
+        &wks,
+        LearnedParams {
+            refine: true,
+            ..Default::default()
+        },
+    )
+    .expect("weights");
+    assert!(m.model().starts_with("wks-run-") && m.model().len() == "wks-run-".len() + 12);
+    // Too few eigenpairs for the network (it diffuses with 128): a typed error.
+    let small = sphere(40, true);
+    assert!(matches!(
+        m.match_shapes(&small, &small, &CancelFlag::new()),
+        Err(MatchError::InvalidInput(_))
+    ));
+    let (s, t) = (sphere(140, true), sphere(140, true));
+    let r = m.match_shapes(&s, &t, &CancelFlag::new()).expect("match");
+    assert_eq!(r.target_from_source.len(), s.n_vertices());
+    assert_eq!(r.method, "learned");
+    assert_eq!(r.model.as_deref(), Some(m.model()));
+    assert_eq!(r.fmap_source_from_target.shape(), (140, 140));
+    for stage in [
+        "features_source",
+        "features_target",
+        "similarity",
+        "fmap",
+        "pointmap",
+        "pdc_refine",
+    ] {
+        assert!(r.timings.get(stage).is_some(), "stage {stage}");
+    }
+
+    let xyz = random_weights(3, "xyz-run.safetensors");
+    let mx = LearnedMatcher::from_safetensors(&xyz, LearnedParams::default()).expect("xyz");
+    let r = mx
+        .match_shapes(&s, &t, &CancelFlag::new())
+        .expect("xyz match");
+    assert_eq!(r.target_from_source.len(), s.n_vertices());
+
+    // No gradient operators: DiffusionNet cannot run.
+    let bare = sphere(140, false);
+    assert!(matches!(
+        m.match_shapes(&bare, &t, &CancelFlag::new()),
+        Err(MatchError::InvalidInput(_))
+    ));
+    // Cancellation.
+    let c = CancelFlag::new();
+    c.cancel();
+    assert!(matches!(
+        m.match_shapes(&s, &t, &c),
+        Err(MatchError::Cancelled)
+    ));
+}
