@@ -65,16 +65,26 @@ pub struct EvalArgs {
 }
 
 /// `(mean error x100, pck thresholds, pck)` of the reference run for `set`, if present.
-fn reference_curve(path: &std::path::Path, set: &str) -> anyhow::Result<Option<(f64, Vec<f64>, Vec<f64>)>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+fn reference_curve(
+    path: &std::path::Path,
+    set: &str,
+) -> anyhow::Result<Option<(f64, Vec<f64>, Vec<f64>)>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let v: serde_json::Value = serde_json::from_str(&text)?;
     let Some(d) = v.get("datasets").and_then(|d| d.get(set)) else {
         return Ok(None);
     };
     let nums = |key: &str| -> Vec<f64> {
-        d.get(key).and_then(|a| a.as_array()).map(|a| a.iter().filter_map(|x| x.as_f64()).collect()).unwrap_or_default()
+        d.get(key)
+            .and_then(|a| a.as_array())
+            .map(|a| a.iter().filter_map(|x| x.as_f64()).collect())
+            .unwrap_or_default()
     };
-    let mean = d.get("mean_geodesic_error_x100").and_then(|m| m.as_f64()).unwrap_or(f64::NAN);
+    let mean = d
+        .get("mean_geodesic_error_x100")
+        .and_then(|m| m.as_f64())
+        .unwrap_or(f64::NAN);
     Ok(Some((mean, nums("pck_thresholds"), nums("pck"))))
 }
 
@@ -112,12 +122,24 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         std::fs::write(path, serde_json::to_string_pretty(&report)?)
             .with_context(|| format!("writing {}", path.display()))?;
     }
+    let reference = match &args.reference {
+        Some(path) => reference_curve(path, &args.set)?,
+        None => None,
+    };
+    if let Some((mean, _, _)) = &reference {
+        println!(
+            "reference run (learned PDCMatch weights) on {}: mean geodesic error x100 {mean:.3}",
+            args.set
+        );
+    }
     if let Some(path) = &args.plot {
         let label = format!("{} ({})", report.method, args.set);
-        write_pck_plot(
-            path,
-            &[(label.as_str(), &report.pck_thresholds, &report.pck)],
-        )?;
+        let mut curves: Vec<(&str, &[f64], &[f64])> =
+            vec![(label.as_str(), &report.pck_thresholds, &report.pck)];
+        if let Some((_, t, p)) = &reference {
+            curves.push(("pdcmatch reference (learned)", t, p));
+        }
+        write_pck_plot(path, &curves)?;
     }
     println!(
         "{} {:?}: {} pairs, mean geodesic error x100 {:.3} (non-self {}), AUC {:.4}, confidence AUROC {}, {:.3} s/pair",
