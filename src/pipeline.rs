@@ -125,3 +125,45 @@ fn axiomatic(refine: bool, threads: usize) -> crate::axiomatic::AxiomaticMatcher
 pub fn default_matcher() -> Box<dyn Matcher> {
     Box::new(axiomatic(true, 1))
 }
+
+/// The common tail of every method: the functional map induced by the final map (first `k`
+/// eigenpairs), confidence 0 for unreferenced source vertices (they carry no surface, so their
+/// match means nothing), and the [`MatchResult`].
+pub fn finish_match(
+    source: &PreparedShape,
+    target: &PreparedShape,
+    refined: crate::pdc::refine::Refined,
+    k: usize,
+    mut timings: Timings,
+    method: &str,
+    model: Option<String>,
+) -> Result<MatchResult, MatchError> {
+    let fmap = timings
+        .time("fmap_final", || {
+            crate::fmap::fmap_from_pointmap(
+                &refined.target_from_source,
+                target.basis.evecs.as_ref().subcols(0, k),
+                source.basis.evecs_t_mass.as_ref().subrows(0, k),
+                faer::Par::Seq,
+            )
+        })
+        .map_err(|e| MatchError::Numerical {
+            stage: "fmap_final",
+            message: e.to_string(),
+        })?;
+    let mut confidence = refined.confidence;
+    for (i, c) in confidence.iter_mut().enumerate() {
+        if source.basis.evecs.row(i).iter().all(|&v| v == 0.0) {
+            *c = 0.0;
+        }
+    }
+    Ok(MatchResult {
+        target_from_source: refined.target_from_source,
+        confidence,
+        fmap_source_from_target: fmap,
+        deformed_source: Some(refined.deformed_source),
+        timings,
+        method: method.into(),
+        model,
+    })
+}

@@ -147,30 +147,6 @@ impl Matcher for AxiomaticMatcher {
                 other => numerical("pdc_refine")(other.to_string()),
             })?;
 
-        let fmap = timings.time("fmap_final", || {
-            crate::fmap::fmap_from_pointmap(
-                &refined.target_from_source,
-                target.basis.evecs.as_ref().subcols(0, k_end),
-                source.basis.evecs_t_mass.as_ref().subrows(0, k_end),
-                par,
-            )
-        });
-        let fmap = fmap.map_err(|e| numerical("fmap_final")(e.to_string()))?;
-        let mut confidence = refined.confidence;
-        // Unreferenced source vertices carry no surface: their match is meaningless.
-        for (i, c) in confidence.iter_mut().enumerate() {
-            if source.basis.evecs.row(i).iter().all(|&v| v == 0.0) {
-                *c = 0.0;
-            }
-        }
-        Ok(MatchResult {
-            target_from_source: refined.target_from_source,
-            confidence,
-            fmap_source_from_target: fmap,
-            deformed_source: Some(refined.deformed_source),
-            timings,
-            method: "axiomatic".into(),
-            model: None,
-        })
+        crate::pipeline::finish_match(source, target, refined, k_end, timings, "axiomatic", None)
     }
 }

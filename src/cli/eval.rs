@@ -64,11 +64,11 @@ pub struct EvalArgs {
     reference: Option<PathBuf>,
 }
 
-/// `(mean error x100, pck thresholds, pck)` of the reference run for `set`, if present.
-fn reference_curve(
-    path: &std::path::Path,
-    set: &str,
-) -> anyhow::Result<Option<(f64, Vec<f64>, Vec<f64>)>> {
+/// `(mean error x100, pck thresholds, pck)` of a reference run.
+type ReferenceCurve = (f64, Vec<f64>, Vec<f64>);
+
+/// The reference run's curve for `set`, if present.
+fn reference_curve(path: &std::path::Path, set: &str) -> anyhow::Result<Option<ReferenceCurve>> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let v: serde_json::Value = serde_json::from_str(&text)?;

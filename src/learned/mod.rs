@@ -267,34 +267,14 @@ impl Matcher for LearnedMatcher {
         // refinement (and for the non-isometric branch) that differs from the reference's
         // Cxy only through p2p vs pyx, so it is recomputed rather than reused.
         let k = maps.cxy.nrows();
-        let fmap = timings
-            .time("fmap_final", || {
-                crate::fmap::fmap_from_pointmap(
-                    &refined.target_from_source,
-                    target.basis.evecs.as_ref().subcols(0, k),
-                    source.basis.evecs_t_mass.as_ref().subrows(0, k),
-                    par,
-                )
-            })
-            .map_err(|e| MatchError::Numerical {
-                stage: "fmap_final",
-                message: e.to_string(),
-            })?;
-        let mut confidence = refined.confidence;
-        // Unreferenced source vertices carry no surface: their match is meaningless.
-        for (i, c) in confidence.iter_mut().enumerate() {
-            if source.basis.evecs.row(i).iter().all(|&v| v == 0.0) {
-                *c = 0.0;
-            }
-        }
-        Ok(MatchResult {
-            target_from_source: refined.target_from_source,
-            confidence,
-            fmap_source_from_target: fmap,
-            deformed_source: Some(refined.deformed_source),
+        crate::pipeline::finish_match(
+            source,
+            target,
+            refined,
+            k,
             timings,
-            method: "learned".into(),
-            model: Some(self.model.clone()),
-        })
+            "learned",
+            Some(self.model.clone()),
+        )
     }
 }
