@@ -10,11 +10,13 @@ use faer::sparse::linalg::cholesky::{
 };
 use faer::{Conj, MatMut, Par, Side};
 
+use std::sync::Arc;
+
 use super::SpectralError;
 
 /// `A = L L^T` for a sparse symmetric positive definite `A: [n, n]` (lower triangle read).
 pub struct SpdFactor {
-    symbolic: SymbolicCholesky<usize>,
+    symbolic: Arc<SymbolicCholesky<usize>>,
     values: Vec<f64>,
 }
 
@@ -30,13 +32,30 @@ impl std::fmt::Debug for SpdFactor {
 impl SpdFactor {
     /// Factors `a`; fails with [`SpectralError::Factorization`] if it is not numerically SPD.
     pub fn new(a: &SparseColMat<usize, f64>, par: Par) -> Result<Self, SpectralError> {
-        let symbolic = factorize_symbolic_cholesky(
+        Self::with_symbolic(&Self::symbolic_of(a)?, a, par)
+    }
+
+    /// The symbolic analysis (fill-reducing ordering) of `a`'s pattern, shareable by every
+    /// matrix with the same pattern.
+    pub fn symbolic_of(
+        a: &SparseColMat<usize, f64>,
+    ) -> Result<Arc<SymbolicCholesky<usize>>, SpectralError> {
+        factorize_symbolic_cholesky(
             a.symbolic(),
             Side::Lower,
             SymmetricOrdering::Amd,
             CholeskySymbolicParams::default(),
         )
-        .map_err(|e| SpectralError::Factorization(format!("symbolic: {e:?}")))?;
+        .map(Arc::new)
+        .map_err(|e| SpectralError::Factorization(format!("symbolic: {e:?}")))
+    }
+
+    /// Factors `a` reusing a symbolic analysis of its pattern (see [`Self::symbolic_of`]).
+    pub fn with_symbolic(
+        symbolic: &Arc<SymbolicCholesky<usize>>,
+        a: &SparseColMat<usize, f64>,
+        par: Par,
+    ) -> Result<Self, SpectralError> {
         let mut values = Vec::new();
         values
             .try_reserve_exact(symbolic.len_val())
@@ -57,7 +76,10 @@ impl SpdFactor {
                 Default::default(),
             )
             .map_err(|e| SpectralError::Factorization(format!("numeric: {e:?}")))?;
-        Ok(Self { symbolic, values })
+        Ok(Self {
+            symbolic: symbolic.clone(),
+            values,
+        })
     }
 
     pub fn n(&self) -> usize {

@@ -12,14 +12,12 @@
 //! - distances are shifted so the source is exactly 0, and the few tiny negative values that
 //!   the Poisson solve leaves next to the source are clamped to 0.
 
-use faer::dyn_stack::{MemBuffer, MemStack};
-use faer::linalg::cholesky::llt::factor::LltRegularization;
-use faer::sparse::linalg::cholesky::{LltRef, SymbolicCholesky, factorize_symbolic_cholesky};
 use faer::sparse::{SparseColMat, Triplet};
-use faer::{Conj, MatMut, Par, Side};
+use faer::{MatMut, Par};
 use rayon::prelude::*;
 
 use super::SpectralError;
+use super::cholesky::SpdFactor;
 use super::laplacian::{cotan_laplacian, cross, dot, lumped_mass, norm, sub};
 use crate::mesh::TriMesh;
 
@@ -40,53 +38,9 @@ impl Default for HeatParams {
     }
 }
 
-/// A Cholesky factor that can be shared across threads and solved without parallelism
-/// (the callers parallelize over sources instead).
-struct Factor {
-    symbolic: std::sync::Arc<SymbolicCholesky<usize>>,
-    values: Vec<f64>,
-}
-
-impl Factor {
-    fn new(
-        symbolic: &std::sync::Arc<SymbolicCholesky<usize>>,
-        a: &SparseColMat<usize, f64>,
-        what: &str,
-    ) -> Result<Self, SpectralError> {
-        let par = Par::Seq;
-        let mut values = vec![0.0; symbolic.len_val()];
-        let mut mem = MemBuffer::try_new(
-            symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default()),
-        )
-        .map_err(|e| SpectralError::Factorization(format!("{what}: {e:?}")))?;
-        symbolic
-            .factorize_numeric_llt(
-                &mut values,
-                a.as_ref(),
-                Side::Lower,
-                LltRegularization::default(),
-                par,
-                MemStack::new(&mut mem),
-                Default::default(),
-            )
-            .map_err(|e| SpectralError::Factorization(format!("{what}: {e:?}")))?;
-        Ok(Self {
-            symbolic: symbolic.clone(),
-            values,
-        })
-    }
-
-    fn solve_in_place(&self, rhs: &mut [f64]) {
-        let par = Par::Seq;
-        let mut mem = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(1, par));
-        let n = rhs.len();
-        LltRef::new(&self.symbolic, &self.values).solve_in_place_with_conj(
-            Conj::No,
-            MatMut::from_column_major_slice_mut(rhs, n, 1),
-            par,
-            MemStack::new(&mut mem),
-        );
-    }
+fn solve_vec(factor: &SpdFactor, rhs: &mut [f64]) {
+    let n = rhs.len();
+    factor.solve_in_place(MatMut::from_column_major_slice_mut(rhs, n, 1), Par::Seq);
 }
 
 /// Prefactored heat-method solver for one mesh. `Sync`: query it from many threads.
@@ -99,8 +53,8 @@ pub struct HeatGeodesic {
     component_size: Vec<usize>,
     /// Mean edge length: the internal unit of length.
     h: f64,
-    heat: Factor,
-    poisson: Factor,
+    heat: SpdFactor,
+    poisson: SpdFactor,
 }
 
 impl std::fmt::Debug for HeatGeodesic {
@@ -162,16 +116,11 @@ impl HeatGeodesic {
         let t = params.t_factor; // (t_factor * h^2) in units where h = 1
 
         let [heat_m, poisson_m] = shifted_pair(&lap, &mass, t, POISSON_SHIFT)?;
-        let symbolic = factorize_symbolic_cholesky(
-            heat_m.symbolic(),
-            Side::Lower,
-            Default::default(),
-            Default::default(),
-        )
-        .map_err(|e| SpectralError::Factorization(format!("symbolic: {e:?}")))?;
-        let symbolic = std::sync::Arc::new(symbolic);
-        let heat = Factor::new(&symbolic, &heat_m, "M + tL")?;
-        let poisson = Factor::new(&symbolic, &poisson_m, "L + 1e-8 M")?;
+        // One symbolic analysis for both (same pattern); the solves run sequentially because
+        // the callers parallelize over sources instead.
+        let symbolic = SpdFactor::symbolic_of(&heat_m)?;
+        let heat = SpdFactor::with_symbolic(&symbolic, &heat_m, Par::Seq)?;
+        let poisson = SpdFactor::with_symbolic(&symbolic, &poisson_m, Par::Seq)?;
 
         let q = &unit.positions;
         let hat_grads = faces
@@ -228,7 +177,7 @@ impl HeatGeodesic {
         }
         let mut u = vec![0.0; self.n];
         u[source] = 1.0;
-        self.heat.solve_in_place(&mut u);
+        solve_vec(&self.heat, &mut u);
 
         let mut rhs = vec![0.0; self.n];
         for (f, g) in self.faces.iter().zip(&self.hat_grads) {
@@ -252,7 +201,7 @@ impl HeatGeodesic {
                 rhs[f[c]] += dot(g[c], x);
             }
         }
-        self.poisson.solve_in_place(&mut rhs);
+        solve_vec(&self.poisson, &mut rhs);
 
         let phi_s = rhs[source];
         for (v, o) in out.iter_mut().enumerate() {
