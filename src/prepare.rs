@@ -101,15 +101,26 @@ pub fn prepare_mesh(
     params: &PrepareParams,
     cancel: &CancelFlag,
 ) -> Result<PreparedShape, PrepareError> {
+    prepare_mesh_with_basis(mesh, info, params, |laplacian, mass| {
+        eigenbasis(laplacian, mass, &params.eigen, cancel)
+    })
+}
+
+/// [`prepare_mesh`] with the eigenbasis supplied by `basis` (given the Laplacian and the mass
+/// of the normalized mesh): the eigensolver, or a cache that stored a basis computed earlier.
+pub fn prepare_mesh_with_basis(
+    mesh: TriMesh,
+    info: &ReadInfo,
+    params: &PrepareParams,
+    basis: impl FnOnce(&SparseColMat<usize, f64>, &[f64]) -> Result<Eigenbasis, SpectralError>,
+) -> Result<PreparedShape, PrepareError> {
     let mut timings = Timings::new();
     let (mesh, report) = timings.time("validate", || validate(mesh, info))?;
     let (mesh, normalization) = timings.time("normalize", || try_normalize(&mesh))?;
     let (laplacian, mass) = timings.time("operators", || {
         cotan_laplacian(&mesh).map(|l| (l, lumped_mass(&mesh)))
     })?;
-    let basis = timings.time("eigenbasis", || {
-        eigenbasis(&laplacian, &mass, &params.eigen, cancel)
-    })?;
+    let basis = timings.time("eigenbasis", || basis(&laplacian, &mass))?;
     let (frames, gradients) = if params.gradients {
         let (frames, grads) = timings.time("gradients", || {
             let frames = tangent_frames(&mesh);

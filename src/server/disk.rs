@@ -14,14 +14,8 @@ use safetensors::tensor::TensorView;
 use safetensors::{Dtype, SafeTensors};
 
 use super::cache::{CanonicalMesh, ShapeKey, key_hex};
-use crate::mesh::{try_normalize, validate};
 use crate::prepare::{PrepareParams, PreparedShape};
-use crate::spectral::descriptors::wks;
 use crate::spectral::eigen::{EigenStats, Eigenbasis};
-use crate::spectral::frames::tangent_frames;
-use crate::spectral::gradient::gradient_operators;
-use crate::spectral::laplacian::{cotan_laplacian, lumped_mass};
-use crate::timing::Timings;
 
 const FORMAT: &str = "pdcmatch-basis-v1";
 
@@ -157,8 +151,7 @@ fn decode(
     rebuild(mesh, params, f64s(&evals), basis_evecs, f64s(&residuals)).map_err(|e| e.to_string())
 }
 
-/// Runs every preparation stage except the eigensolver, which the entry supplies; kept in the
-/// order of `prepare::prepare_mesh` (a test checks the two agree).
+/// Runs every preparation stage with the stored eigenbasis instead of the eigensolver.
 fn rebuild(
     mesh: &CanonicalMesh,
     params: &PrepareParams,
@@ -166,48 +159,22 @@ fn rebuild(
     evecs: Mat<f64>,
     residuals: Vec<f64>,
 ) -> Result<PreparedShape, crate::prepare::PrepareError> {
-    let mut timings = Timings::new();
-    let (m, report) = timings.time("validate", || validate(mesh.mesh.clone(), &mesh.info))?;
-    let (m, normalization) = timings.time("normalize", || try_normalize(&m))?;
-    let (laplacian, mass) = timings.time("operators", || {
-        cotan_laplacian(&m).map(|l| (l, lumped_mass(&m)))
-    })?;
-    let (n, k) = (evecs.nrows(), evecs.ncols());
-    let evecs_t_mass = Mat::from_fn(k, n, |c, g| evecs[(g, c)] * mass[g]);
-    let basis = Eigenbasis {
-        evals,
-        evecs,
-        evecs_t_mass,
-        residuals,
-        stats: EigenStats::default(),
-    };
-    let (frames, gradients) = if params.gradients {
-        let frames = tangent_frames(&m);
-        let g = timings.time("gradients", || gradient_operators(&m, &frames, &laplacian))?;
-        (Some(frames), Some(g))
-    } else {
-        (None, None)
-    };
-    let kd = params.k_descriptor.min(basis.k());
-    let wks = timings.time("wks", || {
-        wks(
-            &basis.evals[..kd],
-            basis.evecs.as_ref().subcols(0, kd),
-            &mass,
-            &params.wks,
-        )
-    })?;
-    Ok(PreparedShape {
-        mesh: m,
-        normalization,
-        report,
-        mass,
-        laplacian,
-        basis,
-        frames,
-        gradients,
-        wks,
-        timings,
+    crate::prepare::prepare_mesh_with_basis(mesh.mesh.clone(), &mesh.info, params, |_, mass| {
+        let (n, k) = (evecs.nrows(), evecs.ncols());
+        if mass.len() != n {
+            return Err(crate::spectral::SpectralError::InvalidInput(format!(
+                "cached basis has {n} rows, the mesh {} vertices",
+                mass.len()
+            )));
+        }
+        let evecs_t_mass = Mat::from_fn(k, n, |c, g| evecs[(g, c)] * mass[g]);
+        Ok(Eigenbasis {
+            evals,
+            evecs,
+            evecs_t_mass,
+            residuals,
+            stats: EigenStats::default(),
+        })
     })
 }
 
