@@ -451,10 +451,11 @@ fn detection_uses_hint_only_as_fallback() {
     );
 }
 
-/// The committed fuzz seeds are valid meshes (so the fuzzer starts from real structure).
+/// The hand-made fuzz seeds (`fuzz/seeds/`, copied into a run's corpus) are valid meshes, so the
+/// fuzzer starts from real structure. `fuzz/corpus/` holds what the fuzzer found (mostly invalid).
 #[test]
 fn fuzz_seeds_parse_and_validate() {
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus/read_mesh");
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/seeds/read_mesh");
     let mut n = 0;
     for entry in std::fs::read_dir(&dir).expect("seed dir") {
         let path = entry.expect("entry").path();
