@@ -179,10 +179,11 @@ async fn bad_inputs_get_the_right_problem_and_the_server_keeps_serving() {
                 let (s, c) = problem(res).await;
                 assert_eq!((s, c.as_str()), (status, code), "case {i}");
             }
-            // The server answers an oversized body with 413 and closes the connection; a client
-            // still writing the body can see the reset before it reads the answer (a transport
-            // race, not a server failure: `valid()` below proves the server kept serving).
-            Err(e) if code == "payload_too_large" => eprintln!("case {i}: connection reset ({e})"),
+            // The server answers a body it refuses by size (payload or mesh too large) with 413
+            // before reading all of it and closes the connection; a client still writing can see
+            // the reset before it reads the answer (a transport race, not a server failure:
+            // `valid()` below proves the server kept serving).
+            Err(e) if status == 413 => eprintln!("case {i}: connection reset ({e})"),
             Err(e) => panic!("case {i}: {e}"),
         }
     }
