@@ -4,11 +4,14 @@
 //! `C = fmap_target_from_source: [k_t, k_s]` minimizes
 //!
 //! ```text
-//! w_descr  ||C A - B||^2 / ||B||^2                      descriptor preservation
-//! + w_mask   sum_ij D_ij C_ij^2 / mean(D)               spectral regularizer (resolvent mask)
-//! + w_comm   sum_f ||C X_f - Y_f C||^2 / sum_f ||Y_f||^2   descriptor commutativity
-//! + w_orient sum_f ||C O^s_f - O^t_f C||^2 / sum ||O^t||^2 orientation preservation
+//! w_descr  ||C A - B||^2            / tau_descr    descriptor preservation
+//! + w_mask   sum_ij D_ij C_ij^2       / tau_mask     spectral regularizer (resolvent mask)
+//! + w_comm   sum_f ||C X_f - Y_f C||^2 / tau_comm     descriptor commutativity
+//! + w_orient sum_f ||C O^s_f - O^t_f C||^2 / tau_orient orientation preservation
 //! ```
+//!
+//! where each `tau` is the term's expected value for a random orthogonal `C` (see [`Taus`]), so
+//! unit weights balance the terms whatever the descriptors and operators.
 //!
 //! with `A = Phi_s^+ F_s`, `B = Phi_t^+ F_t` (spectral descriptors), `X_f = Phi^+ diag(f) Phi`
 //! (multiplication by descriptor f) and `O_f = Phi^+ <n x grad f, grad .> Phi` (the operator
