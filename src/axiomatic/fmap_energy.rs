@@ -10,7 +10,7 @@
 //! + w_orient sum_f ||C O^s_f - O^t_f C||^2 / tau_orient orientation preservation
 //! ```
 //!
-//! where each `tau` is the term's expected value for a random orthogonal `C` (see [`Taus`]), so
+//! where each `tau` is the term's expected value for a random orthogonal `C` (`Taus` below, pyFM's canonical scales), so
 //! unit weights balance the terms whatever the descriptors and operators.
 //!
 //! with `A = Phi_s^+ F_s`, `B = Phi_t^+ F_t` (spectral descriptors), `X_f = Phi^+ diag(f) Phi`
