@@ -21,6 +21,7 @@ pub mod server;
 pub mod shapes;
 pub mod spectral;
 pub mod timing;
+pub mod train;
 
 pub use cancel::CancelFlag;
 pub use mesh::TriMesh;

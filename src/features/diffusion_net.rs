@@ -17,6 +17,7 @@ use candle_nn::{Init, Linear, Module, VarBuilder};
 use rayon::prelude::*;
 
 use super::FeatureError;
+use super::dropout::Dropout;
 use super::inputs::ShapeInputs;
 
 /// The reference clamps diffusion times from below at this value before every forward.
@@ -269,12 +270,13 @@ impl MiniMlp {
         Ok(Self { layers, dropout })
     }
 
-    fn forward(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
+    /// `layer_id` tells this MLP's dropout masks apart from other blocks'.
+    fn forward(&self, x: &Tensor, dropout: Dropout, layer_id: u64) -> candle_core::Result<Tensor> {
         let mut x = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
             // The reference puts Dropout before every Linear but the first, after the ReLU.
-            if i > 0 && train && self.dropout > 0.0 {
-                x = candle_nn::ops::dropout(&x, self.dropout as f32)?;
+            if i > 0 {
+                x = dropout.apply(&x, self.dropout, layer_id * 16 + i as u64)?;
             }
             x = layer.forward(&x)?;
             if i + 1 < self.layers.len() {
@@ -322,14 +324,15 @@ impl Block {
         &self,
         x_in: &Tensor,
         inp: &ShapeInputs,
-        train: bool,
+        dropout: Dropout,
+        block_id: u64,
     ) -> candle_core::Result<(Tensor, BlockTrace)> {
         let x_d = self.diffusion.forward(x_in, inp)?;
         let gx = inp.grad_x.matmul(&x_d)?;
         let gy = inp.grad_y.matmul(&x_d)?;
         let g = self.gradient_features.forward(&gx, &gy)?;
         let cat = Tensor::cat(&[x_in, &x_d, &g], 1)?; // [n, 3C]
-        let out = (self.mlp.forward(&cat, train)? + x_in)?;
+        let out = (self.mlp.forward(&cat, dropout, block_id)? + x_in)?;
         Ok((out, (x_d, gx, gy, g)))
     }
 }
@@ -430,7 +433,17 @@ impl DiffusionNet {
 
     /// Per-vertex features `[n, out_channels]` of one shape. `train` enables dropout.
     pub fn forward(&self, inputs: &ShapeInputs, train: bool) -> Result<Tensor, FeatureError> {
-        Ok(self.run(&inputs.features, inputs, train, None)?)
+        Ok(self.run(&inputs.features, inputs, Dropout::from_train(train), None)?)
+    }
+
+    /// [`DiffusionNet::forward`] with explicit dropout: [`Dropout::Seeded`] makes a training
+    /// forward reproducible (the trainer derives the seed from the run seed and the step).
+    pub fn forward_dropout(
+        &self,
+        inputs: &ShapeInputs,
+        dropout: Dropout,
+    ) -> Result<Tensor, FeatureError> {
+        Ok(self.run(&inputs.features, inputs, dropout, None)?)
     }
 
     /// [`DiffusionNet::forward`] on explicit input features `x [n, in_channels]` (e.g. rotated
@@ -441,7 +454,7 @@ impl DiffusionNet {
         inputs: &ShapeInputs,
         train: bool,
     ) -> Result<Tensor, FeatureError> {
-        Ok(self.run(x, inputs, train, None)?)
+        Ok(self.run(x, inputs, Dropout::from_train(train), None)?)
     }
 
     /// Forward that also returns the per-layer tensors compared against the reference.
@@ -451,7 +464,12 @@ impl DiffusionNet {
         train: bool,
     ) -> Result<(Tensor, Intermediates), FeatureError> {
         let mut rec = None;
-        let out = self.run(&inputs.features, inputs, train, Some(&mut rec))?;
+        let out = self.run(
+            &inputs.features,
+            inputs,
+            Dropout::from_train(train),
+            Some(&mut rec),
+        )?;
         rec.map(|r| (out, r))
             .ok_or_else(|| FeatureError::InvalidInput("network has no blocks to record".into()))
     }
@@ -460,7 +478,7 @@ impl DiffusionNet {
         &self,
         x: &Tensor,
         inp: &ShapeInputs,
-        train: bool,
+        dropout: Dropout,
         record: Option<&mut Option<Intermediates>>,
     ) -> candle_core::Result<Tensor> {
         let (n, c_in) = x.dims2()?;
@@ -482,8 +500,8 @@ impl DiffusionNet {
         let first = x.clone();
         let mut block_out = Vec::with_capacity(self.blocks.len());
         let mut trace0 = None;
-        for block in &self.blocks {
-            let (out, trace) = block.forward(&x, inp, train)?;
+        for (b, block) in self.blocks.iter().enumerate() {
+            let (out, trace) = block.forward(&x, inp, dropout, b as u64)?;
             if trace0.is_none() {
                 trace0 = Some(trace);
             }

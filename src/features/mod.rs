@@ -7,10 +7,12 @@
 //! - [`sparse_op`]: sparse CSR x dense product with backward, used for the gradient operators.
 
 pub mod diffusion_net;
+pub mod dropout;
 pub mod inputs;
 pub mod sparse_op;
 
 pub use diffusion_net::{DiffusionNet, DiffusionNetConfig, Intermediates};
+pub use dropout::Dropout;
 pub use inputs::{InputKind, ShapeInputs};
 pub use sparse_op::SparseCsr;
 

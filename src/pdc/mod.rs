@@ -17,7 +17,7 @@ mod loss;
 mod norm;
 pub mod refine;
 
-pub use em::{EmParams, EmResult, EmTrace, GramPrecision, StopReason, pdc_em};
+pub use em::{EmParams, EmResult, EmTrace, GAMMA_CLAMP, GramPrecision, StopReason, pdc_em};
 pub use loss::{DeformLossKind, deform_loss};
 pub use norm::{NormTransform, Normalized, norm2, normalize_points};
 

@@ -1,0 +1,297 @@
+//! Training losses: the differentiable solves and the whole pair loss against finite
+//! differences (f64), each term on a hand-computed case, and the reference fixture's loss
+//! values for the fixture pair (../shared).
+
+mod common;
+
+use std::path::Path;
+use std::sync::Arc;
+
+use candle_core::{DType, Device, Tensor, Var};
+use common::{read_coo, read_tensor, shape_file, shared_dir};
+use faer::Mat;
+use pdcmatch::features::inputs::InputParts;
+use pdcmatch::features::{ShapeInputs, SparseCsr};
+use pdcmatch::pdc::DeformLossKind;
+use pdcmatch::train::solve_op::{row_regularized_solve, spd_solve};
+use pdcmatch::train::{
+    PairLossConfig, TrainShape, bijectivity_orthogonality, deform_loss_tensor, pair_loss,
+};
+
+struct Lcg(u64);
+impl Lcg {
+    fn next(&mut self) -> f64 {
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((self.0 >> 11) as f64) / ((1u64 << 53) as f64)
+    }
+    fn vec(&mut self, n: usize) -> Vec<f64> {
+        (0..n).map(|_| self.next() * 2.0 - 1.0).collect()
+    }
+}
+
+fn t64(v: Vec<f64>, shape: (usize, usize)) -> Tensor {
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+fn flat(t: &Tensor) -> Vec<f64> {
+    t.to_dtype(DType::F64)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
+}
+
+fn scalar(t: &Tensor) -> f64 {
+    t.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
+}
+
+/// Max relative error of the analytic gradient of `f` at `var` against central differences
+/// on `n_probe` coordinates (spread over the tensor).
+fn gradcheck(var: &Var, f: &dyn Fn(&Tensor) -> Tensor, n_probe: usize, h: f64) -> f64 {
+    let loss = f(var.as_tensor());
+    let grads = loss.backward().unwrap();
+    let g = flat(
+        grads
+            .get(var.as_tensor())
+            .expect("no gradient reached the input"),
+    );
+    let base = flat(var.as_tensor());
+    let shape = var.as_tensor().shape().clone();
+    let scale = g.iter().fold(0.0f64, |a, v| a.max(v.abs())).max(1e-12);
+    let mut worst = 0.0f64;
+    for p in 0..n_probe {
+        let i = (p * 7919) % base.len();
+        let eval = |delta: f64| {
+            let mut v = base.clone();
+            v[i] += delta;
+            scalar(&f(
+                &Tensor::from_vec(v, shape.clone(), &Device::Cpu).unwrap()
+            ))
+        };
+        let fd = (eval(h) - eval(-h)) / (2.0 * h);
+        worst = worst.max((fd - g[i]).abs() / scale);
+    }
+    worst
+}
+
+fn random_spd(rng: &mut Lcg, k: usize) -> Vec<f64> {
+    let a = rng.vec(k * k);
+    let mut s = vec![0.0; k * k];
+    for i in 0..k {
+        for j in 0..k {
+            s[i * k + j] = (0..k).map(|l| a[i * k + l] * a[j * k + l]).sum::<f64>();
+        }
+        s[i * k + i] += 0.5;
+    }
+    s
+}
+
+#[test]
+fn spd_solve_matches_its_residual_and_finite_differences() {
+    let mut rng = Lcg(3);
+    let k = 7;
+    let a = t64(random_spd(&mut rng, k), (k, k));
+    let b = t64(rng.vec(k * 3), (k, 3));
+    let x = spd_solve(&a, &b).unwrap();
+    let residual = (a.matmul(&x).unwrap() - &b).unwrap();
+    assert!(flat(&residual).iter().all(|v| v.abs() < 1e-12));
+
+    let weights = t64(rng.vec(k * 3), (k, 3));
+    let b_var = Var::from_tensor(&b).unwrap();
+    let err_b = gradcheck(
+        &b_var,
+        &|bb| {
+            (spd_solve(&a, bb).unwrap() * &weights)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+        },
+        21,
+        1e-6,
+    );
+    assert!(err_b < 1e-7, "d/dB rel err {err_b}");
+    // Symmetric perturbations keep A positive definite and are what a Gram matrix sees.
+    let a_var = Var::from_tensor(&a).unwrap();
+    let sym = |aa: &Tensor| ((aa + aa.t().unwrap()).unwrap() * 0.5).unwrap();
+    let err_a = gradcheck(
+        &a_var,
+        &|aa| {
+            (spd_solve(&sym(aa), &b).unwrap() * &weights)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+        },
+        25,
+        1e-6,
+    );
+    assert!(err_a < 1e-7, "d/dA rel err {err_a}");
+}
+
+#[test]
+fn row_regularized_solve_rows_and_gradients() {
+    let mut rng = Lcg(5);
+    let (k, m) = (6, 4);
+    let g = t64(random_spd(&mut rng, k), (k, k));
+    let r = t64(rng.vec(m * k), (m, k));
+    let d: Vec<f64> = (0..m * k).map(|_| rng.next() * 3.0).collect();
+    let diag = Arc::new(Mat::from_fn(m, k, |i, j| d[i * k + j]));
+    let x = row_regularized_solve(&g, &r, diag.clone()).unwrap();
+    let (gv, rv, xv) = (flat(&g), flat(&r), flat(&x));
+    for i in 0..m {
+        for row in 0..k {
+            let lhs: f64 = (0..k)
+                .map(|c| {
+                    let a = gv[row * k + c] + if row == c { d[i * k + c] } else { 0.0 };
+                    a * xv[i * k + c]
+                })
+                .sum();
+            assert!((lhs - rv[i * k + row]).abs() < 1e-12, "row {i} residual");
+        }
+    }
+    let weights = t64(rng.vec(m * k), (m, k));
+    let r_var = Var::from_tensor(&r).unwrap();
+    let err_r = gradcheck(
+        &r_var,
+        &|rr| {
+            (row_regularized_solve(&g, rr, diag.clone()).unwrap() * &weights)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+        },
+        20,
+        1e-6,
+    );
+    assert!(err_r < 1e-7, "d/dR rel err {err_r}");
+    let g_var = Var::from_tensor(&g).unwrap();
+    let err_g = gradcheck(
+        &g_var,
+        &|gg| {
+            let s = ((gg + gg.t().unwrap()).unwrap() * 0.5).unwrap();
+            (row_regularized_solve(&s, &r, diag.clone()).unwrap() * &weights)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+        },
+        30,
+        1e-6,
+    );
+    assert!(err_g < 1e-7, "d/dG rel err {err_g}");
+}
+
+#[test]
+fn bijectivity_and_orthogonality_hand_case() {
+    // Cxy = diag(2, 1), Cyx = I: Cxy Cyx - I = diag(1, 0) twice -> 2; Cxy^T Cxy - I = diag(3, 0)
+    // -> 9, Cyx -> 0.
+    let c_xy = t64(vec![2.0, 0.0, 0.0, 1.0], (2, 2));
+    let c_yx = t64(vec![1.0, 0.0, 0.0, 1.0], (2, 2));
+    let (bij, orth) = bijectivity_orthogonality(&c_xy, &c_yx).unwrap();
+    assert!((scalar(&bij) - 2.0).abs() < 1e-12);
+    assert!((scalar(&orth) - 9.0).abs() < 1e-12);
+}
+
+#[test]
+fn deform_loss_hand_case() {
+    // Two points, distances 3 (3-4-0 triangle... (3,4,0) -> 5) and 0; p = (0.5, 1):
+    // D = 0.5 * 5 + 1 * 0 = 2.5, W = (2 - 1.5) / 1.5 = 1/3.
+    let a = t64(vec![3.0, 4.0, 0.0, 1.0, 1.0, 1.0], (2, 3));
+    let b = t64(vec![0.0, 0.0, 0.0, 1.0, 1.0, 1.0], (2, 3));
+    let p = Tensor::from_vec(vec![0.5f64, 1.0], 2, &Device::Cpu).unwrap();
+    let full = scalar(&deform_loss_tensor(&a, &b, &p, DeformLossKind::Full, 2.0, 1.0).unwrap());
+    assert!((full - 2.0 * 2.5 / 3.0).abs() < 1e-6, "full {full}");
+    let d_only = scalar(&deform_loss_tensor(&a, &b, &p, DeformLossKind::NoP, 1.0, 2.0).unwrap());
+    // The 1e-12 floor under the square root adds 1e-6 per exactly matched point.
+    assert!((d_only - 5.0).abs() < 1e-5, "noP with scale 2: {d_only}");
+    let w_only =
+        scalar(&deform_loss_tensor(&a, &b, &p, DeformLossKind::NoOutlier, 1.0, 1.0).unwrap());
+    assert!((w_only - 1.0 / 3.0).abs() < 1e-12);
+}
+
+const K_EIG: usize = 128;
+
+fn coo_op(shared: &Path, shape: &str, file: &str) -> SparseCsr {
+    let c = read_coo(&shape_file(shared, shape, file));
+    SparseCsr::from_coo(c.n_rows, c.n_cols, &c.rows, &c.cols, &c.vals).unwrap()
+}
+
+fn fixture_shape(shared: &Path, name: &str) -> (TrainShape, Tensor) {
+    let evals = read_tensor(&shape_file(shared, name, "evals"), "evals").f64;
+    let evecs = read_tensor(&shape_file(shared, name, "evecs"), "evecs");
+    let (n, k_all) = (evecs.shape[0], evecs.shape[1]);
+    let evecs128: Vec<f64> = (0..n)
+        .flat_map(|i| evecs.f64[i * k_all..i * k_all + K_EIG].to_vec())
+        .collect();
+    let mass = read_tensor(&shape_file(shared, name, "mass"), "mass").f64;
+    let wks = read_tensor(&shape_file(shared, name, "wks"), "wks");
+    let verts = read_tensor(&shape_file(shared, name, "verts"), "verts").f64;
+    let inputs = ShapeInputs::new(
+        InputParts {
+            evals: &evals[..K_EIG],
+            evecs: &evecs128,
+            mass: &mass,
+            grad_x: coo_op(shared, name, "gradX"),
+            grad_y: coo_op(shared, name, "gradY"),
+            features: &wks.f64,
+            in_channels: wks.shape[1],
+        },
+        &Device::Cpu,
+    )
+    .unwrap();
+    let shape = TrainShape::from_parts(name, inputs, &evecs.f64, &evals, &mass, &verts, DType::F32)
+        .unwrap();
+    let f = read_tensor(
+        &shape_file(shared, name, "features_pdcmatch_faust"),
+        "features",
+    );
+    let feats = Tensor::from_vec(f.f64, (f.shape[0], f.shape[1]), &Device::Cpu)
+        .unwrap()
+        .to_dtype(DType::F32)
+        .unwrap();
+    (shape, feats)
+}
+
+#[test]
+fn fixture_pair_losses_match_the_reference() {
+    let Some(shared) = shared_dir("fixture_pair_losses_match_the_reference") else {
+        return;
+    };
+    let (x, fx) = fixture_shape(&shared, "tr_reg_080");
+    let (y, fy) = fixture_shape(&shared, "tr_reg_081");
+    let all = |n: usize| (0..n as u32).collect::<Vec<_>>();
+    let cfg = PairLossConfig::default();
+    let loss = pair_loss(
+        &fx,
+        &fy,
+        &x,
+        &y,
+        &all(x.n_vertices()),
+        &all(y.n_vertices()),
+        &cfg,
+        true,
+    )
+    .unwrap();
+    let v = &loss.values;
+    let losses = shared.join("reference/fixtures/pair_tr_reg_080_tr_reg_081/losses.safetensors");
+    let reference = |name: &str| read_tensor(&losses, name).f64[0];
+    for (what, ours, tol) in [
+        ("l_bij", v.bij, 1e-5),
+        ("l_orth", v.orth, 1e-5),
+        ("l_align", v.align, 1e-5),
+        ("l_deform_full_w2", v.deform, 1e-4),
+    ] {
+        let r = reference(what);
+        let rel = (ours - r).abs() / r.abs();
+        eprintln!("{what}: ours {ours:.6}, reference {r:.6}, rel {rel:.2e}");
+        assert!(
+            rel <= tol,
+            "{what}: ours {ours}, reference {r} (rel {rel:.2e} > {tol})"
+        );
+    }
+    assert_eq!(
+        v.em_passes, 19,
+        "the fixture pair runs the maximum 19 passes"
+    );
+}
