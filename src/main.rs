@@ -1,5 +1,4 @@
-//! The `pdcmatch` command line: `spectrum`, `bench` (and, as they land, `match`, `eval`,
-//! `serve`, `train`).
+//! The `pdcmatch` command line: `spectrum`, `match`, `eval`, `bench`, `serve`, `train`.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -31,6 +30,8 @@ enum Command {
     Bench(cli::bench::BenchArgs),
     /// Run the HTTP matching service.
     Serve(pdcmatch::server::ServeArgs),
+    /// Train DiffusionNet features without supervision (PDCMatch losses).
+    Train(cli::train::TrainArgs),
 }
 
 #[derive(Args)]
@@ -56,6 +57,7 @@ fn main() -> ExitCode {
         Command::Eval(a) => cli::eval::run(&a),
         Command::Bench(a) => cli::bench::run(&a),
         Command::Serve(a) => cli::serve::run(&a),
+        Command::Train(a) => cli::train::run(&a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

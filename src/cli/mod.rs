@@ -6,3 +6,4 @@ pub mod eval;
 pub mod matching;
 pub mod serve;
 pub mod spectrum;
+pub mod train;

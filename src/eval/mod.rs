@@ -42,7 +42,7 @@ use crate::spectral::SpectralError;
 pub use dataset::{BenchmarkSet, Correspondence, ShapeEntry, Split};
 pub use geodesic_error::{DistanceCache, DistanceRows, pair_errors};
 pub use metrics::{DecileStat, auc, auroc, error_by_confidence_decile, mean, pck, pck_thresholds};
-pub use plot::write_pck_plot;
+pub use plot::{Axes, write_line_plot, write_pck_plot};
 pub use report::{EvalReport, PairReport, StageMs, run_evaluation};
 
 /// Everything that can go wrong while evaluating. File-derived problems name the file (and the

@@ -178,37 +178,119 @@ fn text_width(s: &str) -> usize {
     s.chars().count() * ADVANCE
 }
 
+/// Axes of a [`write_line_plot`]: labels and the data ranges mapped onto the plot area.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Axes<'a> {
+    pub x_label: &'a str,
+    pub y_label: &'a str,
+    pub x_range: (f64, f64),
+    pub y_range: (f64, f64),
+    /// Legend in the top-right corner (falling curves) instead of the bottom-right (PCK).
+    pub legend_top: bool,
+}
+
+impl Axes<'_> {
+    /// Ranges covering every finite point of `curves` (y from 0 unless negative values exist).
+    pub fn fit<'a>(
+        x_label: &'a str,
+        y_label: &'a str,
+        curves: &[(&str, &[f64], &[f64])],
+    ) -> Axes<'a> {
+        let span = |xs: bool| {
+            curves
+                .iter()
+                .flat_map(|c| if xs { c.1 } else { c.2 }.iter().copied())
+                .filter(|v| v.is_finite())
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
+                    (lo.min(v), hi.max(v))
+                })
+        };
+        let (x0, x1) = span(true);
+        let (y0, y1) = span(false);
+        let fix = |(lo, hi): (f64, f64), from_zero: bool| {
+            let lo = if from_zero && lo >= 0.0 { 0.0 } else { lo };
+            if !(lo.is_finite() && hi.is_finite()) {
+                (0.0, 1.0)
+            } else if hi > lo {
+                (lo, hi)
+            } else {
+                (lo, lo + 1.0)
+            }
+        };
+        Axes {
+            x_label,
+            y_label,
+            x_range: fix((x0, x1), false),
+            y_range: fix((y0, y1), true),
+            legend_top: true,
+        }
+    }
+}
+
+/// Tick label with as many decimals as the axis span needs.
+fn tick_label(v: f64, span: f64) -> String {
+    let decimals = if span >= 50.0 {
+        0
+    } else if span >= 5.0 {
+        1
+    } else {
+        2
+    };
+    format!("{v:.decimals$}")
+}
+
 /// Writes an 800x600 RGB PNG of PCK curves: x = geodesic error threshold (0 to the largest
 /// threshold, 0.20 for the reference's), y = PCK from 0 to 1, one coloured line per curve and a
 /// legend with the labels (drawn in uppercase). Each curve is `(label, thresholds, pck)` with
 /// equal lengths; non-finite points are skipped.
 pub fn write_pck_plot(path: &Path, curves: &[(&str, &[f64], &[f64])]) -> Result<(), EvalError> {
-    for (label, t, p) in curves {
-        if t.len() != p.len() {
-            return Err(EvalError::InvalidInput(format!(
-                "curve {label}: {} thresholds but {} pck values",
-                t.len(),
-                p.len()
-            )));
-        }
-    }
     let x_max = curves
         .iter()
         .flat_map(|(_, t, _)| t.iter().copied())
         .filter(|v| v.is_finite())
         .fold(0.0f64, f64::max);
     let x_max = if x_max > 0.0 { x_max } else { 0.20 };
+    let axes = Axes {
+        x_label: "geodesic error",
+        y_label: "PCK",
+        x_range: (0.0, x_max),
+        y_range: (0.0, 1.0),
+        legend_top: false,
+    };
+    write_line_plot(path, &axes, curves)
+}
+
+/// Line plot of `curves` (`(label, x, y)`, one colour each) as an 800 x 600 PNG.
+pub fn write_line_plot(
+    path: &Path,
+    axes: &Axes<'_>,
+    curves: &[(&str, &[f64], &[f64])],
+) -> Result<(), EvalError> {
+    for (label, t, p) in curves {
+        if t.len() != p.len() {
+            return Err(EvalError::InvalidInput(format!(
+                "curve {label}: {} x values but {} y values",
+                t.len(),
+                p.len()
+            )));
+        }
+    }
+    let ((x0, x1), (y0, y1)) = (axes.x_range, axes.y_range);
     let to_px = |x: f64, y: f64| {
+        let u = (x - x0) / (x1 - x0);
+        let v = ((y - y0) / (y1 - y0)).clamp(0.0, 1.0);
         (
-            PL as f64 + x / x_max * (PR - PL) as f64,
-            PB as f64 - y.clamp(0.0, 1.0) * (PB - PT) as f64,
+            PL as f64 + u * (PR - PL) as f64,
+            PB as f64 - v * (PB - PT) as f64,
         )
     };
     let mut c = Canvas::new();
 
     // Grid, ticks and tick labels: 5 x intervals, 5 y intervals.
     for i in 0..=5 {
-        let (gx, _) = to_px(x_max * i as f64 / 5.0, 0.0);
+        let xv = x0 + (x1 - x0) * i as f64 / 5.0;
+        let yv = y0 + (y1 - y0) * i as f64 / 5.0;
+        let (gx, _) = to_px(xv, y0);
         let gx = gx.round() as usize;
         c.line((gx as f64, PT as f64), (gx as f64, PB as f64), 1, GRID);
         c.line(
@@ -217,7 +299,7 @@ pub fn write_pck_plot(path: &Path, curves: &[(&str, &[f64], &[f64])]) -> Result<
             2,
             BLACK,
         );
-        let label = format!("{:.2}", x_max * i as f64 / 5.0);
+        let label = tick_label(xv, x1 - x0);
         c.text(
             gx.saturating_sub(text_width(&label) / 2),
             PB + 12,
@@ -225,7 +307,7 @@ pub fn write_pck_plot(path: &Path, curves: &[(&str, &[f64], &[f64])]) -> Result<
             BLACK,
         );
 
-        let (_, gy) = to_px(0.0, i as f64 / 5.0);
+        let (_, gy) = to_px(x0, yv);
         let gy = gy.round() as usize;
         c.line((PL as f64, gy as f64), (PR as f64, gy as f64), 1, GRID);
         c.line(
@@ -234,7 +316,7 @@ pub fn write_pck_plot(path: &Path, curves: &[(&str, &[f64], &[f64])]) -> Result<
             2,
             BLACK,
         );
-        let label = format!("{:.1}", i as f64 / 5.0);
+        let label = tick_label(yv, y1 - y0);
         c.text(
             PL - 12 - text_width(&label),
             gy.saturating_sub(7),
@@ -246,9 +328,14 @@ pub fn write_pck_plot(path: &Path, curves: &[(&str, &[f64], &[f64])]) -> Result<
     c.line((PL as f64, PT as f64), (PL as f64, PB as f64), 2, BLACK);
     c.line((PL as f64, PB as f64), (PR as f64, PB as f64), 2, BLACK);
     // Axis labels.
-    let xl = "geodesic error";
+    let xl = axes.x_label;
     c.text((PL + PR) / 2 - text_width(xl) / 2, PB + 40, xl, BLACK);
-    c.text(PL - 12 - text_width("PCK"), PT - 30, "PCK", BLACK);
+    c.text(
+        PL.saturating_sub(12 + text_width(axes.y_label)).max(4),
+        PT - 30,
+        axes.y_label,
+        BLACK,
+    );
 
     // Curves.
     for (k, (_, t, p)) in curves.iter().enumerate() {
@@ -278,7 +365,11 @@ pub fn write_pck_plot(path: &Path, curves: &[(&str, &[f64], &[f64])]) -> Result<
         let box_w = 10 + swatch + 8 + longest + 10;
         let box_h = 8 + row_h * curves.len();
         let x0 = PR.saturating_sub(box_w + 10);
-        let y0 = PB.saturating_sub(box_h + 10);
+        let y0 = if axes.legend_top {
+            PT + 10
+        } else {
+            PB.saturating_sub(box_h + 10)
+        };
         c.rect(x0, y0, x0 + box_w, y0 + box_h, WHITE);
         c.line(
             (x0 as f64, y0 as f64),

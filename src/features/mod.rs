@@ -11,7 +11,7 @@ pub mod dropout;
 pub mod inputs;
 pub mod sparse_op;
 
-pub use diffusion_net::{DiffusionNet, DiffusionNetConfig, Intermediates};
+pub use diffusion_net::{DiffusionNet, DiffusionNetConfig, Intermediates, MIN_DIFFUSION_TIME};
 pub use dropout::Dropout;
 pub use inputs::{InputKind, ShapeInputs};
 pub use sparse_op::SparseCsr;

@@ -4,12 +4,42 @@
 //! - [`solve_op`]: differentiable SPD solves (candle has none).
 //! - [`em_tensor`]: the PDC EM with every pass on the autograd tape.
 //! - [`pair_loss`]: bijectivity, orthogonality, coupling and deformation losses of a pair.
+//! - [`adam`]: Adam, clipping and the cosine schedule, with savable state.
+//! - [`data`], [`validate`]: training shapes and pairs; held-out validation.
+//! - [`trainer`], [`checkpoint`], [`run`]: the loop, checkpoints and resume, logging.
 
+pub mod adam;
+pub mod checkpoint;
+pub mod data;
 pub mod em_tensor;
 pub mod pair_loss;
+pub mod run;
 pub mod solve_op;
+pub mod trainer;
+pub mod validate;
 
 pub use pair_loss::{
     DeformMode, LossValues, PairLoss, PairLossConfig, TrainShape, bijectivity_orthogonality,
     deform_loss_tensor, pair_loss,
 };
+pub use run::{RunOptions, run_training};
+pub use trainer::{StepRecord, TrainConfig, Trainer};
+
+use thiserror::Error;
+
+/// Errors of training.
+#[derive(Debug, Error)]
+pub enum TrainError {
+    #[error("training data {what}: {message}")]
+    Data { what: String, message: String },
+    #[error("checkpoint {path}: {message}")]
+    Checkpoint { path: String, message: String },
+    #[error("non-finite value at step {step}: {what}")]
+    NonFinite { step: u64, what: String },
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Features(#[from] crate::features::FeatureError),
+    #[error("{0}")]
+    Internal(String),
+}

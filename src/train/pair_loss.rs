@@ -271,7 +271,7 @@ fn index(idx: &[u32], dev: &candle_core::Device) -> candle_core::Result<Tensor> 
 /// to the whole shape's area: a quadrature of the same integral on fewer points.
 fn projector_on(shape: &TrainShape, k: usize, idx: &[u32]) -> candle_core::Result<Tensor> {
     let dev = shape.evecs.device();
-    let full = shape.evecs_t_mass.narrow(0, 0, k)?;
+    let full = shape.evecs_t_mass.narrow(0, 0, k)?.contiguous()?;
     if idx.len() == shape.n_vertices() {
         return Ok(full);
     }
@@ -306,7 +306,11 @@ pub fn pair_loss(
         );
     }
     let dev = feat_x.device();
-    let (phi_x, phi_y) = (x.evecs.narrow(1, 0, k)?, y.evecs.narrow(1, 0, k)?);
+    // contiguous(): index_select needs it when k is below the stored basis width.
+    let (phi_x, phi_y) = (
+        x.evecs.narrow(1, 0, k)?.contiguous()?,
+        y.evecs.narrow(1, 0, k)?.contiguous()?,
+    );
     let (plus_x, plus_y) = (
         x.evecs_t_mass.narrow(0, 0, k)?,
         y.evecs_t_mass.narrow(0, 0, k)?,

@@ -1,0 +1,140 @@
+//! `pdcmatch train --data DIR --sets FAUST_r[,SCAPE] --out DIR [--epochs N] [--resume]`:
+//! unsupervised PDCMatch training (see `pdcmatch::train`). Run it in the background and resume
+//! it: every random choice derives from the seed and the step, so a resumed run continues
+//! exactly where the checkpoint left it.
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use pdcmatch::CancelFlag;
+use pdcmatch::train::data::{DataSpec, load};
+use pdcmatch::train::{DeformMode, RunOptions, TrainConfig, run_training};
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum DeformArg {
+    /// D x W (PDCMatch).
+    Full,
+    /// No deformation loss (ULRSSM).
+    Off,
+    /// W fixed to 1 (D only).
+    WFixed,
+    /// D fixed to 1 (W only).
+    DFixed,
+}
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Folder holding the sets (e.g. ../shared/data).
+    #[arg(long, env = "PDCMATCH_DATA")]
+    data: PathBuf,
+    /// Comma-separated training sets (their train splits), e.g. FAUST_r,SCAPE.
+    #[arg(long, value_delimiter = ',', required = true)]
+    sets: Vec<String>,
+    /// Output folder: config, JSONL log, checkpoint, best/last weights, loss plot.
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue the run in --out from its checkpoint.
+    #[arg(long)]
+    resume: bool,
+    #[arg(long, default_value_t = 10)]
+    epochs: usize,
+    /// Cosine period in epochs (default: --epochs).
+    #[arg(long)]
+    t_max: Option<usize>,
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    /// Steps before the deformation loss switches on.
+    #[arg(long, default_value_t = 1000)]
+    middle_iters: u64,
+    #[arg(long, value_enum, default_value_t = DeformArg::Full)]
+    deform: DeformArg,
+    #[arg(long, default_value_t = 2.0)]
+    deform_weight: f64,
+    /// EM pass cap (20 = at most 19 passes, as the reference; 2 = a single pass).
+    #[arg(long, default_value_t = 20)]
+    em_max_iter: usize,
+    /// Vertices per shape for the soft maps and the EM (0 = all, as the reference).
+    #[arg(long, default_value_t = 0)]
+    sample: usize,
+    #[arg(long, default_value_t = 1234)]
+    seed: u64,
+    /// Held-out shapes per set (the last ones of its train split) for model selection.
+    #[arg(long, default_value_t = 5)]
+    val_shapes: usize,
+    /// Validation pairs used (spread over the held-out ordered pairs).
+    #[arg(long, default_value_t = 20)]
+    val_pairs: usize,
+    /// Most landmarks per shape for sets matched by vertex identity (SCAPE).
+    #[arg(long, default_value_t = 500)]
+    val_landmarks: usize,
+    #[arg(long, default_value_t = 500)]
+    val_every: u64,
+    #[arg(long, default_value_t = 100)]
+    checkpoint_every: u64,
+    /// Stop after this many steps in total (a checkpoint is written).
+    #[arg(long)]
+    max_steps: Option<u64>,
+    /// Stop after this many minutes in this process (a checkpoint is written).
+    #[arg(long)]
+    max_minutes: Option<f64>,
+    /// Only the first N training shapes of each set (quick runs).
+    #[arg(long)]
+    limit_shapes: Option<usize>,
+    /// Prepared shapes (eigenbases) and geodesic rows are cached here.
+    #[arg(long, default_value = "target/pdcmatch-cache", env = "PDCMATCH_CACHE")]
+    cache_dir: PathBuf,
+}
+
+pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
+    let mut cfg = TrainConfig {
+        epochs: args.epochs,
+        t_max: args.t_max.unwrap_or(args.epochs),
+        middle_iters: args.middle_iters,
+        seed: args.seed,
+        ..TrainConfig::default()
+    };
+    cfg.adam.lr = args.lr;
+    cfg.loss.deform = match args.deform {
+        DeformArg::Full => DeformMode::Full,
+        DeformArg::Off => DeformMode::Off,
+        DeformArg::WFixed => DeformMode::WFixed,
+        DeformArg::DFixed => DeformMode::DFixed,
+    };
+    cfg.loss.deform_weight = args.deform_weight;
+    cfg.loss.em_max_iter = args.em_max_iter;
+    cfg.loss.sample = args.sample;
+    let progress = std::io::stderr().is_terminal();
+    let spec = DataSpec {
+        data_dir: args.data.clone(),
+        sets: args.sets.clone(),
+        val_shapes: args.val_shapes,
+        limit_shapes: args.limit_shapes,
+        cache_dir: Some(args.cache_dir.clone()),
+        k: cfg.loss.k,
+        k_eig: 128,
+    };
+    let data = load(&spec, progress).context("loading training data")?;
+    eprintln!(
+        "{} shapes, {} training pairs per epoch, {} validation pairs available",
+        data.shapes.len(),
+        data.pairs.len(),
+        data.val_pairs.len()
+    );
+    let opts = RunOptions {
+        out_dir: args.out.clone(),
+        resume: args.resume,
+        checkpoint_every: args.checkpoint_every,
+        val_every: args.val_every,
+        val_pairs: args.val_pairs,
+        val_landmarks: args.val_landmarks,
+        max_steps: args.max_steps,
+        max_seconds: args.max_minutes.map(|m| m * 60.0),
+        geodesic_cache: Some(args.cache_dir.join("geodesics")),
+        progress,
+    };
+    let summary = run_training(cfg, &data, &opts, &CancelFlag::new())?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
+}

@@ -1,0 +1,346 @@
+//! The training loop (SPEC section 7): every ordered training pair once per epoch in a seeded
+//! permutation, Adam with a per-epoch cosine rate, gradient clipping, the deformation loss
+//! after the warm-up, validation for model selection, JSONL logs, checkpoints and resume.
+//!
+//! Everything random (initial weights, pair order, dropout masks, vertex samples) is derived
+//! from the run seed and the epoch or step number, never from a running generator, so a run
+//! resumed from a checkpoint takes exactly the steps an uninterrupted run would have taken.
+
+use std::collections::{BTreeMap, HashMap};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+
+use super::TrainError;
+use super::adam::{Adam, AdamParams, cosine_lr};
+use super::checkpoint::{LoopState, load_checkpoint, save_checkpoint, save_model};
+use super::data::TrainData;
+use super::pair_loss::{LossValues, PairLossConfig, pair_loss};
+use crate::features::dropout::SplitMix64;
+use crate::features::{DiffusionNet, DiffusionNetConfig, Dropout, MIN_DIFFUSION_TIME};
+
+/// Schedule and bookkeeping; [`Default`] is the reference FAUST/SCAPE configuration except
+/// where noted.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainConfig {
+    pub loss: PairLossConfig,
+    pub adam: AdamParams,
+    /// Cosine schedule floor (1e-4) and period in epochs (the reference: = epochs).
+    pub eta_min: f64,
+    pub epochs: usize,
+    pub t_max: usize,
+    /// Steps before the deformation loss switches on (1000).
+    pub middle_iters: u64,
+    /// Gradient-norm clip (1.0).
+    pub grad_clip: f64,
+    pub seed: u64,
+    /// Input channels of the network (128: WKS).
+    pub in_channels: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            loss: PairLossConfig::default(),
+            adam: AdamParams::default(),
+            eta_min: 1e-4,
+            epochs: 10,
+            t_max: 10,
+            middle_iters: 1000,
+            grad_clip: 1.0,
+            seed: 1234,
+            in_channels: 128,
+        }
+    }
+}
+
+/// One logged step.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StepRecord {
+    pub step: u64,
+    pub epoch: usize,
+    pub x: String,
+    pub y: String,
+    pub lr: f64,
+    pub loss: LossValues,
+    pub grad_norm: f64,
+    pub seconds: f64,
+    /// Seconds in the two forwards, the pair loss, backward and the optimizer step.
+    pub stage_seconds: [f64; 4],
+}
+
+/// Mixes a seed with a counter (SplitMix64 finalizer over both).
+pub fn mix(seed: u64, n: u64) -> u64 {
+    SplitMix64::new(seed ^ n.wrapping_mul(0x9E37_79B9_7F4A_7C15)).next_u64()
+}
+
+/// Seeded permutation of `0..n` (Fisher-Yates).
+pub fn permutation(n: usize, seed: u64) -> Vec<usize> {
+    let mut rng = SplitMix64::new(seed);
+    let mut p: Vec<usize> = (0..n).collect();
+    for i in (1..n).rev() {
+        let j = (rng.next_u64() % (i as u64 + 1)) as usize;
+        p.swap(i, j);
+    }
+    p
+}
+
+/// `m` distinct sorted vertices of `0..n` (all when `m == 0` or `m >= n`).
+pub fn sample_vertices(n: usize, m: usize, seed: u64) -> Vec<u32> {
+    if m == 0 || m >= n {
+        return (0..n as u32).collect();
+    }
+    let mut rng = SplitMix64::new(seed);
+    let mut idx: Vec<u32> = (0..n as u32).collect();
+    for i in 0..m {
+        let j = i + (rng.next_u64() % (n - i) as u64) as usize;
+        idx.swap(i, j);
+    }
+    idx.truncate(m);
+    idx.sort_unstable();
+    idx
+}
+
+/// The network being trained with its optimizer and loop position.
+pub struct Trainer {
+    pub cfg: TrainConfig,
+    pub net: DiffusionNet,
+    pub vars: BTreeMap<String, Var>,
+    pub adam: Adam,
+    pub state: LoopState,
+    _varmap: VarMap,
+}
+
+impl Trainer {
+    /// A fresh network with PyTorch's default init drawn from `cfg.seed`.
+    pub fn new(cfg: TrainConfig) -> Result<Self, TrainError> {
+        let net_cfg = DiffusionNetConfig::pdcmatch(cfg.in_channels);
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let net = DiffusionNet::new(vb, &net_cfg)?;
+        let vars: BTreeMap<String, Var> = varmap
+            .data()
+            .lock()
+            .map_err(|_| TrainError::Internal("var map lock poisoned".into()))?
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        // candle's initializers draw from an unseeded generator: redraw every parameter.
+        let shapes: HashMap<String, Vec<usize>> = net_cfg.parameter_shapes().into_iter().collect();
+        let mut rng = SplitMix64::new(mix(cfg.seed, 0x1417));
+        for (name, var) in &vars {
+            let n = var.as_tensor().elem_count();
+            let values: Vec<f32> = if name.ends_with("diffusion_time") {
+                vec![0.0; n]
+            } else {
+                let weight = name.replace(".bias", ".weight");
+                let fan_in = shapes
+                    .get(&weight)
+                    .and_then(|s| s.get(1))
+                    .copied()
+                    .unwrap_or(1);
+                let bound = 1.0 / (fan_in as f64).sqrt();
+                (0..n)
+                    .map(|_| ((rng.next_f64() * 2.0 - 1.0) * bound) as f32)
+                    .collect()
+            };
+            var.set(&Tensor::from_vec(
+                values,
+                var.as_tensor().shape(),
+                &Device::Cpu,
+            )?)?;
+        }
+        Ok(Self {
+            adam: Adam::new(cfg.adam.clone()),
+            cfg,
+            net,
+            vars,
+            state: LoopState {
+                epoch: 1,
+                ..Default::default()
+            },
+            _varmap: varmap,
+        })
+    }
+
+    pub fn config_json(&self) -> String {
+        serde_json::to_string(&self.cfg).unwrap_or_default()
+    }
+
+    /// One optimizer step on pair `(x, y)` of `data` (the state's next step).
+    pub fn step(&mut self, data: &TrainData, x: usize, y: usize) -> Result<StepRecord, TrainError> {
+        let t0 = Instant::now();
+        let step = self.state.step + 1;
+        let seed = mix(self.cfg.seed, step);
+        let (sx, sy) = (&data.shapes[x].train, &data.shapes[y].train);
+        let fx = self
+            .net
+            .forward_dropout(&sx.inputs, Dropout::Seeded(mix(seed, 1)))?;
+        let fy = self
+            .net
+            .forward_dropout(&sy.inputs, Dropout::Seeded(mix(seed, 2)))?;
+        let t_forward = t0.elapsed().as_secs_f64();
+        let m = self.cfg.loss.sample;
+        let samp_x = sample_vertices(sx.n_vertices(), m, mix(seed, 3));
+        let samp_y = sample_vertices(sy.n_vertices(), m, mix(seed, 4));
+        let deform_active = step > self.cfg.middle_iters;
+        let loss = pair_loss(
+            &fx,
+            &fy,
+            sx,
+            sy,
+            &samp_x,
+            &samp_y,
+            &self.cfg.loss,
+            deform_active,
+        )?;
+        if !loss.values.total.is_finite() {
+            return Err(TrainError::NonFinite {
+                step,
+                what: format!("loss {:?} on ({}, {})", loss.values, sx.name, sy.name),
+            });
+        }
+        let t_loss = t0.elapsed().as_secs_f64();
+        let grads = loss.total.backward()?;
+        let t_backward = t0.elapsed().as_secs_f64();
+        let lr = cosine_lr(
+            self.cfg.adam.lr,
+            self.cfg.eta_min,
+            self.state.epoch,
+            self.cfg.t_max,
+        );
+        let info = self
+            .adam
+            .step(&self.vars, &grads, lr, Some(self.cfg.grad_clip))?;
+        // The reference clamps diffusion times in place before every forward.
+        for (name, var) in &self.vars {
+            if name.ends_with("diffusion_time") {
+                var.set(&var.as_tensor().maximum(MIN_DIFFUSION_TIME)?)?;
+            }
+        }
+        self.state.step = step;
+        let seconds = t0.elapsed().as_secs_f64();
+        Ok(StepRecord {
+            step,
+            epoch: self.state.epoch,
+            x: sx.name.clone(),
+            y: sy.name.clone(),
+            lr,
+            loss: loss.values,
+            grad_norm: info.grad_norm,
+            seconds,
+            stage_seconds: [
+                t_forward,
+                t_loss - t_forward,
+                t_backward - t_loss,
+                seconds - t_backward,
+            ],
+        })
+    }
+
+    /// The pair of the next step in the current epoch's permutation, advancing the epoch when
+    /// one is exhausted; `None` after the last epoch.
+    pub fn next_pair(&mut self, n_pairs: usize) -> Option<usize> {
+        if n_pairs == 0 {
+            return None;
+        }
+        if self.state.next_index >= n_pairs {
+            self.state.epoch += 1;
+            self.state.next_index = 0;
+        }
+        if self.state.epoch > self.cfg.epochs {
+            return None;
+        }
+        let perm = permutation(n_pairs, mix(self.cfg.seed, self.state.epoch as u64));
+        let pair = perm[self.state.next_index];
+        self.state.next_index += 1;
+        Some(pair)
+    }
+
+    pub fn save(&self, path: &Path) -> Result<(), TrainError> {
+        save_checkpoint(
+            path,
+            &self.vars,
+            &self.adam,
+            &self.state,
+            &self.config_json(),
+        )
+    }
+
+    /// Restores a checkpoint saved with the same configuration.
+    pub fn resume(&mut self, path: &Path) -> Result<(), TrainError> {
+        let loaded = load_checkpoint(path, &self.vars, &mut self.adam)?;
+        if loaded.config_json != self.config_json() {
+            return Err(TrainError::Checkpoint {
+                path: path.display().to_string(),
+                message: format!(
+                    "saved with another configuration:\n  saved: {}\n  now:   {}",
+                    loaded.config_json,
+                    self.config_json()
+                ),
+            });
+        }
+        self.state = loaded.state;
+        Ok(())
+    }
+
+    /// Writes the parameters alone (a model file for `--weights`).
+    pub fn save_model(&self, path: &Path, extra: &[(&str, String)]) -> Result<(), TrainError> {
+        let mut meta: HashMap<String, String> = extra
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.clone()))
+            .collect();
+        meta.insert("step".into(), self.state.step.to_string());
+        meta.insert("config".into(), self.config_json());
+        save_model(path, &self.vars, meta)
+    }
+}
+
+/// Appends JSON lines to a log file, dropping (on open) lines of steps after `keep_until`, so
+/// a resumed run's log reads as one run.
+pub struct JsonlLog {
+    path: PathBuf,
+    file: std::fs::File,
+}
+
+impl JsonlLog {
+    pub fn open(path: &Path, keep_until: u64) -> Result<Self, TrainError> {
+        let err = |e: std::io::Error| TrainError::Checkpoint {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        };
+        if let Ok(text) = std::fs::read_to_string(path) {
+            let kept: String = text
+                .lines()
+                .filter(|l| {
+                    serde_json::from_str::<serde_json::Value>(l)
+                        .ok()
+                        .and_then(|v| v.get("step").and_then(|s| s.as_u64()))
+                        .is_some_and(|s| s <= keep_until)
+                })
+                .map(|l| format!("{l}\n"))
+                .collect();
+            std::fs::write(path, kept).map_err(err)?;
+        }
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(err)?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            file,
+        })
+    }
+
+    pub fn write(&mut self, value: &impl serde::Serialize) -> Result<(), TrainError> {
+        let line = serde_json::to_string(value).map_err(|e| TrainError::Internal(e.to_string()))?;
+        writeln!(self.file, "{line}").map_err(|e| TrainError::Checkpoint {
+            path: self.path.display().to_string(),
+            message: e.to_string(),
+        })
+    }
+}

@@ -1,0 +1,233 @@
+//! The training loop on small synthetic shapes: the pair loss's gradient (deformation term
+//! included) against finite differences, a few steps lower the loss, and a resumed run takes
+//! exactly the steps of an uninterrupted one.
+
+use std::path::Path;
+
+use candle_core::{DType, Tensor, Var};
+use pdcmatch::CancelFlag;
+use pdcmatch::features::Dropout;
+use pdcmatch::mesh::ReadInfo;
+use pdcmatch::prepare::{PrepareParams, prepare_mesh};
+use pdcmatch::shapes;
+use pdcmatch::train::data::{LoadedShape, TrainData};
+use pdcmatch::train::{PairLossConfig, RunOptions, TrainConfig, TrainShape, Trainer, pair_loss};
+
+fn prepared(mesh: pdcmatch::TriMesh) -> pdcmatch::prepare::PreparedShape {
+    prepare_mesh(
+        mesh,
+        &ReadInfo::default(),
+        &PrepareParams::default(),
+        &CancelFlag::new(),
+    )
+    .expect("prepare")
+}
+
+fn pair_shapes(dtype: DType) -> (TrainShape, TrainShape) {
+    let a = shapes::icosphere(3, 1.0);
+    let b = shapes::bend(&a, 0.6);
+    let x = TrainShape::from_prepared("sphere", &prepared(a), 200, 128, dtype).unwrap();
+    let y = TrainShape::from_prepared("bent", &prepared(b), 200, 128, dtype).unwrap();
+    (x, y)
+}
+
+fn data() -> TrainData {
+    let (x, y) = pair_shapes(DType::F32);
+    TrainData {
+        shapes: vec![
+            LoadedShape {
+                set: "synthetic".into(),
+                train: x,
+                prepared: None,
+            },
+            LoadedShape {
+                set: "synthetic".into(),
+                train: y,
+                prepared: None,
+            },
+        ],
+        pairs: vec![(0, 0), (0, 1), (1, 0), (1, 1)],
+        val_pairs: vec![],
+        sets: vec![],
+    }
+}
+
+fn flat(t: &Tensor) -> Vec<f64> {
+    t.to_dtype(DType::F64)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap()
+}
+
+#[test]
+fn pair_loss_gradient_with_deformation_matches_finite_differences() {
+    let (x, y) = pair_shapes(DType::F64);
+    let (nx, ny, c) = (x.n_vertices(), y.n_vertices(), 16);
+    // Smooth-ish random features so the soft maps are not degenerate.
+    let mut s = 11u64;
+    let mut rnd = move || {
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((s >> 11) as f64) / ((1u64 << 53) as f64) - 0.5
+    };
+    let fx: Vec<f64> = (0..nx * c).map(|_| rnd()).collect();
+    let fy: Vec<f64> = (0..ny * c).map(|_| rnd()).collect();
+    let dev = candle_core::Device::Cpu;
+    let fx = Var::from_tensor(&Tensor::from_vec(fx, (nx, c), &dev).unwrap()).unwrap();
+    let fy = Tensor::from_vec(fy, (ny, c), &dev).unwrap();
+    let cfg = PairLossConfig {
+        k: 30,
+        em_max_iter: 4,
+        tau: 0.2,
+        ..PairLossConfig::default()
+    };
+    let all = |n: usize| (0..n as u32).collect::<Vec<_>>();
+    let (sx, sy) = (all(nx), all(ny));
+    let loss_of = |f: &Tensor| pair_loss(f, &fy, &x, &y, &sx, &sy, &cfg, true).unwrap();
+    let base = loss_of(fx.as_tensor());
+    assert!(
+        base.values.deform > 0.0 && base.values.em_passes == 3,
+        "{:?}",
+        base.values
+    );
+    let grads = base.total.backward().unwrap();
+    let g = flat(grads.get(fx.as_tensor()).unwrap());
+    let scale = g.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+    let v0 = flat(fx.as_tensor());
+    let h = 1e-6;
+    let mut worst = 0.0f64;
+    for p in 0..24 {
+        let i = (p * 3571 + 17) % v0.len();
+        let at = |d: f64| {
+            let mut v = v0.clone();
+            v[i] += d;
+            loss_of(&Tensor::from_vec(v, (nx, c), &dev).unwrap())
+                .values
+                .total
+        };
+        let fd = (at(h) - at(-h)) / (2.0 * h);
+        worst = worst.max((fd - g[i]).abs() / scale);
+    }
+    assert!(worst < 1e-5, "max rel gradient error {worst}");
+}
+
+#[test]
+fn a_few_steps_lower_the_loss() {
+    let data = data();
+    // The fmap terms alone: the deformation loss of a random network is dominated by its
+    // outlier ratio (no correspondence is an inlier yet), which is why the reference warms up.
+    let cfg = TrainConfig {
+        middle_iters: 1000,
+        ..TrainConfig::default()
+    };
+    let mut trainer = Trainer::new(cfg.clone()).unwrap();
+    let eval_loss = |t: &Trainer| {
+        let (x, y) = (&data.shapes[0].train, &data.shapes[1].train);
+        // Train mode with fixed masks: the quantity the steps descend, without its noise.
+        let fx = t
+            .net
+            .forward_dropout(&x.inputs, Dropout::Seeded(1))
+            .unwrap();
+        let fy = t
+            .net
+            .forward_dropout(&y.inputs, Dropout::Seeded(2))
+            .unwrap();
+        let all = |n: usize| (0..n as u32).collect::<Vec<_>>();
+        pair_loss(
+            &fx,
+            &fy,
+            x,
+            y,
+            &all(x.n_vertices()),
+            &all(y.n_vertices()),
+            &cfg.loss,
+            false,
+        )
+        .unwrap()
+        .values
+    };
+    let before = eval_loss(&trainer);
+    for _ in 0..24 {
+        let p = trainer.next_pair(data.pairs.len()).unwrap();
+        let (x, y) = data.pairs[p];
+        let rec = trainer.step(&data, x, y).unwrap();
+        assert!(rec.loss.total.is_finite());
+    }
+    let after = eval_loss(&trainer);
+    assert!(
+        after.total < 0.95 * before.total,
+        "loss before {before:?}, after {after:?}"
+    );
+}
+
+fn run(out: &Path, steps: u64, resume: bool) {
+    let opts = RunOptions {
+        out_dir: out.to_path_buf(),
+        resume,
+        checkpoint_every: 100,
+        val_every: 0,
+        val_pairs: 0,
+        val_landmarks: 10,
+        max_steps: Some(steps),
+        max_seconds: None,
+        geodesic_cache: None,
+        progress: false,
+    };
+    let cfg = TrainConfig {
+        middle_iters: 2,
+        epochs: 2,
+        t_max: 2,
+        loss: PairLossConfig {
+            sample: 300,
+            ..PairLossConfig::default()
+        },
+        ..TrainConfig::default()
+    };
+    pdcmatch::train::run_training(cfg, &data(), &opts, &CancelFlag::new()).unwrap();
+}
+
+/// Log lines without their timings.
+fn steps_logged(out: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(out.join("log.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            let o = v.as_object_mut().unwrap();
+            o.remove("seconds");
+            o.remove("stage_seconds");
+            v
+        })
+        .collect()
+}
+
+#[test]
+fn resume_continues_bit_for_bit() {
+    let root = std::env::temp_dir().join(format!("pdcmatch-resume-{}", std::process::id()));
+    let (straight, split) = (root.join("straight"), root.join("split"));
+    let _ = std::fs::remove_dir_all(&root);
+    // 6 steps cross the epoch boundary (4 pairs per epoch) and the deformation warm-up.
+    run(&straight, 6, false);
+    run(&split, 3, false);
+    run(&split, 6, true);
+    let (a, b) = (steps_logged(&straight), steps_logged(&split));
+    assert_eq!(a.len(), 6);
+    assert_eq!(a, b, "logs differ");
+    // Compare tensors, not file bytes: the metadata header's key order is not stable.
+    let dev = candle_core::Device::Cpu;
+    let wa = candle_core::safetensors::load(straight.join("last.safetensors"), &dev).unwrap();
+    let wb = candle_core::safetensors::load(split.join("last.safetensors"), &dev).unwrap();
+    assert_eq!(wa.len(), 40);
+    for (name, t) in &wa {
+        let (a, b): (Vec<f32>, Vec<f32>) = (
+            t.flatten_all().unwrap().to_vec1().unwrap(),
+            wb[name].flatten_all().unwrap().to_vec1().unwrap(),
+        );
+        assert!(a == b, "{name} differs after resume");
+    }
+    assert!(a[5]["loss"]["deform"].as_f64().unwrap() > 0.0);
+    let _ = std::fs::remove_dir_all(&root);
+}
