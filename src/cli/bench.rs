@@ -20,6 +20,8 @@ pub enum BenchKind {
     Large,
     /// The learned method: DiffusionNet forward and the whole uncached pair (FAUST_r 080/081).
     Learned,
+    /// Seconds per training step (FAUST_r 080/081), by stage, for each `--sample`.
+    Train,
 }
 
 #[derive(Args)]
@@ -54,6 +56,9 @@ pub struct BenchArgs {
     /// --shared).
     #[arg(long)]
     weights: Option<PathBuf>,
+    /// Soft-map vertex samples for `train` (0 = all vertices), comma-separated.
+    #[arg(long, value_delimiter = ',', default_values_t = vec![2000, 0])]
+    sample: Vec<usize>,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -103,6 +108,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             args.repeats,
             args.threads,
         ),
+        BenchKind::Train => super::bench_train::run(&args.shared, args.repeats, &args.sample),
     }
 }
 

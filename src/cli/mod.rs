@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod bench_learned;
+pub mod bench_train;
 pub mod eval;
 pub mod matching;
 pub mod serve;

@@ -1,0 +1,101 @@
+//! `pdcmatch bench train`: seconds per training step on a FAUST_r pair (5k vertices), split
+//! into the two forwards, the pair loss, backward and the optimizer, with the deformation loss
+//! active (the post-warm-up cost); plus the network's own forward + backward for comparison.
+
+use std::path::Path;
+use std::time::Instant;
+
+use candle_core::Tensor;
+use pdcmatch::features::Dropout;
+use pdcmatch::prepare::PrepareParams;
+use pdcmatch::train::data::{LoadedShape, TrainData, prepare_cached};
+use pdcmatch::train::{TrainConfig, TrainShape, Trainer};
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+pub fn run(shared: &Path, repeats: usize, samples: &[usize]) -> anyhow::Result<()> {
+    let params = PrepareParams::default();
+    let mut shapes = Vec::new();
+    for name in ["tr_reg_080", "tr_reg_081"] {
+        let path = shared.join(format!("data/FAUST_r/off/{name}.off"));
+        let p = prepare_cached(&path, &params, None)?;
+        shapes.push(LoadedShape {
+            set: "FAUST_r".into(),
+            train: TrainShape::from_prepared(name, &p, 200, 128, candle_core::DType::F32)?,
+            prepared: None,
+        });
+    }
+    let data = TrainData {
+        shapes,
+        pairs: vec![(0, 1)],
+        val_pairs: vec![],
+        sets: vec![],
+    };
+    let repeats = repeats.max(1);
+    println!(
+        "training step on FAUST_r tr_reg_080/081 ({} / {} vertices), median of {repeats}, seconds",
+        data.shapes[0].train.n_vertices(),
+        data.shapes[1].train.n_vertices()
+    );
+    println!(
+        "{:<14} {:>8} {:>9} {:>8} {:>9} {:>8} {:>10}",
+        "sample", "total", "forwards", "loss", "backward", "adam", "em_passes"
+    );
+    for &sample in samples {
+        let mut cfg = TrainConfig {
+            middle_iters: 0,
+            ..TrainConfig::default()
+        };
+        cfg.loss.sample = sample;
+        let mut trainer = Trainer::new(cfg)?;
+        let _ = trainer.step(&data, 0, 1)?; // warm-up
+        let recs: Vec<_> = (0..repeats)
+            .map(|_| trainer.step(&data, 0, 1))
+            .collect::<Result<_, _>>()?;
+        let stage = |i: usize| median(recs.iter().map(|r| r.stage_seconds[i]).collect());
+        let label = if sample == 0 {
+            "all vertices".to_string()
+        } else {
+            sample.to_string()
+        };
+        println!(
+            "{label:<14} {:>8.3} {:>9.3} {:>8.3} {:>9.3} {:>8.3} {:>10}",
+            median(recs.iter().map(|r| r.seconds).collect()),
+            stage(0),
+            stage(1),
+            stage(2),
+            stage(3),
+            recs.last().map_or(0, |r| r.loss.em_passes)
+        );
+    }
+    // The network alone: forward (train mode) and backward of a linear functional, both shapes.
+    let trainer = Trainer::new(TrainConfig::default())?;
+    let mut fwd = Vec::new();
+    let mut total = Vec::new();
+    for r in 0..repeats + 1 {
+        let t = Instant::now();
+        let mut loss = Tensor::new(0f32, &candle_core::Device::Cpu)?;
+        for (i, s) in data.shapes.iter().enumerate() {
+            let f = trainer
+                .net
+                .forward_dropout(&s.train.inputs, Dropout::Seeded((r * 2 + i) as u64))?;
+            loss = (loss + f.sum_all()?)?;
+        }
+        let f_s = t.elapsed().as_secs_f64();
+        let _ = loss.backward()?;
+        if r > 0 {
+            fwd.push(f_s);
+            total.push(t.elapsed().as_secs_f64());
+        }
+    }
+    println!(
+        "network only (2 shapes, train mode): forward {:.3} s, forward + backward {:.3} s",
+        median(fwd),
+        median(total)
+    );
+    println!("(paper: 0.63 s per iteration on an RTX 3090; target here: < 1 s on 2 cores)");
+    Ok(())
+}
