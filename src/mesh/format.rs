@@ -4,7 +4,9 @@ use super::{MeshError, ReadInfo, TriMesh};
 use std::path::Path;
 
 /// A supported mesh file format.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, utoipa::ToSchema,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum MeshFormat {
     Off,

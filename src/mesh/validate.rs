@@ -10,8 +10,9 @@ const EXAMPLES: usize = 8;
 /// rounding noise of a cross product of collinear f64 vectors.
 pub const DEGENERATE_AREA_REL: f64 = 1e-15;
 
-/// What [`validate`] found. Counts refer to the mesh after degenerate faces were dropped.
-#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+/// The validation report of a mesh. Counts refer to the mesh after degenerate faces were
+/// dropped.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, utoipa::ToSchema)]
 pub struct MeshReport {
     pub n_vertices: usize,
     pub n_faces: usize,

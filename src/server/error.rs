@@ -27,19 +27,63 @@ pub struct AppError {
     pub detail: String,
 }
 
-/// The JSON body of a problem response (also stored in failed jobs).
-#[derive(Clone, Debug, Serialize, serde::Deserialize, PartialEq)]
+/// Every `code` a problem can carry; the OpenAPI `Problem` schema lists exactly these.
+pub const CODES: [&str; 14] = [
+    "unsupported_format",
+    "invalid_mesh",
+    "mesh_too_large",
+    "payload_too_large",
+    "bad_request",
+    "unsupported_media_type",
+    "overloaded",
+    "deadline_exceeded",
+    "not_found",
+    "cancelled",
+    "internal",
+    "invalid_input",
+    "numerical_failure",
+    "idempotency_key_reused",
+];
+
+/// An RFC 9457 problem document (`application/problem+json`; also stored in failed jobs and
+/// meshes).
+#[derive(Clone, Debug, Serialize, serde::Deserialize, PartialEq, utoipa::ToSchema)]
+#[schema(example = json!({
+    "type": "https://pdcmatch.dev/problems/not_found",
+    "title": "Not Found",
+    "status": 404,
+    "code": "not_found",
+    "detail": "no mesh with id 3f9a..."
+}))]
 pub struct Problem {
+    /// `https://pdcmatch.dev/problems/{code}`.
     #[serde(rename = "type")]
     pub kind: String,
+    /// The HTTP reason phrase of `status`.
     pub title: String,
+    /// The HTTP status (499 for work cancelled on request).
     pub status: u16,
+    /// Stable machine-readable error code.
+    #[schema(schema_with = code_schema)]
     pub code: String,
+    /// Human-readable detail (not stable; do not parse).
     pub detail: String,
+}
+
+/// The `code` property: a string enum of [`CODES`] (the field is a `String` so stored
+/// problems deserialize without a closed Rust enum).
+fn code_schema() -> utoipa::openapi::Object {
+    utoipa::openapi::ObjectBuilder::new()
+        .schema_type(utoipa::openapi::schema::Type::String)
+        .enum_values(Some(CODES))
+        .description(Some("Stable machine-readable error code."))
+        .build()
 }
 
 impl AppError {
     pub fn new(status: StatusCode, code: &'static str, detail: impl Into<String>) -> Self {
+        // A code missing from `CODES` would be undocumented in /openapi.json.
+        debug_assert!(CODES.contains(&code), "undocumented problem code {code}");
         Self {
             status,
             code,

@@ -1,5 +1,6 @@
-//! HTTP handlers. Each decodes its request, checks what can be checked without CPU work (mesh
-//! ids, idempotency, admission), and hands the rest to the worker pool.
+//! HTTP handlers of matches, jobs and health (`/v1/meshes` is in `uploads`). Each decodes its
+//! request, checks what can be checked without CPU work (mesh ids, idempotency, admission), and
+//! hands the rest to the worker pool. The `#[utoipa::path]` on each is its `/openapi.json` entry.
 
 use axum::Json;
 use axum::extract::{Path, Request, State};
@@ -7,12 +8,12 @@ use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use tokio::time::Instant;
 
-use super::cache::shape_key;
-use super::error::{AppError, RETRY_AFTER_S};
-use super::input::{self, MatchRequest, MeshInput};
-use super::meshes::MeshStatus;
+use super::error::{AppError, Problem, RETRY_AFTER_S};
+use super::input::{self, JsonMatch, MatchMultipart, MatchRequest, MeshInput};
+use super::jobs::JobView;
+use super::openapi::Binary;
 use super::state::AppState;
-use super::work::{MatchWork, Side, canonical, prepare_params, read_limits, run_match};
+use super::work::{MatchResponse, MatchWork, Side, run_match};
 use crate::cancel::CancelFlag;
 
 /// Looks up mesh ids, picks `k` and checks the options.
@@ -63,6 +64,50 @@ fn deadline(state: &AppState, work: &MatchWork) -> Instant {
 }
 
 /// `POST /v1/match`: a synchronous match (multipart files or JSON).
+#[utoipa::path(
+    post,
+    path = "/v1/match",
+    tag = "match",
+    summary = "Match two meshes synchronously",
+    description = "Multipart parts `source` and `target` (mesh files in any supported format) and \
+        an optional JSON part `options`, or a JSON body whose sides are inline arrays or mesh ids \
+        from `POST /v1/meshes`. With `Accept: application/x-protobuf` the result is the protobuf \
+        message `pdcmatch.v1.MatchResponse` (proto/pdcmatch/v1/match.proto) instead of JSON.",
+    request_body(
+        description = "Two meshes and options",
+        content(
+            (MatchMultipart = "multipart/form-data"),
+            (JsonMatch = "application/json"),
+        ),
+    ),
+    responses(
+        (status = 200, description = "The correspondence", content(
+            (MatchResponse = "application/json"),
+            (Binary = "application/x-protobuf"),
+        )),
+        (status = 400, description = "`bad_request`: malformed body, missing or unknown part or \
+            field, `k` out of range, a method this server does not run",
+            body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "`not_found`: an unknown `mesh_id`",
+            body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "`payload_too_large` (body over the limit) or \
+            `mesh_too_large` (too many vertices or faces)",
+            body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "`unsupported_media_type` (request content type) or \
+            `unsupported_format` (mesh file format)",
+            body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "`invalid_mesh`, `invalid_input` or `numerical_failure`: \
+            the mesh cannot be matched",
+            body = Problem, content_type = "application/problem+json"),
+        (status = 500, description = "`internal`: a fault of the service, never bad input",
+            body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "`overloaded`: queue full, too many requests in flight, or \
+            draining", body = Problem, content_type = "application/problem+json",
+            headers(("Retry-After" = u64, description = "Seconds to wait before retrying"))),
+        (status = 504, description = "`deadline_exceeded`: `deadline_ms` or the server's \
+            deadline passed", body = Problem, content_type = "application/problem+json"),
+    ),
+)]
 pub async fn match_sync(State(state): State<AppState>, req: Request) -> Response {
     let accept = super::proto::wants_protobuf(req.headers());
     let result = async {
@@ -85,12 +130,54 @@ pub async fn match_sync(State(state): State<AppState>, req: Request) -> Response
     }
 }
 
-fn retry_after(res: &mut Response) {
+pub(super) fn retry_after(res: &mut Response) {
     res.headers_mut()
         .insert(header::RETRY_AFTER, HeaderValue::from(RETRY_AFTER_S));
 }
 
 /// `POST /v1/jobs`: queues a match and answers 202 with its `Location`.
+#[utoipa::path(
+    post,
+    path = "/v1/jobs",
+    tag = "jobs",
+    summary = "Queue a match (same body as /v1/match; Idempotency-Key honoured)",
+    params(
+        ("Idempotency-Key" = Option<String>, Header,
+            description = "1-256 ASCII chars: a retry with the same key and body returns the \
+                existing job (200); the same key with another body is a 422"),
+    ),
+    request_body(
+        description = "Two meshes and options, as for /v1/match",
+        content(
+            (MatchMultipart = "multipart/form-data"),
+            (JsonMatch = "application/json"),
+        ),
+    ),
+    responses(
+        (status = 202, description = "Queued; poll the Location", body = JobView, headers(
+            ("Location" = String, description = "`/v1/jobs/{id}`"),
+            ("Retry-After" = u64, description = "Seconds to wait before polling"),
+        )),
+        (status = 200, description = "The existing job of this Idempotency-Key", body = JobView,
+            headers(
+                ("Location" = String, description = "`/v1/jobs/{id}`"),
+                ("Retry-After" = u64, description = "Seconds to wait before polling"),
+            )),
+        (status = 400, description = "`bad_request`: malformed body or options, a bad \
+            Idempotency-Key", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "`not_found`: an unknown `mesh_id`",
+            body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "`payload_too_large` or `mesh_too_large`",
+            body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "`unsupported_media_type`",
+            body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "`idempotency_key_reused`: the key was used with another \
+            body", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "`overloaded`: queue full, too many requests in flight, or \
+            draining", body = Problem, content_type = "application/problem+json",
+            headers(("Retry-After" = u64, description = "Seconds to wait before retrying"))),
+    ),
+)]
 pub async fn create_job(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -147,6 +234,20 @@ pub async fn create_job(
 }
 
 /// `GET /v1/jobs/{id}`.
+#[utoipa::path(
+    get,
+    path = "/v1/jobs/{id}",
+    tag = "jobs",
+    summary = "Job status and result",
+    params(("id" = String, Path, description = "The job id from `POST /v1/jobs`")),
+    responses(
+        (status = 200, description = "The job (with `result` once succeeded, `error` once \
+            failed)", body = JobView,
+            headers(("Retry-After" = u64, description = "While the job is not finished"))),
+        (status = 404, description = "`not_found`: no such job (or it was forgotten)",
+            body = Problem, content_type = "application/problem+json"),
+    ),
+)]
 pub async fn get_job(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -165,6 +266,20 @@ pub async fn get_job(
 }
 
 /// `DELETE /v1/jobs/{id}`: cancels the job (a no-op once it finished).
+#[utoipa::path(
+    delete,
+    path = "/v1/jobs/{id}",
+    tag = "jobs",
+    summary = "Cancel a job",
+    description = "A queued job is cancelled at once, a running one at its next check; a \
+        finished job is unchanged.",
+    params(("id" = String, Path, description = "The job id from `POST /v1/jobs`")),
+    responses(
+        (status = 200, description = "The job after the request", body = JobView),
+        (status = 404, description = "`not_found`: no such job",
+            body = Problem, content_type = "application/problem+json"),
+    ),
+)]
 pub async fn cancel_job(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -177,106 +292,47 @@ pub async fn cancel_job(
     Ok(Json(job.view()).into_response())
 }
 
-#[derive(serde::Deserialize)]
-pub struct UploadQuery {
-    k: Option<usize>,
-}
-
-/// `POST /v1/meshes[?k=K]`: stores a mesh under its content id and prepares it in the
-/// background. 202 for a new mesh, 200 when it was already known.
-pub async fn upload_mesh(
-    State(state): State<AppState>,
-    axum::extract::Query(q): axum::extract::Query<UploadQuery>,
-    req: Request,
-) -> Result<Response, AppError> {
-    state.admit()?;
-    let k = q.k.unwrap_or(state.config.k);
-    if !(2..=state.config.max_k).contains(&k) {
-        return Err(AppError::bad_request(format!(
-            "k = {k} is outside 2..={}",
-            state.config.max_k
-        )));
-    }
-    let input = input::upload_request(req).await?;
-    let params = prepare_params(&state, k);
-    let limits = read_limits(&state);
-    let until = Instant::now() + state.config.deadline;
-    // Parsing and hashing are CPU work: one short job on the pool.
-    let (mesh, key) = state
-        .pool
-        .run(CancelFlag::new(), until, move |_| {
-            let mesh = canonical(&input, &limits)?;
-            let key = shape_key(&mesh.mesh, &params);
-            Ok((mesh, key))
-        })
-        .await?;
-    let (entry, new) = state.meshes.insert(key, mesh, k)?;
-    if new {
-        let (st, e) = (state.clone(), entry.clone());
-        let params = prepare_params(&state, k);
-        let handle = state.pool.start(CancelFlag::new(), until, move |c| {
-            st.cache
-                .get_or_prepare(e.key, &e.mesh, &params, c)
-                .map(|(s, _)| s.report.clone())
-        });
-        match handle {
-            Ok(h) => {
-                let e = entry.clone();
-                tokio::spawn(async move { e.finish(h.await) });
-            }
-            Err(err) => {
-                state.meshes.remove(&entry.id);
-                return Err(err);
-            }
-        }
-    }
-    let view = entry.view();
-    let status = match (new, view.status) {
-        (true, _) | (false, MeshStatus::Preparing) => StatusCode::ACCEPTED,
-        _ => StatusCode::OK,
-    };
-    let mut res = (status, Json(view)).into_response();
-    if let Ok(v) = HeaderValue::from_str(&format!("/v1/meshes/{}", entry.id)) {
-        res.headers_mut().insert(header::LOCATION, v);
-    }
-    if status == StatusCode::ACCEPTED {
-        retry_after(&mut res);
-    }
-    Ok(res)
-}
-
-/// `GET /v1/meshes/{id}`.
-pub async fn get_mesh(
-    State(state): State<AppState>,
-    Path(id): Path<String>,
-) -> Result<Response, AppError> {
-    let m = state
-        .meshes
-        .get(&id)
-        .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}")))?;
-    Ok(Json(m.view()).into_response())
-}
-
-/// `DELETE /v1/meshes/{id}`: forgets the mesh and drops its prepared shape from memory.
-pub async fn delete_mesh(
-    State(state): State<AppState>,
-    Path(id): Path<String>,
-) -> Result<StatusCode, AppError> {
-    let m = state
-        .meshes
-        .remove(&id)
-        .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}")))?;
-    state.cache.invalidate(&m.key);
-    Ok(StatusCode::NO_CONTENT)
-}
-
 /// Liveness: the process answers.
+#[utoipa::path(get, path = "/health/live", tag = "health", summary = "Liveness",
+    responses((status = 200, description = "Alive")))]
 pub async fn live() -> StatusCode {
     StatusCode::OK
 }
 
+/// The Open Inference Protocol v2 alias of [`live`] (its own function so the alias path is
+/// documented too).
+#[utoipa::path(get, path = "/v2/health/live", tag = "health",
+    summary = "Liveness (Open Inference Protocol alias)",
+    responses((status = 200, description = "Alive")))]
+pub async fn live_v2() -> StatusCode {
+    live().await
+}
+
 /// Readiness: self-test passed and not draining (503 otherwise, empty body as in OIP v2).
-pub async fn ready(State(state): State<AppState>) -> Response {
+#[utoipa::path(get, path = "/health/ready", tag = "health",
+    summary = "Readiness (self-test passed, not draining)",
+    responses(
+        (status = 200, description = "Ready"),
+        (status = 503, description = "Not ready (self-test pending or failed, or draining); \
+            empty body", headers(("Retry-After" = u64, description = "Seconds to wait"))),
+    ))]
+pub async fn ready(state: State<AppState>) -> Response {
+    readiness(&state)
+}
+
+/// The Open Inference Protocol v2 alias of [`ready`].
+#[utoipa::path(get, path = "/v2/health/ready", tag = "health",
+    summary = "Readiness (Open Inference Protocol alias)",
+    responses(
+        (status = 200, description = "Ready"),
+        (status = 503, description = "Not ready; empty body",
+            headers(("Retry-After" = u64, description = "Seconds to wait"))),
+    ))]
+pub async fn ready_v2(state: State<AppState>) -> Response {
+    readiness(&state)
+}
+
+fn readiness(state: &AppState) -> Response {
     if state.is_ready() {
         StatusCode::OK.into_response()
     } else {

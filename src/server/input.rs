@@ -21,7 +21,7 @@ pub enum MeshInput {
 }
 
 /// What a match response carries.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ReturnField {
     Map,
@@ -30,13 +30,16 @@ pub enum ReturnField {
     DeformedSource,
 }
 
-/// Per-request options (all optional).
-#[derive(Clone, Debug, Default, Deserialize)]
+/// Per-request options (all optional; unknown fields are a 400).
+#[derive(Clone, Debug, Default, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
+#[schema(example = json!({"return": ["map", "confidence", "fmap"], "deadline_ms": 30000}))]
 pub struct MatchOptions {
     /// Method name; must equal the server's method when given.
     pub method: Option<String>,
-    /// Eigenpairs per shape (the functional map is `k x k`).
+    /// Eigenpairs per shape (the functional map is `k x k`); default: the mesh id's `k`, else
+    /// the server's `--k`; at most `--max-k`.
+    #[schema(minimum = 2)]
     pub k: Option<usize>,
     /// Refinement on/off. Accepted for forward compatibility: the `Matcher` trait takes no
     /// options yet, so the method's own default applies.
@@ -45,6 +48,7 @@ pub struct MatchOptions {
     #[serde(rename = "return")]
     pub fields: Option<Vec<ReturnField>>,
     /// Deadline in milliseconds (capped at the server's maximum).
+    #[schema(minimum = 1)]
     pub deadline_ms: Option<u64>,
 }
 
@@ -65,22 +69,54 @@ pub struct MatchRequest {
     pub options: MatchOptions,
 }
 
-/// A JSON mesh: inline arrays or a mesh id.
-#[derive(Deserialize)]
+/// A JSON mesh: inline `vertices` and `faces`, or the `mesh_id` of an upload (not both).
+#[derive(Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
-struct JsonMesh {
+#[schema(example = json!({
+    "vertices": [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]],
+    "faces": [[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]]
+}))]
+pub struct JsonMesh {
+    #[schema(schema_with = super::openapi::vertices_schema)]
     vertices: Option<Vec<[f64; 3]>>,
+    #[schema(schema_with = super::openapi::faces_schema)]
     faces: Option<Vec<[u32; 3]>>,
+    /// The id returned by `POST /v1/meshes`.
     mesh_id: Option<String>,
 }
 
-#[derive(Deserialize)]
+/// A JSON match request.
+#[derive(Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
-struct JsonMatch {
+pub struct JsonMatch {
     source: JsonMesh,
     target: JsonMesh,
     #[serde(default)]
     options: MatchOptions,
+}
+
+// A schema only: [`match_request`] reads the parts.
+/// A multipart match request: mesh files `source` and `target`, optional JSON `options`.
+#[derive(utoipa::ToSchema)]
+pub struct MatchMultipart {
+    /// The source mesh file (OFF, OBJ, PLY, STL, glTF/GLB; sniffed from content, the file
+    /// name breaks ties).
+    #[schema(value_type = String, format = Binary)]
+    pub source: Vec<u8>,
+    /// The target mesh file.
+    #[schema(value_type = String, format = Binary)]
+    pub target: Vec<u8>,
+    /// A JSON part (`type=application/json`).
+    pub options: Option<MatchOptions>,
+}
+
+// A schema only: [`upload_request`] reads the part.
+/// A multipart mesh upload: one part `mesh`.
+#[derive(utoipa::ToSchema)]
+pub struct MeshMultipart {
+    /// The mesh file.
+    #[schema(value_type = String, format = Binary)]
+    pub mesh: Vec<u8>,
 }
 
 impl JsonMesh {

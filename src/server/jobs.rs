@@ -14,7 +14,7 @@ use super::work::MatchResponse;
 use crate::cancel::CancelFlag;
 
 /// The lifecycle of a job.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum JobState {
     Queued,
@@ -68,21 +68,30 @@ struct JobInner {
 }
 
 /// The JSON view of a job.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
+#[schema(as = Job)]
 pub struct JobView {
     pub id: String,
     pub status: JobState,
     /// Coarse fraction done, from the stage reached (prepare source, prepare target, match).
+    #[schema(minimum = 0.0, maximum = 1.0)]
     pub progress: f64,
+    /// `prepare_source`, `prepare_target` or `match`, while running.
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<String>)]
     pub stage: Option<&'static str>,
+    #[schema(format = DateTime)]
     pub created_at: String,
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(format = DateTime)]
     pub started_at: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(format = DateTime)]
     pub finished_at: Option<String>,
+    /// The match, once `succeeded`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub result: Option<Arc<MatchResponse>>,
+    /// Why it failed, once `failed`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<Problem>,
 }

@@ -12,7 +12,7 @@ use super::time::{Timestamp, now};
 use crate::mesh::MeshReport;
 
 /// Where an upload's preparation stands.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum MeshStatus {
     Preparing,
@@ -38,16 +38,22 @@ struct MeshState {
 }
 
 /// The JSON view of a stored mesh.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
+#[schema(as = Mesh)]
 pub struct MeshView {
+    /// Content id (blake3 of the canonical mesh and preparation parameters).
     pub mesh_id: String,
     pub status: MeshStatus,
     pub n_vertices: usize,
     pub n_faces: usize,
+    /// Eigenpairs the mesh is prepared with.
     pub k: usize,
+    #[schema(format = DateTime)]
     pub created_at: String,
+    /// The validation report, once `ready`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub report: Option<MeshReport>,
+    /// Why preparation failed, when `failed`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<Problem>,
 }

@@ -10,11 +10,13 @@ pub mod handlers;
 pub mod input;
 pub mod jobs;
 pub mod meshes;
+pub mod openapi;
 pub mod pool;
 pub mod proto;
 pub mod state;
 pub mod telemetry;
 pub mod time;
+pub mod uploads;
 pub mod work;
 
 use std::sync::Arc;
@@ -46,10 +48,10 @@ pub fn app(state: AppState) -> Router {
     let max_inflight = state.config.max_inflight;
     let routes = Router::new()
         .route("/v1/match", post(handlers::match_sync))
-        .route("/v1/meshes", post(handlers::upload_mesh))
+        .route("/v1/meshes", post(uploads::upload_mesh))
         .route(
             "/v1/meshes/{id}",
-            get(handlers::get_mesh).delete(handlers::delete_mesh),
+            get(uploads::get_mesh).delete(uploads::delete_mesh),
         )
         .route("/v1/jobs", post(handlers::create_job))
         .route(
@@ -58,10 +60,10 @@ pub fn app(state: AppState) -> Router {
         )
         .route("/health/live", get(handlers::live))
         .route("/health/ready", get(handlers::ready))
-        .route("/v2/health/live", get(handlers::live))
-        .route("/v2/health/ready", get(handlers::ready))
+        .route("/v2/health/live", get(handlers::live_v2))
+        .route("/v2/health/ready", get(handlers::ready_v2))
         .route("/metrics", get(telemetry::render))
-        .route("/openapi.json", get(openapi))
+        .route("/openapi.json", get(openapi::openapi))
         .fallback(handlers::fallback)
         .route_layer(axum::middleware::from_fn(telemetry::track))
         // axum's own 2 MiB default would refuse real meshes; the configured limit replaces it
@@ -98,14 +100,6 @@ pub fn app(state: AppState) -> Router {
             }))
             .load_shed()
             .concurrency_limit(max_inflight),
-    )
-}
-
-/// `GET /openapi.json`: the API description.
-async fn openapi() -> impl IntoResponse {
-    (
-        [(axum::http::header::CONTENT_TYPE, "application/json")],
-        include_str!("openapi.json"),
     )
 }
 

@@ -93,6 +93,11 @@ fn refresh(state: &AppState) {
 }
 
 /// `GET /metrics` in the Prometheus text format.
+#[utoipa::path(get, path = "/metrics", tag = "meta", summary = "Prometheus metrics",
+    operation_id = "metrics",
+    responses((status = 200, description = "Text exposition format 0.0.4 (gauges such as \
+        `pdcmatch_queue_depth` are refreshed at each scrape)",
+        content_type = "text/plain; version=0.0.4; charset=utf-8")))]
 pub async fn render(State(state): State<AppState>) -> Response {
     refresh(&state);
     let body = handle().map(|h| h.render()).unwrap_or_default();

@@ -32,11 +32,13 @@ pub struct MatchWork {
     pub k: usize,
 }
 
-/// The match result as returned to clients (JSON; protobuf mirrors it).
-#[derive(Clone, Debug, Serialize)]
+/// The match result (JSON; the protobuf message `pdcmatch.v1.MatchResponse` mirrors it).
+#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
 pub struct MatchResponse {
+    /// For each source vertex, the index of its target vertex (`return` has `map`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub target_from_source: Option<Vec<u32>>,
+    /// Per source vertex, in `[0, 1]` (`return` has `confidence`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub confidence: Option<Vec<f64>>,
     /// `[k_target][k_source]`.
@@ -44,11 +46,15 @@ pub struct MatchResponse {
     pub fmap: Option<Vec<Vec<f64>>>,
     /// The source deformed onto the target, in the target's own (caller) coordinates.
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(schema_with = super::openapi::deformed_schema)]
     pub deformed_source: Option<Vec<[f64; 3]>>,
     /// Per-stage wall time: `prepare_source`, `prepare_target` (0 when cached), the matcher's
     /// own stages, and `total`.
+    #[schema(value_type = std::collections::BTreeMap<String, f64>)]
     pub timings_ms: Timings,
     pub method: String,
+    /// The learned method's weights, `null` for weight-free methods (always present).
+    #[schema(required = true)]
     pub model: Option<String>,
     pub k: usize,
     pub n_source: usize,
@@ -59,10 +65,21 @@ pub struct MatchResponse {
     pub cache: CacheReport,
 }
 
-#[derive(Clone, Debug, Serialize)]
+/// Where each prepared shape came from.
+#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
 pub struct CacheReport {
+    #[schema(schema_with = cache_outcome_schema)]
     pub source: &'static str,
+    #[schema(schema_with = cache_outcome_schema)]
     pub target: &'static str,
+}
+
+/// The values [`outcome_label`] produces (the fields stay `&'static str` for the protobuf).
+fn cache_outcome_schema() -> utoipa::openapi::Object {
+    utoipa::openapi::ObjectBuilder::new()
+        .schema_type(utoipa::openapi::schema::Type::String)
+        .enum_values(Some(["memory", "disk", "computed"]))
+        .build()
 }
 
 fn outcome_label(o: CacheOutcome) -> &'static str {

@@ -1,0 +1,124 @@
+//! `/openapi.json`, generated from the handlers' `#[utoipa::path]` annotations and the
+//! `ToSchema` types they name, so the document cannot drift from the code the way a
+//! hand-written file did. `tests/server_openapi.rs` checks it against the router.
+
+use std::sync::OnceLock;
+
+use axum::http::{HeaderValue, header};
+use axum::response::{IntoResponse, Response};
+use utoipa::OpenApi;
+use utoipa::openapi::schema::{Array, ArrayBuilder, ObjectBuilder, SchemaType, Type};
+
+use super::error::AppError;
+use super::{handlers, telemetry, uploads};
+
+// A schema only: nothing is built from it.
+/// Raw bytes: a protobuf message, or a mesh file.
+#[derive(utoipa::ToSchema)]
+#[schema(value_type = String, format = Binary)]
+pub struct Binary(pub Vec<u8>);
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "pdcmatch",
+        description = "Dense non-rigid shape correspondence. Errors are \
+            `application/problem+json` (RFC 9457) with a stable `code`; 503 responses carry \
+            `Retry-After`; every response carries `x-request-id`.",
+    ),
+    paths(
+        handlers::match_sync,
+        uploads::upload_mesh,
+        uploads::get_mesh,
+        uploads::delete_mesh,
+        handlers::create_job,
+        handlers::get_job,
+        handlers::cancel_job,
+        handlers::live,
+        handlers::ready,
+        handlers::live_v2,
+        handlers::ready_v2,
+        telemetry::render,
+        openapi,
+    ),
+    tags(
+        (name = "match", description = "Synchronous matching"),
+        (name = "meshes", description = "Uploaded, content-addressed meshes prepared once"),
+        (name = "jobs", description = "Asynchronous matches: 202 + Location, poll, cancel"),
+        (name = "health", description = "Liveness and readiness (also as OIP v2 aliases)"),
+        (name = "meta", description = "Metrics and this document"),
+    ),
+)]
+pub struct ApiDoc;
+
+/// A nullable list of 3-tuples. utoipa renders serde's `[T; 3]` as an unbounded array; the
+/// bounds are part of the contract (a wrong length is a 400), so they are spelled out here.
+fn triple_list(item: ObjectBuilder, description: &str) -> Array {
+    let triple = ArrayBuilder::new()
+        .items(item)
+        .min_items(Some(3))
+        .max_items(Some(3));
+    ArrayBuilder::new()
+        .schema_type(
+            [Type::Array, Type::Null]
+                .into_iter()
+                .collect::<SchemaType>(),
+        )
+        .items(triple)
+        .description(Some(description))
+        .build()
+}
+
+/// `JsonMesh.vertices`.
+pub(crate) fn vertices_schema() -> Array {
+    triple_list(
+        ObjectBuilder::new().schema_type(Type::Number),
+        "Vertex positions `[x, y, z]`.",
+    )
+}
+
+/// `JsonMesh.faces`.
+pub(crate) fn faces_schema() -> Array {
+    triple_list(
+        ObjectBuilder::new()
+            .schema_type(Type::Integer)
+            .minimum(Some(0)),
+        "Triangles as 0-based vertex indices `[a, b, c]`.",
+    )
+}
+
+/// `MatchResponse.deformed_source`.
+pub(crate) fn deformed_schema() -> Array {
+    triple_list(
+        ObjectBuilder::new().schema_type(Type::Number),
+        "The source deformed onto the target, one `[x, y, z]` per source vertex, in the \
+         target's own coordinates (`return` has `deformed_source`; not every method has one).",
+    )
+}
+
+/// The document as JSON, built once (it depends only on the code).
+fn document() -> Result<&'static str, AppError> {
+    static DOC: OnceLock<Result<String, String>> = OnceLock::new();
+    DOC.get_or_init(|| ApiDoc::openapi().to_json().map_err(|e| e.to_string()))
+        .as_deref()
+        .map_err(|e| AppError::internal(format!("OpenAPI document: {e}")))
+}
+
+/// `GET /openapi.json`: the API description.
+#[utoipa::path(get, path = "/openapi.json", tag = "meta", summary = "This document",
+    operation_id = "openapi",
+    responses((status = 200, description = "OpenAPI 3.1, generated from the code",
+        content_type = "application/json")))]
+pub async fn openapi() -> Response {
+    match document() {
+        Ok(doc) => {
+            let mut res = doc.into_response();
+            res.headers_mut().insert(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/json"),
+            );
+            res
+        }
+        Err(e) => e.into_response(),
+    }
+}

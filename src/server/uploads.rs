@@ -1,0 +1,173 @@
+//! Handlers of `/v1/meshes`: uploads stored under their content id and prepared in the
+//! background, so pipelines can match many scans against one template without re-sending it.
+
+use axum::Json;
+use axum::extract::{Path, Request, State};
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use tokio::time::Instant;
+
+use super::cache::shape_key;
+use super::error::{AppError, Problem};
+use super::handlers::retry_after;
+use super::input::{self, JsonMesh, MeshMultipart};
+use super::meshes::{MeshStatus, MeshView};
+use super::openapi::Binary;
+use super::state::AppState;
+use super::work::{canonical, prepare_params, read_limits};
+use crate::cancel::CancelFlag;
+
+#[derive(serde::Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct UploadQuery {
+    /// Eigenpairs to prepare (default: the server's `--k`; at most `--max-k`).
+    #[param(minimum = 2)]
+    k: Option<usize>,
+}
+
+/// `POST /v1/meshes[?k=K]`: stores a mesh under its content id and prepares it in the
+/// background. 202 for a new mesh, 200 when it was already known.
+#[utoipa::path(
+    post,
+    path = "/v1/meshes",
+    tag = "meshes",
+    summary = "Upload a mesh (content-addressed id; prepared in the background)",
+    params(UploadQuery),
+    request_body(
+        description = "A mesh file as the multipart part `mesh` or the raw body \
+            (`application/octet-stream` or any `model/*` type), or inline JSON arrays",
+        content(
+            (MeshMultipart = "multipart/form-data"),
+            (JsonMesh = "application/json"),
+            (Binary = "application/octet-stream"),
+        ),
+    ),
+    responses(
+        (status = 202, description = "Accepted, preparing", body = MeshView, headers(
+            ("Location" = String, description = "`/v1/meshes/{id}`"),
+            ("Retry-After" = u64, description = "Seconds to wait before polling"),
+        )),
+        (status = 200, description = "Known mesh, already prepared (or failed)", body = MeshView,
+            headers(("Location" = String, description = "`/v1/meshes/{id}`"))),
+        (status = 400, description = "`bad_request`: malformed body, a `mesh_id` instead of \
+            arrays, `k` out of range", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "`payload_too_large` or `mesh_too_large`",
+            body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "`unsupported_media_type` or `unsupported_format`",
+            body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "`invalid_mesh`",
+            body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "`overloaded`: queue or mesh store full, or draining",
+            body = Problem, content_type = "application/problem+json",
+            headers(("Retry-After" = u64, description = "Seconds to wait before retrying"))),
+    ),
+)]
+pub async fn upload_mesh(
+    State(state): State<AppState>,
+    axum::extract::Query(q): axum::extract::Query<UploadQuery>,
+    req: Request,
+) -> Result<Response, AppError> {
+    state.admit()?;
+    let k = q.k.unwrap_or(state.config.k);
+    if !(2..=state.config.max_k).contains(&k) {
+        return Err(AppError::bad_request(format!(
+            "k = {k} is outside 2..={}",
+            state.config.max_k
+        )));
+    }
+    let input = input::upload_request(req).await?;
+    let params = prepare_params(&state, k);
+    let limits = read_limits(&state);
+    let until = Instant::now() + state.config.deadline;
+    // Parsing and hashing are CPU work: one short job on the pool.
+    let (mesh, key) = state
+        .pool
+        .run(CancelFlag::new(), until, move |_| {
+            let mesh = canonical(&input, &limits)?;
+            let key = shape_key(&mesh.mesh, &params);
+            Ok((mesh, key))
+        })
+        .await?;
+    let (entry, new) = state.meshes.insert(key, mesh, k)?;
+    if new {
+        let (st, e) = (state.clone(), entry.clone());
+        let params = prepare_params(&state, k);
+        let handle = state.pool.start(CancelFlag::new(), until, move |c| {
+            st.cache
+                .get_or_prepare(e.key, &e.mesh, &params, c)
+                .map(|(s, _)| s.report.clone())
+        });
+        match handle {
+            Ok(h) => {
+                let e = entry.clone();
+                tokio::spawn(async move { e.finish(h.await) });
+            }
+            Err(err) => {
+                state.meshes.remove(&entry.id);
+                return Err(err);
+            }
+        }
+    }
+    let view = entry.view();
+    let status = match (new, view.status) {
+        (true, _) | (false, MeshStatus::Preparing) => StatusCode::ACCEPTED,
+        _ => StatusCode::OK,
+    };
+    let mut res = (status, Json(view)).into_response();
+    if let Ok(v) = HeaderValue::from_str(&format!("/v1/meshes/{}", entry.id)) {
+        res.headers_mut().insert(header::LOCATION, v);
+    }
+    if status == StatusCode::ACCEPTED {
+        retry_after(&mut res);
+    }
+    Ok(res)
+}
+
+/// `GET /v1/meshes/{id}`.
+#[utoipa::path(
+    get,
+    path = "/v1/meshes/{id}",
+    tag = "meshes",
+    summary = "Mesh status",
+    params(("id" = String, Path, description = "The mesh id from `POST /v1/meshes`")),
+    responses(
+        (status = 200, description = "The mesh (with `report` once ready)", body = MeshView),
+        (status = 404, description = "`not_found`: no such mesh",
+            body = Problem, content_type = "application/problem+json"),
+    ),
+)]
+pub async fn get_mesh(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, AppError> {
+    let m = state
+        .meshes
+        .get(&id)
+        .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}")))?;
+    Ok(Json(m.view()).into_response())
+}
+
+/// `DELETE /v1/meshes/{id}`: forgets the mesh and drops its prepared shape from memory.
+#[utoipa::path(
+    delete,
+    path = "/v1/meshes/{id}",
+    tag = "meshes",
+    summary = "Forget a mesh",
+    params(("id" = String, Path, description = "The mesh id from `POST /v1/meshes`")),
+    responses(
+        (status = 204, description = "Deleted"),
+        (status = 404, description = "`not_found`: no such mesh",
+            body = Problem, content_type = "application/problem+json"),
+    ),
+)]
+pub async fn delete_mesh(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, AppError> {
+    let m = state
+        .meshes
+        .remove(&id)
+        .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}")))?;
+    state.cache.invalidate(&m.key);
+    Ok(StatusCode::NO_CONTENT)
+}
