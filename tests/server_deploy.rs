@@ -1,5 +1,6 @@
-//! The container and Kubernetes files parse, and every probe, healthcheck and scrape path they
-//! name is a real route of `app()` on the port the image listens on.
+//! The container and Kubernetes files parse, every probe, healthcheck and scrape path they name
+//! is a real route of `app()` on the port the image listens on, and the metric the HPA scales on
+//! is exported by the service and selected by the prometheus-adapter rule.
 
 mod support;
 
@@ -117,4 +118,115 @@ async fn manifests_point_at_real_routes_and_ports() {
         job["static_configs"][0]["targets"][0].as_str(),
         Some("pdcmatch:8080")
     );
+}
+
+/// True when `text` names the metric `name` itself (not a longer name it is a prefix of).
+fn names_metric(text: &str, name: &str) -> bool {
+    let ident = |c: char| c.is_ascii_alphanumeric() || c == '_' || c == ':';
+    text.match_indices(name).any(|(i, _)| {
+        let before = text[..i].chars().next_back();
+        let after = text[i + name.len()..].chars().next();
+        !before.is_some_and(ident) && !after.is_some_and(ident)
+    })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hpa_scales_on_a_gauge_the_service_exports_through_the_adapter_rule() {
+    let hpa = yaml("deploy/k8s/hpa.yaml");
+    let metrics = hpa["spec"]["metrics"].as_sequence().expect("spec.metrics");
+    // CPU stays: it is the fallback when the adapter is missing.
+    assert!(
+        metrics
+            .iter()
+            .any(|m| m["type"] == Value::from("Resource")
+                && m["resource"]["name"] == Value::from("cpu")),
+        "the HPA no longer scales on CPU"
+    );
+    let pods = metrics
+        .iter()
+        .find(|m| m["type"] == Value::from("Pods"))
+        .expect("a Pods metric in the HPA");
+    let name = pods["pods"]["metric"]["name"]
+        .as_str()
+        .expect("metric name");
+    let target = &pods["pods"]["target"];
+    assert_eq!(target["type"].as_str(), Some("AverageValue"));
+    let avg: f64 = match &target["averageValue"] {
+        Value::String(s) => s.parse().expect("averageValue is a plain number"),
+        v => v.as_f64().expect("averageValue"),
+    };
+    // Below the per-pod queue bound, or the HPA would only act once clients get 503s.
+    let dep = yaml("deploy/k8s/deployment.yaml");
+    let env = s(
+        &dep,
+        &["spec", "template", "spec", "containers", "0", "env"],
+    );
+    let queue: f64 = env
+        .as_sequence()
+        .into_iter()
+        .flatten()
+        .find(|e| e["name"] == Value::from("PDCMATCH_QUEUE_SIZE"))
+        .and_then(|e| e["value"].as_str()?.parse().ok())
+        .expect("PDCMATCH_QUEUE_SIZE in the Deployment");
+    assert!(
+        avg > 0.0 && avg < queue,
+        "averageValue {avg} vs queue {queue}"
+    );
+
+    // The service exports that metric, as a gauge (a Pods metric is a per-pod current value).
+    let state = ready_state(config(), default_method()).await;
+    let req = Request::get("/metrics").body(Body::empty()).unwrap();
+    let res = app(state).oneshot(req).await.unwrap();
+    assert_eq!(res.status(), StatusCode::OK);
+    let bytes = axum::body::to_bytes(res.into_body(), usize::MAX)
+        .await
+        .unwrap();
+    let text = String::from_utf8(bytes.to_vec()).unwrap();
+    let sample = text.lines().any(|l| {
+        l.strip_prefix(name)
+            .is_some_and(|rest| rest.starts_with(' ') || rest.starts_with('{'))
+    });
+    assert!(sample, "/metrics has no sample of {name}:\n{text}");
+    assert!(
+        text.lines().any(|l| l == format!("# TYPE {name} gauge")),
+        "{name} is not exported as a gauge"
+    );
+
+    // The adapter rule selects that series and serves it under the same name.
+    let cm = yaml("deploy/k8s/prometheus-adapter-rules.yaml");
+    assert_eq!(cm["kind"], Value::from("ConfigMap"));
+    let config = cm["data"]["config.yaml"]
+        .as_str()
+        .expect("data.config.yaml");
+    let config: Value = serde_norway::from_str(config).expect("config.yaml parses");
+    let rules = config["rules"].as_sequence().expect("rules");
+    let rule = rules
+        .iter()
+        .find(|r| {
+            r["seriesQuery"]
+                .as_str()
+                .is_some_and(|q| names_metric(q, name))
+        })
+        .unwrap_or_else(|| panic!("no adapter rule whose seriesQuery selects {name}"));
+    let query = rule["metricsQuery"].as_str().expect("metricsQuery");
+    assert!(
+        names_metric(query, name),
+        "metricsQuery {query:?} does not read {name}"
+    );
+    assert!(query.contains("<<.LabelMatchers>>") && query.contains("<<.GroupBy>>"));
+    let exposed = rule["name"]["as"].as_str().unwrap_or(name);
+    assert_eq!(
+        exposed, name,
+        "the adapter serves the metric under another name"
+    );
+    let overrides = &rule["resources"]["overrides"];
+    assert_eq!(overrides["pod"]["resource"].as_str(), Some("pod"));
+    assert_eq!(
+        overrides["namespace"]["resource"].as_str(),
+        Some("namespace")
+    );
+    assert!(!names_metric(
+        "pdcmatch_queue_depth_total",
+        "pdcmatch_queue_depth"
+    ));
 }
