@@ -138,13 +138,13 @@ async fn hpa_scales_on_a_gauge_the_service_exports_through_the_adapter_rule() {
     assert!(
         metrics
             .iter()
-            .any(|m| m["type"] == Value::from("Resource")
-                && m["resource"]["name"] == Value::from("cpu")),
+            .any(|m| m["type"].as_str() == Some("Resource")
+                && m["resource"]["name"].as_str() == Some("cpu")),
         "the HPA no longer scales on CPU"
     );
     let pods = metrics
         .iter()
-        .find(|m| m["type"] == Value::from("Pods"))
+        .find(|m| m["type"].as_str() == Some("Pods"))
         .expect("a Pods metric in the HPA");
     let name = pods["pods"]["metric"]["name"]
         .as_str()
@@ -165,7 +165,7 @@ async fn hpa_scales_on_a_gauge_the_service_exports_through_the_adapter_rule() {
         .as_sequence()
         .into_iter()
         .flatten()
-        .find(|e| e["name"] == Value::from("PDCMATCH_QUEUE_SIZE"))
+        .find(|e| e["name"].as_str() == Some("PDCMATCH_QUEUE_SIZE"))
         .and_then(|e| e["value"].as_str()?.parse().ok())
         .expect("PDCMATCH_QUEUE_SIZE in the Deployment");
     assert!(

@@ -286,6 +286,48 @@ mod tests {
         assert_eq!(AppError::from(MeshError::Io("x".into())).code, "internal");
     }
 
+    /// The `debug_assert` in `AppError::new` does not run in release tests; this covers every
+    /// constructor and mapping here, so a new code must be added to `CODES` (and so to the
+    /// OpenAPI `Problem` schema).
+    #[test]
+    fn every_code_is_documented() {
+        let mut errors = vec![
+            AppError::bad_request(""),
+            AppError::not_found(""),
+            AppError::overloaded(""),
+            AppError::payload_too_large(""),
+            AppError::mesh_too_large(""),
+            AppError::unsupported_media_type(""),
+            AppError::deadline_exceeded(""),
+            AppError::cancelled(""),
+            AppError::internal(""),
+            MeshError::UnsupportedFormat("x".into()).into(),
+            MeshError::Empty.into(),
+            SpectralError::Factorization("x".into()).into(),
+            SpectralError::InvalidInput("x".into()).into(),
+            MatchError::InvalidInput("x".into()).into(),
+            MatchError::Numerical {
+                stage: "x",
+                message: "x".into(),
+            }
+            .into(),
+        ];
+        errors.push(AppError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "idempotency_key_reused",
+            "",
+        ));
+        for e in &errors {
+            assert!(CODES.contains(&e.code), "{} is not in CODES", e.code);
+        }
+        let seen: std::collections::HashSet<_> = errors.iter().map(|e| e.code).collect();
+        assert_eq!(
+            seen.len(),
+            CODES.len(),
+            "CODES lists a code nothing produces"
+        );
+    }
+
     #[test]
     fn overload_carries_retry_after() {
         let res = AppError::overloaded("full").into_response();
