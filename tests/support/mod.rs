@@ -2,6 +2,7 @@
 //! and a deliberately slow matcher.
 #![allow(dead_code)]
 
+pub mod routes;
 pub mod schema;
 
 use std::net::SocketAddr;
