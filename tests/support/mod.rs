@@ -2,6 +2,9 @@
 //! and a deliberately slow matcher.
 #![allow(dead_code)]
 
+pub mod routes;
+pub mod schema;
+
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
