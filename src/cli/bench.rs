@@ -56,7 +56,8 @@ pub struct BenchArgs {
     /// --shared).
     #[arg(long)]
     weights: Option<PathBuf>,
-    /// Soft-map vertex samples for `train` (0 = all vertices), comma-separated.
+    /// Soft-map vertex samples for `train` (0 = all vertices), comma-separated. With
+    /// `--weights`, `train` also compares the subsampled loss's gradient with the full one.
     #[arg(long, value_delimiter = ',', default_values_t = vec![2000, 0])]
     sample: Vec<usize>,
 }
@@ -108,7 +109,12 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             args.repeats,
             args.threads,
         ),
-        BenchKind::Train => super::bench_train::run(&args.shared, args.repeats, &args.sample),
+        BenchKind::Train => super::bench_train::run(
+            &args.shared,
+            args.repeats,
+            &args.sample,
+            args.weights.as_deref(),
+        ),
     }
 }
 

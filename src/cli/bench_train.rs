@@ -16,7 +16,12 @@ fn median(mut v: Vec<f64>) -> f64 {
     v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
 }
 
-pub fn run(shared: &Path, repeats: usize, samples: &[usize]) -> anyhow::Result<()> {
+pub fn run(
+    shared: &Path,
+    repeats: usize,
+    samples: &[usize],
+    agreement_weights: Option<&Path>,
+) -> anyhow::Result<()> {
     let params = PrepareParams::default();
     let mut shapes = Vec::new();
     for name in ["tr_reg_080", "tr_reg_081"] {
@@ -97,5 +102,64 @@ pub fn run(shared: &Path, repeats: usize, samples: &[usize]) -> anyhow::Result<(
         median(total)
     );
     println!("(paper: 0.63 s per iteration on an RTX 3090; target here: < 1 s on 2 cores)");
+    if let Some(weights) = agreement_weights {
+        gradient_agreement(&data, weights, samples)?;
+    }
+    Ok(())
+}
+
+fn cosine(a: &[f64], b: &[f64]) -> f64 {
+    let dot: f64 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+    let na: f64 = a.iter().map(|x| x * x).sum::<f64>().sqrt();
+    let nb: f64 = b.iter().map(|x| x * x).sum::<f64>().sqrt();
+    dot / (na * nb)
+}
+
+/// How well the subsampled pair loss estimates the full one at a given network state
+/// (`weights`: a model file or a training checkpoint): loss ratio and the
+/// cosine between the full gradient and the subsampled ones (single draws and their mean),
+/// same dropout masks, deformation loss on.
+fn gradient_agreement(data: &TrainData, weights: &Path, samples: &[usize]) -> anyhow::Result<()> {
+    let trainer = Trainer::new(TrainConfig::default())?;
+    let tensors = candle_core::safetensors::load(weights, &candle_core::Device::Cpu)?;
+    for (name, var) in &trainer.vars {
+        // A model file holds plain names, a training checkpoint `param.<name>`.
+        let t = tensors
+            .get(name)
+            .or_else(|| tensors.get(&format!("param.{name}")))
+            .ok_or_else(|| anyhow::anyhow!("{}: no tensor {name}", weights.display()))?;
+        var.set(t)?;
+    }
+    for deform in [false, true] {
+        let (full, g_full) = trainer.gradient_probe(data, 0, 1, 7, 0, 0, deform)?;
+        println!(
+            "gradient agreement with the full-resolution loss (total {:.3}, deform {:.3}, gradient norm {:.1}, {} EM passes, inliers {:.4}) at {}:",
+            full.total,
+            full.deform,
+            g_full.iter().map(|g| g * g).sum::<f64>().sqrt(),
+            full.em_passes,
+            full.inlier_fraction,
+            weights.display()
+        );
+        for &m in samples.iter().filter(|&&m| m > 0) {
+            let draws = 4;
+            let mut mean = vec![0.0; g_full.len()];
+            let (mut cos, mut ratio) = (Vec::new(), Vec::new());
+            for d in 0..draws {
+                let (v, g) = trainer.gradient_probe(data, 0, 1, 7, m, 100 + d, deform)?;
+                cos.push(cosine(&g, &g_full));
+                ratio.push(v.total / full.total);
+                for (acc, x) in mean.iter_mut().zip(&g) {
+                    *acc += x / draws as f64;
+                }
+            }
+            println!(
+                "  sample {m}: loss ratio {:.3} (median of {draws}), gradient cosine {:.3} (median single draw), {:.3} (mean of {draws} draws)",
+                median(ratio),
+                median(cos),
+                cosine(&mean, &g_full)
+            );
+        }
+    }
     Ok(())
 }

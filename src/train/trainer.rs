@@ -241,6 +241,43 @@ impl Trainer {
         })
     }
 
+    /// The loss and the flattened gradient (all parameters, name order) of pair `(x, y)` with
+    /// the given dropout seed and `sample` soft-map vertices drawn from `sample_seed`, without
+    /// stepping: for checking how well a subsampled loss's gradient estimates the full one.
+    #[allow(clippy::too_many_arguments)]
+    pub fn gradient_probe(
+        &self,
+        data: &TrainData,
+        x: usize,
+        y: usize,
+        dropout_seed: u64,
+        sample: usize,
+        sample_seed: u64,
+        deform_active: bool,
+    ) -> Result<(LossValues, Vec<f64>), TrainError> {
+        let (sx, sy) = (&data.shapes[x].train, &data.shapes[y].train);
+        let fx = self
+            .net
+            .forward_dropout(&sx.inputs, Dropout::Seeded(mix(dropout_seed, 1)))?;
+        let fy = self
+            .net
+            .forward_dropout(&sy.inputs, Dropout::Seeded(mix(dropout_seed, 2)))?;
+        let samp_x = sample_vertices(sx.n_vertices(), sample, mix(sample_seed, 3));
+        let samp_y = sample_vertices(sy.n_vertices(), sample, mix(sample_seed, 4));
+        let mut cfg = self.cfg.loss.clone();
+        cfg.sample = sample;
+        let loss = pair_loss(&fx, &fy, sx, sy, &samp_x, &samp_y, &cfg, deform_active)?;
+        let grads = loss.total.backward()?;
+        let mut flat = Vec::new();
+        for var in self.vars.values() {
+            match grads.get(var.as_tensor()) {
+                Some(g) => flat.extend(g.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?),
+                None => flat.extend(std::iter::repeat_n(0.0, var.as_tensor().elem_count())),
+            }
+        }
+        Ok((loss.values, flat))
+    }
+
     /// The pair of the next step in the current epoch's permutation, advancing the epoch when
     /// one is exhausted; `None` after the last epoch.
     pub fn next_pair(&mut self, n_pairs: usize) -> Option<usize> {
