@@ -20,6 +20,8 @@ pub enum BenchKind {
     Large,
     /// The learned method: DiffusionNet forward and the whole uncached pair (FAUST_r 080/081).
     Learned,
+    /// DiffusionNet alone: eval forward and train-mode forward + backward (FAUST_r 080).
+    Dnet,
 }
 
 #[derive(Args)]
@@ -102,6 +104,13 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             &params,
             args.repeats,
             args.threads,
+        ),
+        BenchKind::Dnet => super::bench_dnet::run(
+            &args.shared,
+            args.mesh.clone(),
+            args.weights.clone(),
+            &params,
+            args.repeats,
         ),
     }
 }

@@ -1,6 +1,7 @@
 //! Subcommand implementations of the `pdcmatch` binary.
 
 pub mod bench;
+pub mod bench_dnet;
 pub mod bench_learned;
 pub mod eval;
 pub mod matching;
