@@ -355,3 +355,117 @@ fn dropout_only_in_train_mode() {
     let data = vm.data().lock().unwrap();
     assert!(g.get(data["first_linear.weight"].as_tensor()).is_some());
 }
+
+/// Every parameter of the fused block and linear ops (weights, biases, diffusion times,
+/// A_re/A_im of both blocks), in train mode with a fixed dropout seed so that the masks are the
+/// same on every finite-difference evaluation: this checks the dropout backward too.
+#[test]
+fn fused_ops_gradients_match_finite_differences_train_mode_f64() {
+    let dev = Device::Cpu;
+    let (inputs, cfg) = small_setup(DType::F64);
+    let vm = VarMap::new();
+    let net = DiffusionNet::new(VarBuilder::from_varmap(&vm, DType::F64, &dev), &cfg).unwrap();
+    let mut rng = Lcg(5);
+    {
+        let data = vm.data().lock().unwrap();
+        for b in 0..cfg.n_blocks {
+            let v = &data[&format!("blocks.{b}.diffusion.diffusion_time")];
+            v.set(&Tensor::from_vec(rng.vec(cfg.width, 0.005, 0.1), cfg.width, &dev).unwrap())
+                .unwrap();
+        }
+    }
+    let n = inputs.n_vertices();
+    let x0: Vec<f64> = inputs.features.flatten_all().unwrap().to_vec1().unwrap();
+    let x = Var::from_vec(x0.clone(), (n, 3), &dev).unwrap();
+    let w = Tensor::from_vec(
+        rng.vec(n * cfg.out_channels, -1.0, 1.0),
+        (n, cfg.out_channels),
+        &dev,
+    )
+    .unwrap();
+    let seed = 1234;
+    let loss = |x: &Tensor| {
+        let f = net.forward_features_train(x, &inputs, seed).unwrap();
+        (f * &w).unwrap().sum_all().unwrap()
+    };
+    // Same seed, same masks; another seed, other masks.
+    let a = net
+        .forward_features_train(x.as_tensor(), &inputs, seed)
+        .unwrap();
+    let b = net
+        .forward_features_train(x.as_tensor(), &inputs, seed)
+        .unwrap();
+    let c = net
+        .forward_features_train(x.as_tensor(), &inputs, seed + 1)
+        .unwrap();
+    assert_eq!(
+        max_abs_diff(&a, &b),
+        0.0,
+        "seeded dropout must be reproducible"
+    );
+    assert!(
+        max_abs_diff(&a, &c) > 1e-6,
+        "another seed must change the masks"
+    );
+    let grads = loss(x.as_tensor()).backward().unwrap();
+    let h = 1e-6;
+    let data = vm.data().lock().unwrap();
+    let mut report = vec![];
+    for (name, _) in cfg.parameter_shapes() {
+        let var = &data[&name];
+        let g: Vec<f64> = grads
+            .get(var.as_tensor())
+            .unwrap_or_else(|| panic!("no grad for {name}"))
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let p0 = var.as_tensor().copy().unwrap();
+        let flat: Vec<f64> = p0.flatten_all().unwrap().to_vec1().unwrap();
+        let scale = g.iter().fold(0f64, |m, v| m.max(v.abs()));
+        assert!(scale > 0.0, "{name}: zero gradient");
+        let mut worst = 0f64;
+        for s in 0..5 {
+            let i = (s * 7919 + 3) % flat.len();
+            let eval = |d: f64| {
+                let mut v = flat.clone();
+                v[i] += d;
+                var.set(&Tensor::from_vec(v, p0.shape(), &dev).unwrap())
+                    .unwrap();
+                loss(x.as_tensor()).to_scalar::<f64>().unwrap()
+            };
+            let fd = (eval(h) - eval(-h)) / (2.0 * h);
+            var.set(&p0).unwrap();
+            worst = worst.max((fd - g[i]).abs() / scale);
+        }
+        report.push((name, worst));
+    }
+    let gx: Vec<f64> = grads
+        .get(x.as_tensor())
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let scale = gx.iter().fold(0f64, |m, v| m.max(v.abs()));
+    let mut worst = 0f64;
+    for s in 0..8 {
+        let i = (s * 41 + 7) % x0.len();
+        let eval = |d: f64| {
+            let mut v = x0.clone();
+            v[i] += d;
+            loss(&Tensor::from_vec(v, (n, 3), &dev).unwrap())
+                .to_scalar::<f64>()
+                .unwrap()
+        };
+        let fd = (eval(h) - eval(-h)) / (2.0 * h);
+        worst = worst.max((fd - gx[i]).abs() / scale);
+    }
+    report.push(("input xyz".into(), worst));
+    for (name, err) in &report {
+        println!("train-mode gradcheck {name}: max |fd - grad| / max|grad| = {err:.2e}");
+    }
+    for (name, err) in report {
+        assert!(err < 1e-6, "{name}: gradient rel err {err:e}");
+    }
+}

@@ -12,18 +12,19 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
-use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Shape, Tensor};
-use candle_nn::{Init, Linear, Module, VarBuilder};
-use rayon::prelude::*;
+use std::sync::{Arc, Mutex};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{Init, Linear, VarBuilder};
 
 use super::FeatureError;
+use super::block_op::{AnySaved, BlockConsts, BlockOp, PackedLayout, SavedSlot};
 use super::inputs::ShapeInputs;
+use super::kernels::{DropoutMask, splitmix64};
+use super::linear_op::linear;
 
 /// The reference clamps diffusion times from below at this value before every forward.
 pub const MIN_DIFFUSION_TIME: f64 = 1e-8;
-
-/// Spectral coefficients smaller than this are flushed to zero (see `LearnedTimeDiffusion`).
-const SUBNORMAL_GUARD: f64 = 1e-30;
 
 /// Architecture hyper-parameters. [`Default`] is the PDCMatch WKS model.
 #[derive(Debug, Clone, PartialEq)]
@@ -124,7 +125,14 @@ fn torch_linear(
     Ok(Linear::new(w, b))
 }
 
-/// Spectral diffusion with one learned time per channel.
+/// Spectral diffusion with one learned time per channel (applied inside
+/// [`super::block_op::BlockOp`]: `x -> evecs (exp(-evals t) * (evecs^T M x))`).
+///
+/// The reference clamps `t` to `>= 1e-8` in place, outside autograd, and then differentiates
+/// at the clamped value. Here the clamp is a straight-through estimator: the forward uses
+/// `max(t, 1e-8)` and the gradient reaches `t` unchanged, which is the reference's gradient.
+/// Unlike the reference the parameter itself is not overwritten; a trainer that wants that
+/// can clamp its `Var` after each step.
 #[derive(Debug, Clone)]
 struct LearnedTimeDiffusion {
     /// `[C]`
@@ -135,93 +143,6 @@ impl LearnedTimeDiffusion {
     fn new(vb: VarBuilder, width: usize) -> candle_core::Result<Self> {
         let diffusion_time = vb.get_with_hints(width, "diffusion_time", Init::Const(0.0))?;
         Ok(Self { diffusion_time })
-    }
-
-    /// `x [n, C]` -> `evecs (exp(-evals t) * (evecs^T M x))`, `[n, C]`.
-    ///
-    /// The reference clamps `t` to `>= 1e-8` in place, outside autograd, and then
-    /// differentiates at the clamped value. Here the clamp is a straight-through estimator:
-    /// the forward uses `max(t, 1e-8)` and the gradient reaches `t` unchanged (identity), which
-    /// is the reference's gradient. Unlike the reference the parameter itself is not
-    /// overwritten; a trainer that wants that can clamp its `Var` after each step.
-    fn forward(&self, x: &Tensor, inp: &ShapeInputs) -> candle_core::Result<Tensor> {
-        let t = &self.diffusion_time;
-        let t = (t + (t.maximum(MIN_DIFFUSION_TIME)? - t)?.detach())?;
-        // [k, C] decay factors exp(-lambda_k t_c).
-        let decay = inp
-            .evals
-            .unsqueeze(1)?
-            .broadcast_mul(&t.unsqueeze(0)?)?
-            .neg()?
-            .exp()?;
-        let spec = inp.evecs_t_mass.matmul(x)?; // [k, C]
-        let damped = (spec * decay)?;
-        // Long times on high modes underflow into subnormal floats, which make the next GEMM
-        // (and the block's later ones) several times slower on x86. Zero every coefficient
-        // below 1e-30 in magnitude (its contribution to x_d is below 1e-29, far under f32
-        // rounding); the mask is a constant, so the kept entries keep their exact gradient.
-        let keep = damped
-            .abs()?
-            .ge(SUBNORMAL_GUARD)?
-            .to_dtype(damped.dtype())?;
-        inp.evecs.matmul(&(damped * keep)?) // [n, C]
-    }
-}
-
-/// `tanh` as a custom op. candle's CPU tanh is a single-threaded scalar `f32::tanh` loop
-/// (~30 ns per element here, 19 ms per block at n = 5000, C = 128: the largest single cost of
-/// the forward). This evaluates `sign(x) (1 - e) / (1 + e)` with `e = exp(-2|x|)`, which never
-/// overflows and is within 2 ulp of `tanh` (abs error <= 1.2e-7 in f32), in parallel chunks.
-/// Backward: `dy (1 - y^2)`, in differentiable candle ops.
-struct Tanh;
-
-const TANH_CHUNK: usize = 1 << 14;
-
-fn tanh_slice<T: Copy + Send + Sync>(x: &[T], f: impl Fn(T) -> T + Sync) -> Vec<T> {
-    let mut out = x.to_vec();
-    out.par_chunks_mut(TANH_CHUNK)
-        .for_each(|c| c.iter_mut().for_each(|v| *v = f(*v)));
-    out
-}
-
-impl CustomOp1 for Tanh {
-    fn name(&self) -> &'static str {
-        "tanh-exp"
-    }
-
-    fn cpu_fwd(
-        &self,
-        storage: &CpuStorage,
-        layout: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let Some((start, end)) = layout.contiguous_offsets() else {
-            candle_core::bail!("tanh: input must be contiguous");
-        };
-        let shape = layout.shape().clone();
-        match storage {
-            CpuStorage::F32(d) => Ok((
-                CpuStorage::F32(tanh_slice(&d[start..end], |x: f32| {
-                    let e = (-2.0 * x.abs()).exp();
-                    ((1.0 - e) / (1.0 + e)).copysign(x)
-                })),
-                shape,
-            )),
-            // f64 (gradient checks) keeps the exact libm tanh.
-            CpuStorage::F64(d) => Ok((
-                CpuStorage::F64(tanh_slice(&d[start..end], f64::tanh)),
-                shape,
-            )),
-            _ => candle_core::bail!("tanh: only f32 and f64 are supported"),
-        }
-    }
-
-    fn bwd(
-        &self,
-        _arg: &Tensor,
-        res: &Tensor,
-        grad_res: &Tensor,
-    ) -> candle_core::Result<Option<Tensor>> {
-        Ok(Some(grad_res.mul(&res.sqr()?.affine(-1.0, 1.0)?)?))
     }
 }
 
@@ -241,18 +162,10 @@ impl GradientFeatures {
             a_im: torch_linear(vb.pp("A_im"), width, width, false)?,
         })
     }
-
-    /// `gx, gy [n, C]` -> `[n, C]`.
-    fn forward(&self, gx: &Tensor, gy: &Tensor) -> candle_core::Result<Tensor> {
-        let p = self.a_re.forward(gx)?;
-        let q = self.a_im.forward(gy)?;
-        let re = (&p - &q)?;
-        let im = (p + q)?;
-        ((gx * re)? + (gy * im)?)?.contiguous()?.apply_op1(Tanh)
-    }
 }
 
-/// Linear layers with ReLU and (train-mode) dropout between them, none after the last.
+/// Linear layers with ReLU and (train-mode) dropout between them, none after the last. The
+/// reference puts Dropout before every Linear but the first, i.e. after each hidden ReLU.
 #[derive(Debug, Clone)]
 struct MiniMlp {
     layers: Vec<Linear>,
@@ -267,21 +180,6 @@ impl MiniMlp {
             .map(|(i, w)| torch_linear(vb.pp(format!("miniMLP_linear_{i:03}")), w[0], w[1], true))
             .collect::<candle_core::Result<_>>()?;
         Ok(Self { layers, dropout })
-    }
-
-    fn forward(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
-        let mut x = x.clone();
-        for (i, layer) in self.layers.iter().enumerate() {
-            // The reference puts Dropout before every Linear but the first, after the ReLU.
-            if i > 0 && train && self.dropout > 0.0 {
-                x = candle_nn::ops::dropout(&x, self.dropout as f32)?;
-            }
-            x = layer.forward(&x)?;
-            if i + 1 < self.layers.len() {
-                x = x.relu()?;
-            }
-        }
-        Ok(x)
     }
 }
 
@@ -305,8 +203,25 @@ pub struct Intermediates {
     pub block_out: Vec<Tensor>,
 }
 
-/// Block-0 tensors, collected while running.
+/// Block-0 tensors (diffused, gX, gY, gradient features), collected while running.
 type BlockTrace = (Tensor, Tensor, Tensor, Tensor);
+
+/// How a forward treats dropout.
+#[derive(Debug, Clone, Copy)]
+enum Mode {
+    Eval,
+    /// Dropout masks derived from this seed (same seed, same masks).
+    Train(u64),
+}
+
+/// A fresh seed per call for `forward(.., train = true)`: std's `RandomState` is randomly keyed
+/// per process, and the counter makes successive calls differ.
+fn random_seed() -> u64 {
+    use std::hash::BuildHasher;
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static CALLS: AtomicU64 = AtomicU64::new(0);
+    std::collections::hash_map::RandomState::new().hash_one(CALLS.fetch_add(1, Ordering::Relaxed))
+}
 
 impl Block {
     fn new(vb: VarBuilder, cfg: &DiffusionNetConfig) -> candle_core::Result<Self> {
@@ -317,20 +232,73 @@ impl Block {
         })
     }
 
-    /// `x_in [n, C]` -> `[n, C]`, plus (diffused, gX, gY, gradient features).
+    /// All parameters as one vector in [`PackedLayout`] order (a small copy; its backward
+    /// splits the gradient back onto the parameters).
+    fn packed(&self) -> candle_core::Result<Tensor> {
+        let gf = &self.gradient_features;
+        let mut parts = vec![
+            self.diffusion.diffusion_time.flatten_all()?,
+            gf.a_re.weight().flatten_all()?,
+            gf.a_im.weight().flatten_all()?,
+        ];
+        for layer in &self.mlp.layers {
+            parts.push(layer.weight().flatten_all()?);
+            match layer.bias() {
+                Some(b) => parts.push(b.flatten_all()?),
+                None => candle_core::bail!("DiffusionNet: MLP layer without bias"),
+            }
+        }
+        Tensor::cat(&parts, 0)
+    }
+
+    /// `x_in [n, C]` -> `[n, C]`, plus the block-0 trace when `record`.
     fn forward(
         &self,
         x_in: &Tensor,
-        inp: &ShapeInputs,
-        train: bool,
-    ) -> candle_core::Result<(Tensor, BlockTrace)> {
-        let x_d = self.diffusion.forward(x_in, inp)?;
-        let gx = inp.grad_x.matmul(&x_d)?;
-        let gy = inp.grad_y.matmul(&x_d)?;
-        let g = self.gradient_features.forward(&gx, &gy)?;
-        let cat = Tensor::cat(&[x_in, &x_d, &g], 1)?; // [n, 3C]
-        let out = (self.mlp.forward(&cat, train)? + x_in)?;
-        Ok((out, (x_d, gx, gy, g)))
+        consts: &BlockConsts,
+        layout: &PackedLayout,
+        (mode, index): (Mode, usize),
+        record: bool,
+    ) -> candle_core::Result<(Tensor, Option<BlockTrace>)> {
+        let p = self.mlp.dropout;
+        let dropout = (0..self.mlp.layers.len().saturating_sub(1))
+            .map(|l| match mode {
+                Mode::Train(seed) if p > 0.0 => {
+                    let key = seed ^ splitmix64((index * 1024 + l) as u64);
+                    Some(DropoutMask::new(splitmix64(key), p))
+                }
+                _ => None,
+            })
+            .collect();
+        let prm = self.packed()?;
+        let x_in = x_in.contiguous()?;
+        let keep = x_in.track_op() || prm.track_op() || record;
+        let slot: Option<SavedSlot> = keep.then(|| Arc::new(Mutex::new(None)));
+        let op = BlockOp {
+            consts: consts.clone(),
+            layout: layout.clone(),
+            dropout,
+            saved: slot.clone(),
+        };
+        let out = x_in.apply_op2(&prm, op)?;
+        let trace = match (record, slot) {
+            (true, Some(slot)) => {
+                let guard = slot
+                    .lock()
+                    .map_err(|_| candle_core::Error::Msg("block: poisoned".into()))?;
+                let (n, c) = out.dims2()?;
+                let dev = out.device();
+                let t = |v: &[f64]| Tensor::from_slice(v, (n, c), dev);
+                let t32 = |v: &[f32]| Tensor::from_slice(v, (n, c), dev);
+                Some(match &*guard {
+                    Some(AnySaved::F32(s)) => (t32(&s.xd)?, t32(&s.gx)?, t32(&s.gy)?, t32(&s.g)?),
+                    Some(AnySaved::F64(s)) => (t(&s.xd)?, t(&s.gx)?, t(&s.gy)?, t(&s.g)?),
+                    None => candle_core::bail!("block: nothing recorded"),
+                })
+            }
+            _ => None,
+        };
+        Ok((out, trace))
     }
 }
 
@@ -428,9 +396,16 @@ impl DiffusionNet {
             .collect()
     }
 
-    /// Per-vertex features `[n, out_channels]` of one shape. `train` enables dropout.
+    /// Per-vertex features `[n, out_channels]` of one shape. `train` enables dropout, with
+    /// fresh random masks on every call; [`DiffusionNet::forward_train`] takes a seed instead.
     pub fn forward(&self, inputs: &ShapeInputs, train: bool) -> Result<Tensor, FeatureError> {
-        Ok(self.run(&inputs.features, inputs, train, None)?)
+        Ok(self.run(&inputs.features, inputs, Self::mode(train), None)?)
+    }
+
+    /// Train-mode forward (dropout on) whose masks are a function of `seed` only: the same
+    /// seed gives the same masks on any thread count, so a training run is reproducible.
+    pub fn forward_train(&self, inputs: &ShapeInputs, seed: u64) -> Result<Tensor, FeatureError> {
+        Ok(self.run(&inputs.features, inputs, Mode::Train(seed), None)?)
     }
 
     /// [`DiffusionNet::forward`] on explicit input features `x [n, in_channels]` (e.g. rotated
@@ -441,7 +416,17 @@ impl DiffusionNet {
         inputs: &ShapeInputs,
         train: bool,
     ) -> Result<Tensor, FeatureError> {
-        Ok(self.run(x, inputs, train, None)?)
+        Ok(self.run(x, inputs, Self::mode(train), None)?)
+    }
+
+    /// [`DiffusionNet::forward_train`] on explicit input features.
+    pub fn forward_features_train(
+        &self,
+        x: &Tensor,
+        inputs: &ShapeInputs,
+        seed: u64,
+    ) -> Result<Tensor, FeatureError> {
+        Ok(self.run(x, inputs, Mode::Train(seed), None)?)
     }
 
     /// Forward that also returns the per-layer tensors compared against the reference.
@@ -451,16 +436,24 @@ impl DiffusionNet {
         train: bool,
     ) -> Result<(Tensor, Intermediates), FeatureError> {
         let mut rec = None;
-        let out = self.run(&inputs.features, inputs, train, Some(&mut rec))?;
+        let out = self.run(&inputs.features, inputs, Self::mode(train), Some(&mut rec))?;
         rec.map(|r| (out, r))
             .ok_or_else(|| FeatureError::InvalidInput("network has no blocks to record".into()))
+    }
+
+    fn mode(train: bool) -> Mode {
+        if train {
+            Mode::Train(random_seed())
+        } else {
+            Mode::Eval
+        }
     }
 
     fn run(
         &self,
         x: &Tensor,
         inp: &ShapeInputs,
-        train: bool,
+        mode: Mode,
         record: Option<&mut Option<Intermediates>>,
     ) -> candle_core::Result<Tensor> {
         let (n, c_in) = x.dims2()?;
@@ -478,14 +471,26 @@ impl DiffusionNet {
                 self.cfg.k_eig
             );
         }
-        let mut x = self.first_linear.forward(x)?; // [n, C]
+        if !(0.0..1.0).contains(&self.cfg.dropout) {
+            candle_core::bail!("DiffusionNet: dropout {} not in [0, 1)", self.cfg.dropout);
+        }
+        let consts = BlockConsts {
+            evecs: inp.evecs.contiguous()?,
+            evecs_t_mass: inp.evecs_t_mass.contiguous()?,
+            evals: inp.evals.contiguous()?,
+            grad_x: inp.grad_x.clone(),
+            grad_y: inp.grad_y.clone(),
+        };
+        let layout = PackedLayout::new(self.cfg.width, &self.cfg.mlp_dims());
+        let mut x = apply_linear(&self.first_linear, x)?; // [n, C]
         let first = x.clone();
         let mut block_out = Vec::with_capacity(self.blocks.len());
         let mut trace0 = None;
-        for block in &self.blocks {
-            let (out, trace) = block.forward(&x, inp, train)?;
-            if trace0.is_none() {
-                trace0 = Some(trace);
+        for (b, block) in self.blocks.iter().enumerate() {
+            let rec = record.is_some() && b == 0;
+            let (out, trace) = block.forward(&x, &consts, &layout, (mode, b), rec)?;
+            if trace.is_some() {
+                trace0 = trace;
             }
             if record.is_some() {
                 block_out.push(out.clone());
@@ -502,6 +507,14 @@ impl DiffusionNet {
                 block_out,
             });
         }
-        self.last_linear.forward(&x) // [n, out_channels]
+        apply_linear(&self.last_linear, &x) // [n, out_channels]
+    }
+}
+
+/// A `Linear` through the fused [`linear`] op.
+fn apply_linear(l: &Linear, x: &Tensor) -> candle_core::Result<Tensor> {
+    match l.bias() {
+        Some(b) => linear(x, l.weight(), b),
+        None => candle_core::bail!("DiffusionNet: linear layer without bias"),
     }
 }

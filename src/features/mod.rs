@@ -6,8 +6,11 @@
 //! - [`diffusion_net`]: the model.
 //! - [`sparse_op`]: sparse CSR x dense product with backward, used for the gradient operators.
 
+mod block_op;
 pub mod diffusion_net;
 pub mod inputs;
+mod kernels;
+mod linear_op;
 pub mod sparse_op;
 
 pub use diffusion_net::{DiffusionNet, DiffusionNetConfig, Intermediates};

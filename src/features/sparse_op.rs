@@ -73,8 +73,14 @@ impl Csr {
     /// summation order, so results do not depend on the thread count.
     fn matmul<T: WithDType>(&self, vals: &[T], x: &[T], c: usize) -> Vec<T> {
         let mut out = vec![T::from_f64(0.0); self.n_rows * c];
+        self.matmul_acc(vals, x, c, &mut out);
+        out
+    }
+
+    /// `out += G x` (same layout and order rules as [`Csr::matmul`]).
+    fn matmul_acc<T: WithDType>(&self, vals: &[T], x: &[T], c: usize, out: &mut [T]) {
         if c == 0 {
-            return out;
+            return;
         }
         let row = |(r, out_row): (usize, &mut [T])| {
             for k in self.row_ptr[r]..self.row_ptr[r + 1] {
@@ -90,7 +96,6 @@ impl Csr {
         } else {
             out.chunks_mut(c).enumerate().for_each(row);
         }
-        out
     }
 }
 
@@ -245,6 +250,18 @@ impl SparseCsr {
     /// `G x` for `x: [n_cols, c]` (f32 or f64, any layout) -> `[n_rows, c]`, differentiable in `x`.
     pub fn matmul(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         x.apply_op1(self.clone())
+    }
+
+    /// `out += G x` on raw row-major f32 buffers (`x [n_cols, c]`, `out [n_rows, c]`), for
+    /// the fused DiffusionNet ops.
+    pub(crate) fn mul_acc_f32(&self, x: &[f32], c: usize, out: &mut [f32]) {
+        let g = self.mat();
+        g.matmul_acc(&g.vals_f32, x, c, out);
+    }
+
+    pub(crate) fn mul_acc_f64(&self, x: &[f64], c: usize, out: &mut [f64]) {
+        let g = self.mat();
+        g.matmul_acc(&g.vals_f64, x, c, out);
     }
 
     /// Dense copy `[n_rows, n_cols]`, for tests.
