@@ -22,6 +22,8 @@ pub enum BenchKind {
     Learned,
     /// Seconds per training step (FAUST_r 080/081), by stage, for each `--sample`.
     Train,
+    /// DiffusionNet alone: eval forward and train-mode forward + backward (FAUST_r 080).
+    Dnet,
 }
 
 #[derive(Args)]
@@ -114,6 +116,13 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             args.repeats,
             &args.sample,
             args.weights.as_deref(),
+        ),
+        BenchKind::Dnet => super::bench_dnet::run(
+            &args.shared,
+            args.mesh.clone(),
+            args.weights.clone(),
+            &params,
+            args.repeats,
         ),
     }
 }
