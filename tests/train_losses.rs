@@ -280,8 +280,9 @@ fn fixture_pair_losses_match_the_reference() {
         ("l_bij", v.bij, 1e-5),
         ("l_orth", v.orth, 1e-5),
         ("l_align", v.align, 1e-5),
-        // fixtures README: losses rel <= 1e-4, l_deform <= 1e-3 (19 unrolled f32 EM passes with a
-        // thresholded gamma amplify summation-order differences).
+        // fixtures README: losses rel <= 1e-4, l_deform <= 1e-3 (19 unrolled EM passes with a
+        // thresholded gamma amplify rounding; measured 2.9e-4 with our EM in f64, 8.5e-4 to
+        // 1.0e-3 when it ran in f32).
         ("l_deform_full_w2", v.deform, 1e-3),
     ] {
         let r = reference(what);

@@ -49,22 +49,25 @@ pub fn run(
         "{:<14} {:>8} {:>9} {:>8} {:>9} {:>8} {:>10}",
         "sample", "total", "forwards", "loss", "backward", "adam", "em_passes"
     );
-    for &sample in samples {
+    // Each sample size twice: after the warm-up (deformation loss and its EM on) and during it
+    // (fmap terms only; the EM is skipped, its loss would be discarded).
+    for (&sample, deform) in samples.iter().flat_map(|s| [(s, true), (s, false)]) {
         let mut cfg = TrainConfig {
-            middle_iters: 0,
+            middle_iters: if deform { 0 } else { u64::MAX },
             ..TrainConfig::default()
         };
         cfg.loss.sample = sample;
         let mut trainer = Trainer::new(cfg)?;
-        let _ = trainer.step(&data, 0, 1)?; // warm-up
+        let _ = trainer.step(&data, 0, 1)?; // untimed: first-call allocations
         let recs: Vec<_> = (0..repeats)
             .map(|_| trainer.step(&data, 0, 1))
             .collect::<Result<_, _>>()?;
         let stage = |i: usize| median(recs.iter().map(|r| r.stage_seconds[i]).collect());
-        let label = if sample == 0 {
-            "all vertices".to_string()
-        } else {
-            sample.to_string()
+        let label = match (sample, deform) {
+            (0, true) => "all".to_string(),
+            (0, false) => "all, warm-up".to_string(),
+            (s, true) => s.to_string(),
+            (s, false) => format!("{s}, warm-up"),
         };
         println!(
             "{label:<14} {:>8.3} {:>9.3} {:>8.3} {:>9.3} {:>8.3} {:>10}",

@@ -134,7 +134,37 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         geodesic_cache: Some(args.cache_dir.join("geodesics")),
         progress,
     };
-    let summary = run_training(cfg, &data, &opts, &CancelFlag::new())?;
+    let stop = CancelFlag::new();
+    stop_on_signals(&stop)?;
+    let summary = run_training(cfg, &data, &opts, &stop)?;
     println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
+}
+
+/// SIGINT or SIGTERM (Ctrl-C, the end of a session) sets `stop`: the loop finishes its step and
+/// writes a checkpoint, so an interrupted run loses nothing and `--resume` picks it up.
+fn stop_on_signals(stop: &CancelFlag) -> anyhow::Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_io()
+        .build()
+        .context("signal runtime")?;
+    let stop = stop.clone();
+    std::thread::spawn(move || {
+        rt.block_on(async {
+            use tokio::signal::unix::{SignalKind, signal};
+            let (Ok(mut int), Ok(mut term)) = (
+                signal(SignalKind::interrupt()),
+                signal(SignalKind::terminate()),
+            ) else {
+                return;
+            };
+            tokio::select! {
+                _ = int.recv() => {}
+                _ = term.recv() => {}
+            }
+            eprintln!("signal received: stopping after this step with a checkpoint");
+            stop.cancel();
+        });
+    });
     Ok(())
 }

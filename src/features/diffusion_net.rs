@@ -18,8 +18,8 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
 
 use super::FeatureError;
-use super::dropout::Dropout;
 use super::block_op::{AnySaved, BlockConsts, BlockOp, PackedLayout, SavedSlot};
+use super::dropout::Dropout;
 use super::inputs::ShapeInputs;
 use super::kernels::{DropoutMask, splitmix64};
 use super::linear_op::linear;

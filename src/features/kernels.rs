@@ -1,5 +1,5 @@
 //! Slice-level kernels behind the fused DiffusionNet ops ([`super::block_op`],
-//! [`super::linear_op`]): faer GEMMs on row-major buffers, row-parallel elementwise passes and
+//! [`super::linear_op`], and the training loss's `train::softmap_op`): faer GEMMs on row-major buffers, row-parallel elementwise passes and
 //! the counter-based dropout hash.
 //!
 //! Why not candle's own ops: candle's CPU matmul goes through the `gemm` crate's AVX2 kernels

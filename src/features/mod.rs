@@ -10,8 +10,8 @@ mod block_op;
 pub mod diffusion_net;
 pub mod dropout;
 pub mod inputs;
-mod kernels;
-mod linear_op;
+pub(crate) mod kernels;
+pub(crate) mod linear_op;
 pub mod sparse_op;
 
 pub use diffusion_net::{DiffusionNet, DiffusionNetConfig, Intermediates, MIN_DIFFUSION_TIME};

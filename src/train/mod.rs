@@ -2,6 +2,7 @@
 //! differentiable solves and an unrolled EM, and the training loop.
 //!
 //! - [`solve_op`]: differentiable SPD solves (candle has none).
+//! - [`softmap_op`]: soft maps applied blockwise, never materialized (`softmax(q k^T / tau) v`).
 //! - [`em_tensor`]: the PDC EM with every pass on the autograd tape.
 //! - [`pair_loss`]: bijectivity, orthogonality, coupling and deformation losses of a pair.
 //! - [`adam`]: Adam, clipping and the cosine schedule, with savable state.
@@ -14,6 +15,7 @@ pub mod data;
 pub mod em_tensor;
 pub mod pair_loss;
 pub mod run;
+pub mod softmap_op;
 pub mod solve_op;
 pub mod trainer;
 pub mod validate;

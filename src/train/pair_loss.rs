@@ -20,6 +20,7 @@ use candle_core::{D, Tensor};
 use faer::Mat;
 
 use super::em_tensor::{normalize_points_tensor, pdc_em_tensor};
+use super::softmap_op::soft_map_apply;
 use super::solve_op::row_regularized_solve;
 use crate::features::{FeatureError, InputKind, ShapeInputs};
 use crate::fmap::resolvent_mask;
@@ -332,13 +333,20 @@ pub fn pair_loss(
     let (ix, iy) = (index(sample_x, dev)?, index(sample_y, dev)?);
     let fx = l2_normalize_rows(feat_x)?.index_select(&ix, 0)?;
     let fy = l2_normalize_rows(feat_y)?.index_select(&iy, 0)?;
-    let sim = (fx.matmul(&fy.t()?)? / cfg.tau)?; // [m_x, m_y]
-    let p_xy = candle_nn::ops::softmax(&sim, D::Minus1)?;
-    let p_yx = candle_nn::ops::softmax(&sim.t()?.contiguous()?, D::Minus1)?;
+    let inv_tau = 1.0 / cfg.tau;
     let phi_x_s = phi_x.index_select(&ix, 0)?; // [m_x, k]
-    let phi_y_s = phi_y.index_select(&iy, 0)?;
-    let c_xy_est = projector_on(y, k, sample_y)?.matmul(&p_yx.matmul(&phi_x_s)?)?;
-    let c_yx_est = projector_on(x, k, sample_x)?.matmul(&p_xy.matmul(&phi_y_s)?)?;
+    let phi_y_s = phi_y.index_select(&iy, 0)?; // [m_y, k]
+    // Pxy acts on Phi_y and, for the EM, on verts_y: one pass over the soft map for both.
+    let deform_kind = cfg.deform.kind().filter(|_| deform_active);
+    let v_y = if deform_kind.is_some() {
+        Tensor::cat(&[&phi_y_s, &y.verts.index_select(&iy, 0)?], 1)? // [m_y, k + 3]
+    } else {
+        phi_y_s
+    };
+    let pxy_v = soft_map_apply(&fx, &fy, &v_y, inv_tau)?; // Pxy v_y, [m_x, k (+ 3)]
+    let pyx_phi_x = soft_map_apply(&fy, &fx, &phi_x_s, inv_tau)?; // Pyx Phi_x, [m_y, k]
+    let c_xy_est = projector_on(y, k, sample_y)?.matmul(&pyx_phi_x)?;
+    let c_yx_est = projector_on(x, k, sample_x)?.matmul(&pxy_v.narrow(1, 0, k)?)?;
     let l_align = (sq_frobenius(&(&c_xy - c_xy_est)?)? + sq_frobenius(&(&c_yx - c_yx_est)?)?)?;
 
     let l_bij = (l_bij * cfg.w_bij)?;
@@ -352,10 +360,13 @@ pub fn pair_loss(
         ..Default::default()
     };
 
-    if let (Some(kind), true) = (cfg.deform.kind(), deform_active) {
+    if let Some(kind) = deform_kind {
         let (n_x, m_x) = (x.n_vertices() as f64, sample_x.len() as f64);
-        let pts_x = x.verts.index_select(&ix, 0)?;
-        let pulled = p_xy.matmul(&y.verts.index_select(&iy, 0)?)?; // Pxy verts_y, [m_x, 3]
+        // The EM in f64 (geometry precision): its thresholded gamma and 19 unrolled passes
+        // turn f32 rounding into ~1e-3 relative changes of the loss.
+        let f64 = candle_core::DType::F64;
+        let pts_x = x.verts.index_select(&ix, 0)?.to_dtype(f64)?;
+        let pulled = pxy_v.narrow(1, k, 3)?.to_dtype(f64)?; // Pxy verts_y, [m_x, 3]
         let (x_n, y_n) = (
             normalize_points_tensor(&pts_x)?,
             normalize_points_tensor(&pulled)?,
@@ -365,7 +376,7 @@ pub fn pair_loss(
             lambda: EmParams::default().lambda * m_x / n_x,
             ..EmParams::default()
         };
-        let em = pdc_em_tensor(&x_n, &y_n, &phi_x_s, &x.evals[..k], &params)?;
+        let em = pdc_em_tensor(&x_n, &y_n, &phi_x_s.to_dtype(f64)?, &x.evals[..k], &params)?;
         let l_deform = deform_loss_tensor(
             &em.deformed,
             &y_n,
@@ -373,7 +384,8 @@ pub fn pair_loss(
             kind,
             cfg.deform_weight,
             n_x / m_x,
-        )?;
+        )?
+        .to_dtype(total.dtype())?;
         values.deform = value(&l_deform)?;
         values.em_passes = em.passes;
         values.inlier_fraction = value(&em.p.sum_all()?)? / m_x;

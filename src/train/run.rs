@@ -145,7 +145,9 @@ pub fn run_training(
         }
     }
     bar.finish_and_clear();
-    if validator.n_pairs() > 0
+    // A signal asks for a quick exit: checkpoint only, no final validation.
+    if !stop.is_cancelled()
+        && validator.n_pairs() > 0
         && trainer
             .state
             .best_val
