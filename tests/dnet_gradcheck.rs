@@ -10,6 +10,9 @@ use pdcmatch::mesh::ReadInfo;
 use pdcmatch::prepare::{PrepareParams, prepare_mesh};
 use pdcmatch::shapes;
 
+mod numeric;
+use numeric::{flat, worst_central_difference};
+
 /// Small deterministic LCG so the tests need no rand dependency.
 struct Lcg(u64);
 impl Lcg {
@@ -109,13 +112,7 @@ fn sparse_op_gradient_matches_finite_differences() {
     };
     let x = Var::from_vec(x0.clone(), (8, 2), &dev).unwrap();
     let grads = loss(x.as_tensor()).backward().unwrap();
-    let gx: Vec<f64> = grads
-        .get(x.as_tensor())
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
+    let gx = flat(grads.get(x.as_tensor()).unwrap());
     let h = 1e-6;
     let mut worst = 0f64;
     for i in 0..x0.len() {
@@ -241,27 +238,12 @@ fn network_gradients_match_finite_differences_f64() {
         report.push((name.to_string(), worst));
     }
     // The input features.
-    let gx: Vec<f64> = grads
-        .get(x.as_tensor())
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
-    let scale = gx.iter().fold(0f64, |m, v| m.max(v.abs()));
-    let mut worst = 0f64;
-    for s in 0..8 {
-        let i = (s * 37 + 5) % x0.len();
-        let eval = |d: f64| {
-            let mut v = x0.clone();
-            v[i] += d;
-            loss(&Tensor::from_vec(v, (n, 3), &dev).unwrap())
-                .to_scalar::<f64>()
-                .unwrap()
-        };
-        let fd = (eval(h) - eval(-h)) / (2.0 * h);
-        worst = worst.max((fd - gx[i]).abs() / scale);
-    }
+    let gx = flat(grads.get(x.as_tensor()).unwrap());
+    let worst = worst_central_difference(&x0, &gx, (0..8).map(|s| s * 37 + 5), h, |v| {
+        loss(&Tensor::from_vec(v, (n, 3), &dev).unwrap())
+            .to_scalar::<f64>()
+            .unwrap()
+    });
     report.push(("input xyz".into(), worst));
     for (name, err) in &report {
         println!("gradcheck {name}: max |fd - grad| / max|grad| = {err:.2e}");
@@ -440,27 +422,12 @@ fn fused_ops_gradients_match_finite_differences_train_mode_f64() {
         }
         report.push((name, worst));
     }
-    let gx: Vec<f64> = grads
-        .get(x.as_tensor())
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
-    let scale = gx.iter().fold(0f64, |m, v| m.max(v.abs()));
-    let mut worst = 0f64;
-    for s in 0..8 {
-        let i = (s * 41 + 7) % x0.len();
-        let eval = |d: f64| {
-            let mut v = x0.clone();
-            v[i] += d;
-            loss(&Tensor::from_vec(v, (n, 3), &dev).unwrap())
-                .to_scalar::<f64>()
-                .unwrap()
-        };
-        let fd = (eval(h) - eval(-h)) / (2.0 * h);
-        worst = worst.max((fd - gx[i]).abs() / scale);
-    }
+    let gx = flat(grads.get(x.as_tensor()).unwrap());
+    let worst = worst_central_difference(&x0, &gx, (0..8).map(|s| s * 41 + 7), h, |v| {
+        loss(&Tensor::from_vec(v, (n, 3), &dev).unwrap())
+            .to_scalar::<f64>()
+            .unwrap()
+    });
     report.push(("input xyz".into(), worst));
     for (name, err) in &report {
         println!("train-mode gradcheck {name}: max |fd - grad| / max|grad| = {err:.2e}");

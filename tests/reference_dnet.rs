@@ -1,6 +1,8 @@
 //! DiffusionNet against the reference PyTorch forward (fixtures in ../shared): per-layer
 //! parity on the fixture operators, end to end from the raw .off, checkpoint loading, timing.
 
+mod numeric;
+use numeric::flat;
 mod common;
 
 use std::path::{Path, PathBuf};
@@ -52,15 +54,6 @@ fn fixture_inputs(shared: &Path, shape: &str) -> ShapeInputs {
     .unwrap()
 }
 
-fn to_f64(t: &Tensor) -> Vec<f64> {
-    t.to_dtype(DType::F64)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap()
-}
-
 fn rel_frobenius(ours: &[f64], reference: &[f64]) -> f64 {
     assert_eq!(ours.len(), reference.len());
     let num: f64 = ours
@@ -91,7 +84,7 @@ fn check_features(shared: &Path, shape: &str, ours: &Tensor, tol: f64) -> (f64, 
         "features",
     );
     assert_eq!(ours.dims(), reference.shape.as_slice());
-    let o = to_f64(ours);
+    let o = flat(ours);
     let rel = rel_frobenius(&o, &reference.f64);
     let cos = min_row_cosine(&o, &reference.f64, 256);
     println!(
@@ -130,7 +123,7 @@ fn parity_on_fixture_operators_with_intermediates() {
     for (name, ours) in checks {
         let reference = read_tensor(&file, &name);
         assert_eq!(ours.dims(), reference.shape.as_slice(), "{name}");
-        let rel = rel_frobenius(&to_f64(ours), &reference.f64);
+        let rel = rel_frobenius(&flat(ours), &reference.f64);
         println!("080 {name}: rel Frobenius {rel:.3e} (tol 1e-4)");
         assert!(rel <= 1e-4, "{name}: rel Frobenius {rel:e}");
     }
@@ -206,8 +199,8 @@ fn checkpoints_load_with_all_keys() {
             assert_eq!(tensors[key].dims(), shape.as_slice(), "{name}: {key}");
         }
         // Loaded values are the file's values (spot check one diffusion time vector).
-        let t_file = to_f64(&tensors["blocks.2.diffusion.diffusion_time"]);
-        assert_eq!(to_f64(net.diffusion_times()[2]), t_file);
+        let t_file = flat(&tensors["blocks.2.diffusion.diffusion_time"]);
+        assert_eq!(flat(net.diffusion_times()[2]), t_file);
     }
     // Missing, unexpected and mis-shaped keys are clean errors naming the key.
     let path = weights(&shared, "faust");
@@ -259,7 +252,7 @@ fn smal_xyz_model_runs_on_xyz_inputs() {
         .forward(&inputs.with_features(xyz).unwrap(), false)
         .unwrap();
     assert_eq!(f.dims(), &[5000, 256]);
-    assert!(to_f64(&f).iter().all(|v| v.is_finite()));
+    assert!(flat(&f).iter().all(|v| v.is_finite()));
 }
 
 #[test]

@@ -2,6 +2,9 @@
 //! included) against finite differences, a few steps lower the loss, and a resumed run takes
 //! exactly the steps of an uninterrupted one.
 
+mod numeric;
+use numeric::{flat, worst_central_difference};
+
 use std::path::Path;
 
 use candle_core::{DType, Tensor, Var};
@@ -52,15 +55,6 @@ fn data() -> TrainData {
     }
 }
 
-fn flat(t: &Tensor) -> Vec<f64> {
-    t.to_dtype(DType::F64)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap()
-}
-
 #[test]
 fn pair_loss_gradient_with_deformation_matches_finite_differences() {
     let (x, y) = pair_shapes(DType::F64);
@@ -95,22 +89,13 @@ fn pair_loss_gradient_with_deformation_matches_finite_differences() {
     );
     let grads = base.total.backward().unwrap();
     let g = flat(grads.get(fx.as_tensor()).unwrap());
-    let scale = g.iter().fold(0.0f64, |a, v| a.max(v.abs()));
     let v0 = flat(fx.as_tensor());
-    let h = 1e-6;
-    let mut worst = 0.0f64;
-    for p in 0..24 {
-        let i = (p * 3571 + 17) % v0.len();
-        let at = |d: f64| {
-            let mut v = v0.clone();
-            v[i] += d;
-            loss_of(&Tensor::from_vec(v, (nx, c), &dev).unwrap())
-                .values
-                .total
-        };
-        let fd = (at(h) - at(-h)) / (2.0 * h);
-        worst = worst.max((fd - g[i]).abs() / scale);
-    }
+    let probes = (0..24).map(|p| p * 3571 + 17);
+    let worst = worst_central_difference(&v0, &g, probes, 1e-6, |v| {
+        loss_of(&Tensor::from_vec(v, (nx, c), &dev).unwrap())
+            .values
+            .total
+    });
     assert!(worst < 1e-5, "max rel gradient error {worst}");
 }
 

@@ -2,6 +2,9 @@
 //! differences (f64), each term on a hand-computed case, and the reference fixture's loss
 //! values for the fixture pair (../shared).
 
+mod numeric;
+use numeric::{flat, worst_central_difference};
+
 mod common;
 
 use std::path::Path;
@@ -36,15 +39,6 @@ fn t64(v: Vec<f64>, shape: (usize, usize)) -> Tensor {
     Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
 }
 
-fn flat(t: &Tensor) -> Vec<f64> {
-    t.to_dtype(DType::F64)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap()
-}
-
 fn scalar(t: &Tensor) -> f64 {
     t.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
 }
@@ -61,21 +55,11 @@ fn gradcheck(var: &Var, f: &dyn Fn(&Tensor) -> Tensor, n_probe: usize, h: f64) -
     );
     let base = flat(var.as_tensor());
     let shape = var.as_tensor().shape().clone();
-    let scale = g.iter().fold(0.0f64, |a, v| a.max(v.abs())).max(1e-12);
-    let mut worst = 0.0f64;
-    for p in 0..n_probe {
-        let i = (p * 7919) % base.len();
-        let eval = |delta: f64| {
-            let mut v = base.clone();
-            v[i] += delta;
-            scalar(&f(
-                &Tensor::from_vec(v, shape.clone(), &Device::Cpu).unwrap()
-            ))
-        };
-        let fd = (eval(h) - eval(-h)) / (2.0 * h);
-        worst = worst.max((fd - g[i]).abs() / scale);
-    }
-    worst
+    worst_central_difference(&base, &g, (0..n_probe).map(|p| p * 7919), h, |v| {
+        scalar(&f(
+            &Tensor::from_vec(v, shape.clone(), &Device::Cpu).unwrap()
+        ))
+    })
 }
 
 fn random_spd(rng: &mut Lcg, k: usize) -> Vec<f64> {
