@@ -1,15 +1,15 @@
 //! DiffusionNet against the reference PyTorch forward (fixtures in ../shared): per-layer
 //! parity on the fixture operators, end to end from the raw .off, checkpoint loading, timing.
 
-mod numeric;
-use numeric::flat;
 mod common;
+mod numeric;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use common::{read_coo, read_tensor, shape_file, shared_dir};
+use numeric::flat;
 use pdcmatch::CancelFlag;
 use pdcmatch::features::inputs::InputParts;
 use pdcmatch::features::{

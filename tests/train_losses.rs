@@ -13,6 +13,7 @@ use std::sync::Arc;
 use candle_core::{DType, Device, Tensor, Var};
 use common::{read_coo, read_tensor, shape_file, shared_dir};
 use faer::Mat;
+use numeric::{flat, worst_central_difference};
 use pdcmatch::features::inputs::InputParts;
 use pdcmatch::features::{ShapeInputs, SparseCsr};
 use pdcmatch::pdc::DeformLossKind;
