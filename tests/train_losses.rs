@@ -2,10 +2,8 @@
 //! differences (f64), each term on a hand-computed case, and the reference fixture's loss
 //! values for the fixture pair (../shared).
 
-mod numeric;
-use numeric::{flat, worst_central_difference};
-
 mod common;
+mod numeric;
 
 use std::path::Path;
 use std::sync::Arc;
