@@ -5,28 +5,15 @@
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use pdcmatch::CancelFlag;
-use pdcmatch::features::{DiffusionNet, DiffusionNetConfig, InputKind, ShapeInputs, SparseCsr};
+use pdcmatch::features::{
+    DiffusionNet, DiffusionNetConfig, Dropout, InputKind, ShapeInputs, SparseCsr,
+};
 use pdcmatch::mesh::ReadInfo;
 use pdcmatch::prepare::{PrepareParams, prepare_mesh};
 use pdcmatch::shapes;
 
 mod numeric;
-use numeric::{flat, worst_central_difference};
-
-/// Small deterministic LCG so the tests need no rand dependency.
-struct Lcg(u64);
-impl Lcg {
-    fn next(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((self.0 >> 11) as f64) / ((1u64 << 53) as f64)
-    }
-    fn vec(&mut self, n: usize, lo: f64, hi: f64) -> Vec<f64> {
-        (0..n).map(|_| lo + (hi - lo) * self.next()).collect()
-    }
-}
+use numeric::{Lcg, flat, worst_central_difference};
 
 fn random_csr(rng: &mut Lcg, n_rows: usize, n_cols: usize, per_row: usize) -> SparseCsr {
     let (mut rows, mut cols, mut vals) = (vec![], vec![], vec![]);
@@ -367,18 +354,20 @@ fn fused_ops_gradients_match_finite_differences_train_mode_f64() {
     .unwrap();
     let seed = 1234;
     let loss = |x: &Tensor| {
-        let f = net.forward_features_train(x, &inputs, seed).unwrap();
+        let f = net
+            .forward_features_dropout(x, &inputs, Dropout::Seeded(seed))
+            .unwrap();
         (f * &w).unwrap().sum_all().unwrap()
     };
     // Same seed, same masks; another seed, other masks.
     let a = net
-        .forward_features_train(x.as_tensor(), &inputs, seed)
+        .forward_features_dropout(x.as_tensor(), &inputs, Dropout::Seeded(seed))
         .unwrap();
     let b = net
-        .forward_features_train(x.as_tensor(), &inputs, seed)
+        .forward_features_dropout(x.as_tensor(), &inputs, Dropout::Seeded(seed))
         .unwrap();
     let c = net
-        .forward_features_train(x.as_tensor(), &inputs, seed + 1)
+        .forward_features_dropout(x.as_tensor(), &inputs, Dropout::Seeded(seed + 1))
         .unwrap();
     assert_eq!(
         max_abs_diff(&a, &b),

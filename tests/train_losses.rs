@@ -11,7 +11,7 @@ use std::sync::Arc;
 use candle_core::{DType, Device, Tensor, Var};
 use common::{read_coo, read_tensor, shape_file, shared_dir};
 use faer::Mat;
-use numeric::{flat, worst_central_difference};
+use numeric::{Lcg, flat, worst_central_difference};
 use pdcmatch::features::inputs::InputParts;
 use pdcmatch::features::{ShapeInputs, SparseCsr};
 use pdcmatch::pdc::DeformLossKind;
@@ -19,20 +19,6 @@ use pdcmatch::train::solve_op::{row_regularized_solve, spd_solve};
 use pdcmatch::train::{
     PairLossConfig, TrainShape, bijectivity_orthogonality, deform_loss_tensor, pair_loss,
 };
-
-struct Lcg(u64);
-impl Lcg {
-    fn next(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        ((self.0 >> 11) as f64) / ((1u64 << 53) as f64)
-    }
-    fn vec(&mut self, n: usize) -> Vec<f64> {
-        (0..n).map(|_| self.next() * 2.0 - 1.0).collect()
-    }
-}
 
 fn t64(v: Vec<f64>, shape: (usize, usize)) -> Tensor {
     Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
@@ -62,7 +48,7 @@ fn gradcheck(var: &Var, f: &dyn Fn(&Tensor) -> Tensor, n_probe: usize, h: f64) -
 }
 
 fn random_spd(rng: &mut Lcg, k: usize) -> Vec<f64> {
-    let a = rng.vec(k * k);
+    let a = rng.vec(k * k, -1.0, 1.0);
     let mut s = vec![0.0; k * k];
     for i in 0..k {
         for j in 0..k {
@@ -78,12 +64,12 @@ fn spd_solve_matches_its_residual_and_finite_differences() {
     let mut rng = Lcg(3);
     let k = 7;
     let a = t64(random_spd(&mut rng, k), (k, k));
-    let b = t64(rng.vec(k * 3), (k, 3));
+    let b = t64(rng.vec(k * 3, -1.0, 1.0), (k, 3));
     let x = spd_solve(&a, &b).unwrap();
     let residual = (a.matmul(&x).unwrap() - &b).unwrap();
     assert!(flat(&residual).iter().all(|v| v.abs() < 1e-12));
 
-    let weights = t64(rng.vec(k * 3), (k, 3));
+    let weights = t64(rng.vec(k * 3, -1.0, 1.0), (k, 3));
     let b_var = Var::from_tensor(&b).unwrap();
     let err_b = gradcheck(
         &b_var,
@@ -119,7 +105,7 @@ fn row_regularized_solve_rows_and_gradients() {
     let mut rng = Lcg(5);
     let (k, m) = (6, 4);
     let g = t64(random_spd(&mut rng, k), (k, k));
-    let r = t64(rng.vec(m * k), (m, k));
+    let r = t64(rng.vec(m * k, -1.0, 1.0), (m, k));
     let d: Vec<f64> = (0..m * k).map(|_| rng.next() * 3.0).collect();
     let diag = Arc::new(Mat::from_fn(m, k, |i, j| d[i * k + j]));
     let x = row_regularized_solve(&g, &r, diag.clone()).unwrap();
@@ -135,7 +121,7 @@ fn row_regularized_solve_rows_and_gradients() {
             assert!((lhs - rv[i * k + row]).abs() < 1e-12, "row {i} residual");
         }
     }
-    let weights = t64(rng.vec(m * k), (m, k));
+    let weights = t64(rng.vec(m * k, -1.0, 1.0), (m, k));
     let r_var = Var::from_tensor(&r).unwrap();
     let err_r = gradcheck(
         &r_var,

@@ -411,12 +411,7 @@ impl DiffusionNet {
         inputs: &ShapeInputs,
         dropout: Dropout,
     ) -> Result<Tensor, FeatureError> {
-        let mode = match dropout {
-            Dropout::Off => Mode::Eval,
-            Dropout::Unseeded => Mode::Train(random_seed()),
-            Dropout::Seeded(seed) => Mode::Train(seed),
-        };
-        Ok(self.run(&inputs.features, inputs, mode, None)?)
+        Ok(self.run(&inputs.features, inputs, Self::dropout_mode(dropout), None)?)
     }
 
     /// [`DiffusionNet::forward`] on explicit input features `x [n, in_channels]` (e.g. rotated
@@ -430,15 +425,15 @@ impl DiffusionNet {
         Ok(self.run(x, inputs, Self::mode(train), None)?)
     }
 
-    /// [`DiffusionNet::forward_features`] with seeded dropout masks (see
+    /// [`DiffusionNet::forward_features`] with explicit dropout (see
     /// [`DiffusionNet::forward_dropout`]).
-    pub fn forward_features_train(
+    pub fn forward_features_dropout(
         &self,
         x: &Tensor,
         inputs: &ShapeInputs,
-        seed: u64,
+        dropout: Dropout,
     ) -> Result<Tensor, FeatureError> {
-        Ok(self.run(x, inputs, Mode::Train(seed), None)?)
+        Ok(self.run(x, inputs, Self::dropout_mode(dropout), None)?)
     }
 
     /// Forward that also returns the per-layer tensors compared against the reference.
@@ -454,10 +449,18 @@ impl DiffusionNet {
     }
 
     fn mode(train: bool) -> Mode {
-        if train {
-            Mode::Train(random_seed())
+        Self::dropout_mode(if train {
+            Dropout::Unseeded
         } else {
-            Mode::Eval
+            Dropout::Off
+        })
+    }
+
+    fn dropout_mode(dropout: Dropout) -> Mode {
+        match dropout {
+            Dropout::Off => Mode::Eval,
+            Dropout::Unseeded => Mode::Train(random_seed()),
+            Dropout::Seeded(seed) => Mode::Train(seed),
         }
     }
 

@@ -14,16 +14,6 @@ pub enum Dropout {
     Seeded(u64),
 }
 
-impl Dropout {
-    pub fn from_train(train: bool) -> Self {
-        if train {
-            Dropout::Unseeded
-        } else {
-            Dropout::Off
-        }
-    }
-}
-
 /// SplitMix64: small, fast, and good enough for Bernoulli masks.
 pub(crate) struct SplitMix64(u64);
 

@@ -1,8 +1,27 @@
-//! Helpers shared by the numerical tests (network, losses, training): flattening tensors and
-//! central-difference gradient checks.
+//! Helpers shared by the numerical tests (network, losses, training): a seeded generator,
+//! flattening tensors and central-difference gradient checks.
 #![allow(dead_code)]
 
 use candle_core::{DType, Tensor};
+
+/// Small deterministic LCG so the tests need no rand dependency.
+pub struct Lcg(pub u64);
+
+impl Lcg {
+    /// Uniform in `[0, 1)`.
+    pub fn next(&mut self) -> f64 {
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((self.0 >> 11) as f64) / ((1u64 << 53) as f64)
+    }
+
+    /// `n` values uniform in `[lo, hi)`.
+    pub fn vec(&mut self, n: usize, lo: f64, hi: f64) -> Vec<f64> {
+        (0..n).map(|_| lo + (hi - lo) * self.next()).collect()
+    }
+}
 
 /// All values of `t` as f64, row-major.
 pub fn flat(t: &Tensor) -> Vec<f64> {
