@@ -50,6 +50,12 @@ pub struct MatchResult {
 pub trait Matcher: Send + Sync {
     fn name(&self) -> &str;
 
+    /// The fewest eigenpairs per shape this method runs with (the learned method diffuses with
+    /// `k_eig` of them).
+    fn min_eigenpairs(&self) -> usize {
+        1
+    }
+
     fn match_shapes(
         &self,
         source: &PreparedShape,
@@ -60,31 +66,38 @@ pub trait Matcher: Send + Sync {
 
 /// The matching methods a caller can pick by name.
 #[derive(
-    Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
 )]
 #[serde(rename_all = "lowercase")]
 pub enum Method {
     /// Weight-free: WKS, oriented functional map, ZoomOut, PDC refinement.
     Axiomatic,
-    /// DiffusionNet features (needs weights) -> the reference's inference path -> optional PDC
-    /// refinement.
+    /// DiffusionNet features (the embedded model, or `--weights`) -> the reference's inference
+    /// path -> PDC refinement (the default).
+    #[default]
     Learned,
 }
 
 /// Why a matcher could not be built from the caller's choices.
 #[derive(Debug, Error)]
 pub enum MatcherError {
-    #[error("method learned needs a weights file (--weights FILE)")]
-    MissingWeights,
     #[error("method axiomatic takes no weights (got {0})")]
     UnexpectedWeights(String),
     #[error(transparent)]
     Learned(#[from] crate::learned::LearnedError),
 }
 
-/// The matcher for `method` (`weights`: the checkpoint of a learned method, required there and
-/// rejected for the weight-free one; `refine`: run the PDC refinement; `threads`: per-pair
-/// kernels).
+/// The matcher for `method` (`weights`: the checkpoint of a learned method, the embedded model
+/// when `None`, and rejected for the weight-free one; `refine`: run the PDC refinement;
+/// `threads`: per-pair kernels).
 pub fn matcher_for(
     method: Method,
     weights: Option<&Path>,
@@ -96,17 +109,18 @@ pub fn matcher_for(
         (Method::Axiomatic, Some(w)) => {
             Err(MatcherError::UnexpectedWeights(w.display().to_string()))
         }
-        (Method::Learned, None) => Err(MatcherError::MissingWeights),
-        (Method::Learned, Some(w)) => {
+        (Method::Learned, weights) => {
             let mut params = crate::learned::LearnedParams {
                 refine,
                 threads,
                 ..Default::default()
             };
             params.refine_params.em.threads = threads;
-            Ok(Box::new(crate::learned::LearnedMatcher::from_safetensors(
-                w, params,
-            )?))
+            let matcher = match weights {
+                Some(w) => crate::learned::LearnedMatcher::from_safetensors(w, params)?,
+                None => crate::learned::LearnedMatcher::embedded(params)?,
+            };
+            Ok(Box::new(matcher))
         }
     }
 }

@@ -44,11 +44,10 @@ fn sphere(k: usize, gradients: bool) -> PreparedShape {
 }
 
 #[test]
-fn learned_without_weights_and_axiomatic_with_weights_are_rejected() {
-    assert!(matches!(
-        matcher_for(Method::Learned, None, true, 1),
-        Err(MatcherError::MissingWeights)
-    ));
+fn learned_without_weights_is_the_embedded_model_and_axiomatic_rejects_weights() {
+    let embedded = matcher_for(Method::Learned, None, true, 1).expect("embedded model");
+    assert_eq!(embedded.name(), "learned");
+    assert_eq!(Method::default(), Method::Learned);
     assert!(matches!(
         matcher_for(Method::Axiomatic, Some(Path::new("w.safetensors")), true, 1),
         Err(MatcherError::UnexpectedWeights(_))
@@ -192,4 +191,20 @@ fn random_network_matches_both_branches_and_bad_inputs_are_typed() {
         m.match_shapes(&s, &t, &c),
         Err(MatchError::Cancelled)
     ));
+}
+
+#[test]
+fn a_server_computing_fewer_eigenpairs_than_the_network_needs_refuses_to_start() {
+    let m: std::sync::Arc<dyn Matcher> =
+        std::sync::Arc::from(matcher_for(Method::Learned, None, true, 1).expect("embedded"));
+    assert_eq!(m.min_eigenpairs(), 128);
+    let small = pdcmatch::server::ServerConfig {
+        k: 80,
+        ..pdcmatch::server::ServerConfig::default()
+    };
+    let e = pdcmatch::server::AppState::new(small, m.clone())
+        .err()
+        .expect("refused");
+    assert!(e.to_string().contains("k >= 128"), "{e}");
+    assert!(pdcmatch::server::AppState::new(pdcmatch::server::ServerConfig::default(), m).is_ok());
 }

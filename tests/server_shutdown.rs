@@ -20,6 +20,8 @@ async fn sigterm_drains_in_flight_work_and_exits_zero() {
             "1",
             "--k",
             "80",
+            "--method",
+            "axiomatic",
         ])
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())

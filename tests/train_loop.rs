@@ -152,6 +152,7 @@ fn run(out: &Path, steps: u64, resume: bool) {
     let opts = RunOptions {
         out_dir: out.to_path_buf(),
         resume,
+        init: None,
         checkpoint_every: 100,
         val_every: 0,
         val_pairs: 0,
@@ -214,5 +215,36 @@ fn resume_continues_bit_for_bit() {
         assert!(a == b, "{name} differs after resume");
     }
     assert!(a[5]["loss"]["deform"].as_f64().unwrap() > 0.0);
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn init_loads_every_parameter_of_a_checkpoint_and_rejects_partial_files() {
+    let root = std::env::temp_dir().join(format!("pdcmatch-init-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    run(&root, 2, false);
+    let ckpt = root.join("checkpoint.safetensors");
+    let saved = candle_core::safetensors::load(&ckpt, &candle_core::Device::Cpu).unwrap();
+    let mut fresh = Trainer::new(TrainConfig::default()).unwrap();
+    fresh.load_weights(&ckpt).unwrap();
+    for (name, var) in &fresh.vars {
+        let want = saved[&format!("param.{name}")].flatten_all().unwrap();
+        let got = var.as_tensor().flatten_all().unwrap();
+        let diff = (want - got).unwrap().abs().unwrap().max(0).unwrap();
+        assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0, "{name}");
+    }
+    // A file without the network's tensors is a typed error, not a partial load.
+    let partial = root.join("partial.safetensors");
+    let one =
+        candle_core::Tensor::zeros(3, candle_core::DType::F32, &candle_core::Device::Cpu).unwrap();
+    candle_core::safetensors::save(
+        &std::collections::HashMap::from([("x".to_string(), one)]),
+        &partial,
+    )
+    .unwrap();
+    assert!(matches!(
+        fresh.load_weights(&partial),
+        Err(pdcmatch::train::TrainError::Checkpoint { .. })
+    ));
     let _ = std::fs::remove_dir_all(&root);
 }

@@ -137,6 +137,7 @@ impl Matcher for AxiomaticMatcher {
                     source,
                     target,
                     &zo.source_from_target,
+                    None,
                     &refine_params,
                     par,
                     cancel,

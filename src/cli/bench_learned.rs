@@ -86,6 +86,7 @@ pub fn run(
         LearnedParams {
             refine: false,
             threads,
+            feature_cache_bytes: 0,
             ..Default::default()
         },
     )?;

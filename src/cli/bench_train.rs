@@ -123,16 +123,8 @@ fn cosine(a: &[f64], b: &[f64]) -> f64 {
 /// cosine between the full gradient and the subsampled ones (single draws and their mean),
 /// same dropout masks, deformation loss on.
 fn gradient_agreement(data: &TrainData, weights: &Path, samples: &[usize]) -> anyhow::Result<()> {
-    let trainer = Trainer::new(TrainConfig::default())?;
-    let tensors = candle_core::safetensors::load(weights, &candle_core::Device::Cpu)?;
-    for (name, var) in &trainer.vars {
-        // A model file holds plain names, a training checkpoint `param.<name>`.
-        let t = tensors
-            .get(name)
-            .or_else(|| tensors.get(&format!("param.{name}")))
-            .ok_or_else(|| anyhow::anyhow!("{}: no tensor {name}", weights.display()))?;
-        var.set(t)?;
-    }
+    let mut trainer = Trainer::new(TrainConfig::default())?;
+    trainer.load_weights(weights)?;
     for deform in [false, true] {
         let (full, g_full) = trainer.gradient_probe(data, 0, 1, 7, 0, 0, deform)?;
         println!(

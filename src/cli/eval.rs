@@ -30,9 +30,9 @@ pub struct EvalArgs {
     set: String,
     #[arg(long, value_enum, default_value_t = SplitArg::Test)]
     split: SplitArg,
-    #[arg(long, value_enum, default_value_t = Method::Axiomatic)]
+    #[arg(long, value_enum, default_value_t = Method::default())]
     method: Method,
-    /// Weights (`.safetensors`) of the `learned` method (required there).
+    /// Weights (`.safetensors`) of the `learned` method (default: the embedded model).
     #[arg(long)]
     weights: Option<PathBuf>,
     /// Evaluate only the first N pairs of the (X outer, Y inner) ordered pair list.

@@ -21,9 +21,9 @@ pub struct MatchArgs {
     source: PathBuf,
     /// Target mesh.
     target: PathBuf,
-    #[arg(long, value_enum, default_value_t = Method::Axiomatic)]
+    #[arg(long, value_enum, default_value_t = Method::default())]
     method: Method,
-    /// Weights (`.safetensors`) of the `learned` method (required there).
+    /// Weights (`.safetensors`) of the `learned` method (default: the embedded model).
     #[arg(long)]
     weights: Option<PathBuf>,
     /// Eigenpairs per shape.

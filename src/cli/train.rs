@@ -38,6 +38,10 @@ pub struct TrainArgs {
     /// Continue the run in --out from its checkpoint.
     #[arg(long)]
     resume: bool,
+    /// Start a new run from these weights (a model file or a checkpoint) instead of the seeded
+    /// initialization (fresh optimizer state and schedule).
+    #[arg(long)]
+    init: Option<PathBuf>,
     #[arg(long, default_value_t = 10)]
     epochs: usize,
     /// Cosine period in epochs (default: --epochs).
@@ -125,6 +129,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let opts = RunOptions {
         out_dir: args.out.clone(),
         resume: args.resume,
+        init: args.init.clone(),
         checkpoint_every: args.checkpoint_every,
         val_every: args.val_every,
         val_pairs: args.val_pairs,

@@ -331,12 +331,39 @@ impl DiffusionNet {
     /// `in_channels` from `first_linear.weight` and the rest from [`DiffusionNetConfig::pdcmatch`].
     /// The file must hold exactly the expected 40 keys with the expected shapes.
     pub fn load_safetensors(path: &Path, device: &Device) -> Result<Self, FeatureError> {
+        let tensors =
+            candle_core::safetensors::load(path, device).map_err(|e| FeatureError::Weights {
+                path: path.display().to_string(),
+                message: e.to_string(),
+            })?;
+        Self::from_checkpoint_tensors(tensors, &path.display().to_string(), device)
+    }
+
+    /// [`Self::load_safetensors`] from the bytes of a safetensors file (the embedded model);
+    /// `origin` names it in errors.
+    pub fn from_safetensors_bytes(
+        bytes: &[u8],
+        origin: &str,
+        device: &Device,
+    ) -> Result<Self, FeatureError> {
+        let tensors = candle_core::safetensors::load_buffer(bytes, device).map_err(|e| {
+            FeatureError::Weights {
+                path: origin.to_string(),
+                message: e.to_string(),
+            }
+        })?;
+        Self::from_checkpoint_tensors(tensors, origin, device)
+    }
+
+    fn from_checkpoint_tensors(
+        tensors: HashMap<String, Tensor>,
+        origin: &str,
+        device: &Device,
+    ) -> Result<Self, FeatureError> {
         let err = |message: String| FeatureError::Weights {
-            path: path.display().to_string(),
+            path: origin.to_string(),
             message,
         };
-        let tensors =
-            candle_core::safetensors::load(path, device).map_err(|e| err(e.to_string()))?;
         let in_channels = match tensors.get("first_linear.weight").map(|t| t.dims2()) {
             Some(Ok((_, c))) => c,
             Some(Err(e)) => return Err(err(format!("first_linear.weight: {e}"))),

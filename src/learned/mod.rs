@@ -7,20 +7,24 @@
 //! reference's. Nothing is cached across calls: each `match_shapes` runs the network on both
 //! shapes (f32, eval mode).
 
+pub mod embedded;
+mod feature_cache;
 pub mod pair;
 
 use std::path::Path;
+use std::sync::Arc;
 
 use candle_core::Device;
 use faer::{Mat, Par};
 
 use crate::cancel::CancelFlag;
 use crate::features::{DiffusionNet, FeatureError, InputKind, ShapeInputs};
-use crate::pdc::refine::{RefineParams, pdc_refine};
+use crate::pdc::refine::{Descriptors, RefineParams, pdc_refine};
 use crate::pipeline::{MatchError, MatchResult, Matcher};
 use crate::prepare::PreparedShape;
 use crate::spectral::eigen::par_for;
 use crate::timing::Timings;
+use feature_cache::{FeatureCache, feature_key};
 pub use pair::{BasisRef, Branch, PairMaps, normalized_rows, reference_pair};
 
 /// Parameters of [`LearnedMatcher`].
@@ -43,6 +47,8 @@ pub struct LearnedParams {
     pub refine_params: RefineParams,
     /// Threads for the per-pair kernels (1 = sequential, 0 = all cores).
     pub threads: usize,
+    /// Bytes of per-shape features kept across pairs (0: none; a 5k-vertex shape takes 10 MB).
+    pub feature_cache_bytes: u64,
 }
 
 impl Default for LearnedParams {
@@ -53,8 +59,15 @@ impl Default for LearnedParams {
             k_fmap: 200,
             k_eig: 128,
             refine: true,
-            refine_params: RefineParams::default(),
+            // Learned maps are mostly right: only matches the deformation cannot explain are
+            // re-matched (on 20 FAUST_r pairs as accurate as re-matching all, at a fraction
+            // of the nearest-neighbour work).
+            refine_params: RefineParams {
+                rematch_below: Some(0.5),
+                ..RefineParams::default()
+            },
             threads: 1,
+            feature_cache_bytes: 256 << 20,
         }
     }
 }
@@ -81,6 +94,7 @@ pub struct LearnedMatcher {
     input: InputKind,
     branch: Branch,
     model: String,
+    feature_cache: FeatureCache,
     pub params: LearnedParams,
 }
 
@@ -92,13 +106,16 @@ impl LearnedMatcher {
             path: path.display().to_string(),
             message: e.to_string(),
         })?;
-        let hash = blake3::hash(&bytes).to_hex();
         let stem = path
             .file_stem()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_else(|| "weights".into());
-        let model = format!("{stem}-{}", &hash.as_str()[..12]);
-        let net = DiffusionNet::load_safetensors(path, &Device::Cpu)?;
+        let model = embedded::model_id(&stem, &bytes);
+        let net = DiffusionNet::from_safetensors_bytes(
+            &bytes,
+            &path.display().to_string(),
+            &Device::Cpu,
+        )?;
         Self::from_net(net, model, path, params)
     }
 
@@ -132,6 +149,7 @@ impl LearnedMatcher {
             input,
             branch,
             model,
+            feature_cache: FeatureCache::new(params.feature_cache_bytes),
             params,
         })
     }
@@ -149,6 +167,13 @@ impl LearnedMatcher {
     }
 
     /// L2-normalized DiffusionNet features `[n, 256]` of one shape.
+    /// [`Self::features`] through the per-shape cache.
+    fn cached_features(&self, shape: &PreparedShape) -> Result<Arc<Mat<f64>>, MatchError> {
+        let key = feature_key(shape, self.params.k_eig);
+        self.feature_cache
+            .get_or_compute(key, || self.features(shape))
+    }
+
     pub fn features(&self, shape: &PreparedShape) -> Result<Mat<f64>, MatchError> {
         let invalid = |e: FeatureError| MatchError::InvalidInput(format!("features: {e}"));
         let k_eig = self.params.k_eig.min(shape.basis.k());
@@ -188,11 +213,24 @@ impl LearnedMatcher {
         timings: &mut Timings,
         cancel: &CancelFlag,
     ) -> Result<PairMaps, MatchError> {
-        let f_s = timings.time("features_source", || self.features(source))?;
+        self.pair_maps_and_features(source, target, timings, cancel)
+            .map(|(maps, _)| maps)
+    }
+
+    /// [`Self::pair_maps`] and both shapes' L2-normalized features
+    /// (`[n_source, 256]`, `[n_target, 256]`).
+    fn pair_maps_and_features(
+        &self,
+        source: &PreparedShape,
+        target: &PreparedShape,
+        timings: &mut Timings,
+        cancel: &CancelFlag,
+    ) -> Result<(PairMaps, [Arc<Mat<f64>>; 2]), MatchError> {
+        let f_s = timings.time("features_source", || self.cached_features(source))?;
         if cancel.is_cancelled() {
             return Err(MatchError::Cancelled);
         }
-        let f_t = timings.time("features_target", || self.features(target))?;
+        let f_t = timings.time("features_target", || self.cached_features(target))?;
         if cancel.is_cancelled() {
             return Err(MatchError::Cancelled);
         }
@@ -203,8 +241,8 @@ impl LearnedMatcher {
             .min(source.basis.k())
             .min(target.basis.k());
         let maps = reference_pair(
-            f_s.as_ref(),
-            f_t.as_ref(),
+            f_s.as_ref().as_ref(),
+            f_t.as_ref().as_ref(),
             BasisRef {
                 evecs: source.basis.evecs.as_ref(),
                 evecs_t_mass: source.basis.evecs_t_mass.as_ref(),
@@ -219,13 +257,17 @@ impl LearnedMatcher {
             timings,
         )
         .map_err(|e| MatchError::InvalidInput(format!("learned pair: {e}")))?;
-        Ok(maps)
+        Ok((maps, [f_s, f_t]))
     }
 }
 
 impl Matcher for LearnedMatcher {
     fn name(&self) -> &str {
         "learned"
+    }
+
+    fn min_eigenpairs(&self) -> usize {
+        self.params.k_eig
     }
 
     fn match_shapes(
@@ -237,7 +279,8 @@ impl Matcher for LearnedMatcher {
         let p = &self.params;
         let par = par_for(p.threads);
         let mut timings = Timings::new();
-        let maps = self.pair_maps(source, target, &mut timings, cancel)?;
+        let (maps, [f_s, f_t]) =
+            self.pair_maps_and_features(source, target, &mut timings, cancel)?;
         if cancel.is_cancelled() {
             return Err(MatchError::Cancelled);
         }
@@ -251,6 +294,10 @@ impl Matcher for LearnedMatcher {
                     source,
                     target,
                     &maps.target_from_source,
+                    Some(Descriptors {
+                        source: f_s.as_ref().as_ref(),
+                        target: f_t.as_ref().as_ref(),
+                    }),
                     &refine_params,
                     par,
                     cancel,

@@ -8,7 +8,9 @@
 //! deformed position (scaled by the EM's noise level `sigma`) and spectral embedding (the
 //! current functional map's transport of the target basis), so a locally wrong match (a swapped
 //! limb, a slipped region) snaps to where the deformation says it should be, while the spectral
-//! part keeps the map from sliding along the surface. The map is recomputed until it is stable.
+//! part keeps the map from sliding along the surface. Callers with per-vertex descriptors (the
+//! learned method's features) add them as a third part. With `rematch_below`, only the
+//! matches the EM calls outliers are searched again. The map is recomputed until it is stable.
 //!
 //! Direction: everything maps source -> target (`target_from_source: [n_s]`).
 
@@ -36,6 +38,10 @@ pub struct RefineParams {
     /// Weight of the spectral term relative to the spatial one (both normalized to unit
     /// typical distance of the current matches).
     pub spectral_weight: f64,
+    /// Weight of the caller's [`Descriptors`] (if given), on the same footing.
+    pub descriptor_weight: f64,
+    /// Re-match only source vertices whose posterior is below this; `None`: all of them.
+    pub rematch_below: Option<f64>,
     pub em: EmParams,
 }
 
@@ -47,6 +53,8 @@ impl Default for RefineParams {
             k_deform: 100,
             k_embed: 60,
             spectral_weight: 1.0,
+            descriptor_weight: 1.0,
+            rematch_below: None,
             em: EmParams::default(),
         }
     }
@@ -103,44 +111,51 @@ fn em_for_map(
     ))
 }
 
-/// Spatial + spectral features of both shapes for one re-matching round:
-/// `(source [n_s, 3 + k], target [n_t, 3 + k])`.
-fn joint_features(
-    deformed: MatRef<'_, f64>,
-    target_points: MatRef<'_, f64>,
-    source_embed: MatRef<'_, f64>,
-    target_embed: MatRef<'_, f64>,
-    target_from_source: &[u32],
-    spectral_weight: f64,
-) -> (Mat<f64>, Mat<f64>) {
-    let n_s = deformed.nrows();
-    let k = source_embed.ncols();
-    // Typical distances of the current matches set the relative scale of the two parts.
-    let (mut d_sp, mut d_spec) = (0.0, 0.0);
-    for i in 0..n_s {
-        let j = target_from_source[i] as usize;
-        d_sp += (0..3)
-            .map(|c| (deformed[(i, c)] - target_points[(j, c)]).powi(2))
-            .sum::<f64>();
-        d_spec += (0..k)
-            .map(|c| (source_embed[(i, c)] - target_embed[(j, c)]).powi(2))
-            .sum::<f64>();
+/// One block of the joint re-matching space: the same quantity on both shapes
+/// (`source: [n_s, d]`, `target: [n_t, d]`) and its weight.
+struct Block<'a> {
+    source: MatRef<'a, f64>,
+    target: MatRef<'a, f64>,
+    weight: f64,
+}
+
+/// Concatenated, scaled blocks of both shapes: `(source [n_s, sum d], target [n_t, sum d])`.
+/// Each block is scaled by `sqrt(weight)` over the RMS distance of the current matches in it,
+/// so blocks of different units contribute by their weight alone.
+fn joint_features(blocks: &[Block<'_>], target_from_source: &[u32]) -> (Mat<f64>, Mat<f64>) {
+    let n_s = target_from_source.len();
+    let n_t = blocks.first().map_or(0, |b| b.target.nrows());
+    let width: usize = blocks.iter().map(|b| b.source.ncols()).sum();
+    let mut q = Mat::<f64>::zeros(n_s, width);
+    let mut p = Mat::<f64>::zeros(n_t, width);
+    let mut col = 0;
+    for b in blocks {
+        let d = b.source.ncols();
+        let mut sq = 0.0;
+        for (i, &j) in target_from_source.iter().enumerate() {
+            sq += (0..d)
+                .map(|c| (b.source[(i, c)] - b.target[(j as usize, c)]).powi(2))
+                .sum::<f64>();
+        }
+        let scale = b.weight.sqrt() / (sq / n_s.max(1) as f64).sqrt().max(1e-12);
+        q.as_mut()
+            .subcols_mut(col, d)
+            .copy_from(b.source * faer::Scale(scale));
+        p.as_mut()
+            .subcols_mut(col, d)
+            .copy_from(b.target * faer::Scale(scale));
+        col += d;
     }
-    let s_sp = 1.0 / (d_sp / n_s as f64).sqrt().max(1e-12);
-    let s_spec = spectral_weight.sqrt() / (d_spec / n_s as f64).sqrt().max(1e-12);
-    let build = |pts: MatRef<'_, f64>, emb: MatRef<'_, f64>| {
-        Mat::from_fn(pts.nrows(), 3 + k, |r, c| {
-            if c < 3 {
-                s_sp * pts[(r, c)]
-            } else {
-                s_spec * emb[(r, c - 3)]
-            }
-        })
-    };
-    (
-        build(deformed, source_embed),
-        build(target_points, target_embed),
-    )
+    (q, p)
+}
+
+/// Per-vertex descriptors of both shapes (`source: [n_s, d]`, `target: [n_t, d]`, e.g. the
+/// learned features) that join the re-matching space with weight
+/// [`RefineParams::descriptor_weight`].
+#[derive(Clone, Copy, Debug)]
+pub struct Descriptors<'a> {
+    pub source: MatRef<'a, f64>,
+    pub target: MatRef<'a, f64>,
 }
 
 /// Refines `target_from_source: [n_s]` with the PDC EM (see the module doc).
@@ -148,6 +163,7 @@ pub fn pdc_refine(
     source: &PreparedShape,
     target: &PreparedShape,
     target_from_source: &[u32],
+    descriptors: Option<Descriptors<'_>>,
     params: &RefineParams,
     par: Par,
     cancel: &CancelFlag,
@@ -164,6 +180,20 @@ pub fn pdc_refine(
             "map entry {bad} >= {n_t} target vertices"
         )));
     }
+    if let Some(d) = &descriptors {
+        if d.source.nrows() != n_s
+            || d.target.nrows() != n_t
+            || d.source.ncols() != d.target.ncols()
+        {
+            return Err(PdcError::ShapeMismatch(format!(
+                "descriptors [{}, {}] and [{}, {}] for {n_s} and {n_t} vertices",
+                d.source.nrows(),
+                d.source.ncols(),
+                d.target.nrows(),
+                d.target.ncols()
+            )));
+        }
+    }
     let k_embed = params.k_embed.min(source.basis.k()).min(target.basis.k());
     let target_all = positions(&target.mesh);
     let source_embed = source.basis.evecs.as_ref().subcols(0, k_embed);
@@ -176,25 +206,53 @@ pub fn pdc_refine(
         let (em, center, scale) = em_for_map(source, target, &map, params, cancel)?;
         // Target vertices in the EM's normalized target frame.
         let target_n = Mat::from_fn(n_t, 3, |r, c| (target_all[(r, c)] - center[c]) / scale);
+        let mut blocks = vec![Block {
+            source: em.deformed.as_ref(),
+            target: target_n.as_ref(),
+            weight: 1.0,
+        }];
         // Target basis transported to the source: rows of Phi_t C^T with C = fmap_source_from_target.
-        let fmap = fmap_from_pointmap(
-            &map,
-            target.basis.evecs.as_ref().subcols(0, k_embed),
-            source.basis.evecs_t_mass.as_ref().subrows(0, k_embed),
-            par,
-        )
-        .map_err(|e| PdcError::ShapeMismatch(e.to_string()))?;
-        let target_embed = target.basis.evecs.as_ref().subcols(0, k_embed) * fmap.transpose();
-        let (q, p) = joint_features(
-            em.deformed.as_ref(),
-            target_n.as_ref(),
-            source_embed,
-            target_embed.as_ref(),
-            &map,
-            params.spectral_weight,
-        );
-        let next = nearest_neighbors(q.as_ref(), p.as_ref(), par)
+        let target_embed;
+        if params.spectral_weight > 0.0 && k_embed > 0 {
+            let fmap = fmap_from_pointmap(
+                &map,
+                target.basis.evecs.as_ref().subcols(0, k_embed),
+                source.basis.evecs_t_mass.as_ref().subrows(0, k_embed),
+                par,
+            )
             .map_err(|e| PdcError::ShapeMismatch(e.to_string()))?;
+            target_embed = target.basis.evecs.as_ref().subcols(0, k_embed) * fmap.transpose();
+            blocks.push(Block {
+                source: source_embed,
+                target: target_embed.as_ref(),
+                weight: params.spectral_weight,
+            });
+        }
+        if let Some(d) = &descriptors {
+            if params.descriptor_weight > 0.0 {
+                blocks.push(Block {
+                    source: d.source,
+                    target: d.target,
+                    weight: params.descriptor_weight,
+                });
+            }
+        }
+        let (q, p) = joint_features(&blocks, &map);
+        // Only the queried rows are searched: with `rematch_below`, matches the deformation
+        // explains keep their target and cost nothing.
+        let queried: Vec<usize> = match params.rematch_below {
+            Some(threshold) => (0..n_s).filter(|&i| em.posteriors[i] < threshold).collect(),
+            None => (0..n_s).collect(),
+        };
+        let mut next = map.clone();
+        if !queried.is_empty() {
+            let q_rows = Mat::from_fn(queried.len(), q.ncols(), |r, c| q[(queried[r], c)]);
+            let found = nearest_neighbors(q_rows.as_ref(), p.as_ref(), par)
+                .map_err(|e| PdcError::ShapeMismatch(e.to_string()))?;
+            for (&i, j) in queried.iter().zip(found) {
+                next[i] = j;
+            }
+        }
         let changed = next.iter().zip(&map).filter(|(a, b)| a != b).count() as f64 / n_s as f64;
         changed_fraction.push(changed);
         map = next;

@@ -56,11 +56,11 @@ pub struct ServeArgs {
     /// Seconds to let in-flight work finish after SIGTERM before it is cancelled.
     #[arg(long, default_value_t = 30, env = "PDCMATCH_SHUTDOWN_GRACE_S")]
     pub shutdown_grace_s: u64,
-    /// Matching method (`axiomatic`: WKS, oriented functional map, ZoomOut, PDC refinement;
-    /// `learned`: DiffusionNet features, needs `--weights`).
-    #[arg(long, default_value = "axiomatic", env = "PDCMATCH_METHOD")]
+    /// Matching method (`learned`: DiffusionNet features of the embedded model or `--weights`;
+    /// `axiomatic`: weight-free WKS, oriented functional map, ZoomOut, PDC refinement).
+    #[arg(long, default_value = "learned", env = "PDCMATCH_METHOD")]
     pub method: String,
-    /// Weights (`.safetensors`) of the `learned` method.
+    /// Weights (`.safetensors`) of the `learned` method (default: the embedded model).
     #[arg(long, env = "PDCMATCH_WEIGHTS")]
     pub weights: Option<PathBuf>,
     /// Log format: `json` (one object a line) or `text`.

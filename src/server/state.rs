@@ -47,6 +47,15 @@ impl Deref for AppState {
 impl AppState {
     /// Builds the state and starts the workers. Not ready until [`AppState::self_test`] passes.
     pub fn new(config: ServerConfig, matcher: Arc<dyn Matcher>) -> anyhow::Result<Self> {
+        // A method that needs more eigenpairs than the server computes could match nothing.
+        if config.k < matcher.min_eigenpairs() {
+            anyhow::bail!(
+                "method {} needs k >= {} eigenpairs per shape, the server computes k = {}",
+                matcher.name(),
+                matcher.min_eigenpairs(),
+                config.k
+            );
+        }
         let disk = match &config.cache_dir {
             Some(dir) => Some(
                 DiskCache::open(dir)
@@ -102,7 +111,7 @@ impl AppState {
             source: inline(shapes::bend(&base, 0.3)),
             target: inline(shapes::bend(&base, 0.6)),
             options: MatchOptions::default(),
-            k: self.config.k.min(30),
+            k: self.config.k.min(30.max(self.matcher.min_eigenpairs())),
         };
         let state = self.clone();
         let deadline = Instant::now() + self.config.deadline;

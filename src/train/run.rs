@@ -24,6 +24,9 @@ use crate::eval::{Axes, write_line_plot};
 pub struct RunOptions {
     pub out_dir: PathBuf,
     pub resume: bool,
+    /// Weights a new run starts from (a model file or another run's checkpoint) instead of
+    /// the seeded initialization; ignored when resuming.
+    pub init: Option<PathBuf>,
     pub checkpoint_every: u64,
     pub val_every: u64,
     pub val_pairs: usize,
@@ -85,6 +88,9 @@ pub fn run_training(
             epoch = trainer.state.epoch,
             "resumed"
         );
+    } else if let Some(init) = &opts.init {
+        trainer.load_weights(init)?;
+        tracing::info!(init = %init.display(), "initialized from weights");
     }
     let config_path = out.join("config.json");
     std::fs::write(&config_path, trainer.config_json()).map_err(|e| io(&config_path, e))?;

@@ -324,6 +324,33 @@ impl Trainer {
         Ok(())
     }
 
+    /// Sets the parameters from a model file (plain state-dict names) or a training checkpoint
+    /// (`param.<name>`), leaving the optimizer and loop state as they are: the start of a new
+    /// run from another run's weights. Every parameter must be present with its shape.
+    pub fn load_weights(&mut self, path: &Path) -> Result<(), TrainError> {
+        let err = |message: String| TrainError::Checkpoint {
+            path: path.display().to_string(),
+            message,
+        };
+        let tensors = candle_core::safetensors::load(path, &candle_core::Device::Cpu)
+            .map_err(|e| err(e.to_string()))?;
+        for (name, var) in &self.vars {
+            let t = tensors
+                .get(name)
+                .or_else(|| tensors.get(&format!("param.{name}")))
+                .ok_or_else(|| err(format!("no tensor {name}")))?;
+            if t.dims() != var.dims() {
+                return Err(err(format!(
+                    "{name} has shape {:?}, the network {:?}",
+                    t.dims(),
+                    var.dims()
+                )));
+            }
+            var.set(&t.to_dtype(var.dtype())?)?;
+        }
+        Ok(())
+    }
+
     /// Writes the parameters alone (a model file for `--weights`).
     pub fn save_model(&self, path: &Path, extra: &[(&str, String)]) -> Result<(), TrainError> {
         let mut meta: HashMap<String, String> = extra
