@@ -206,5 +206,10 @@ fn a_server_computing_fewer_eigenpairs_than_the_network_needs_refuses_to_start()
         .err()
         .expect("refused");
     assert!(e.to_string().contains("k >= 128"), "{e}");
-    assert!(pdcmatch::server::AppState::new(pdcmatch::server::ServerConfig::default(), m).is_ok());
+    let enough = pdcmatch::server::ServerConfig {
+        k: 128,
+        max_k: 300,
+        ..pdcmatch::server::ServerConfig::default()
+    };
+    assert!(pdcmatch::server::AppState::new(enough, m).is_ok());
 }

@@ -31,7 +31,7 @@ fn scrambled(n: usize) -> (Vec<u32>, Vec<bool>) {
         state ^= state << 13;
         state ^= state >> 7;
         state ^= state << 17;
-        if state % 4 == 0 {
+        if state.is_multiple_of(4) {
             map[i] = ((i + n / 2 + (state >> 8) as usize % 97) % n) as u32;
             wrong[i] = true;
         }

@@ -87,6 +87,9 @@ pub enum LearnedError {
     },
 }
 
+/// L2-normalized features of a pair's source and target (`[n_source, 256]`, `[n_target, 256]`).
+type PairFeatures = [Arc<Mat<f64>>; 2];
+
 /// DiffusionNet + the reference inference path (+ PDC refinement).
 #[derive(Debug)]
 pub struct LearnedMatcher {
@@ -225,7 +228,7 @@ impl LearnedMatcher {
         target: &PreparedShape,
         timings: &mut Timings,
         cancel: &CancelFlag,
-    ) -> Result<(PairMaps, [Arc<Mat<f64>>; 2]), MatchError> {
+    ) -> Result<(PairMaps, PairFeatures), MatchError> {
         let f_s = timings.time("features_source", || self.cached_features(source))?;
         if cancel.is_cancelled() {
             return Err(MatchError::Cancelled);

@@ -180,19 +180,18 @@ pub fn pdc_refine(
             "map entry {bad} >= {n_t} target vertices"
         )));
     }
-    if let Some(d) = &descriptors {
-        if d.source.nrows() != n_s
+    if let Some(d) = &descriptors
+        && (d.source.nrows() != n_s
             || d.target.nrows() != n_t
-            || d.source.ncols() != d.target.ncols()
-        {
-            return Err(PdcError::ShapeMismatch(format!(
-                "descriptors [{}, {}] and [{}, {}] for {n_s} and {n_t} vertices",
-                d.source.nrows(),
-                d.source.ncols(),
-                d.target.nrows(),
-                d.target.ncols()
-            )));
-        }
+            || d.source.ncols() != d.target.ncols())
+    {
+        return Err(PdcError::ShapeMismatch(format!(
+            "descriptors [{}, {}] and [{}, {}] for {n_s} and {n_t} vertices",
+            d.source.nrows(),
+            d.source.ncols(),
+            d.target.nrows(),
+            d.target.ncols()
+        )));
     }
     let k_embed = params.k_embed.min(source.basis.k()).min(target.basis.k());
     let target_all = positions(&target.mesh);
@@ -228,14 +227,14 @@ pub fn pdc_refine(
                 weight: params.spectral_weight,
             });
         }
-        if let Some(d) = &descriptors {
-            if params.descriptor_weight > 0.0 {
-                blocks.push(Block {
-                    source: d.source,
-                    target: d.target,
-                    weight: params.descriptor_weight,
-                });
-            }
+        if let Some(d) = &descriptors
+            && params.descriptor_weight > 0.0
+        {
+            blocks.push(Block {
+                source: d.source,
+                target: d.target,
+                weight: params.descriptor_weight,
+            });
         }
         let (q, p) = joint_features(&blocks, &map);
         // Only the queried rows are searched: with `rematch_below`, matches the deformation
