@@ -4,8 +4,8 @@
 //!
 //! Directions: `source` = the reference's Y, `target` = X, so the point map is the reference's
 //! `p2p` (Y -> X) and, in the evaluation harness (source = Y, target = X), the errors are the
-//! reference's. Nothing is cached across calls: each `match_shapes` runs the network on both
-//! shapes (f32, eval mode).
+//! reference's. The network (f32, eval mode) runs once per shape content: its features are kept
+//! across calls in a bounded cache (`LearnedParams::feature_cache_bytes`, 0 = off).
 
 pub mod embedded;
 mod feature_cache;
