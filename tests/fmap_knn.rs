@@ -171,3 +171,48 @@ fn rejects_bad_shapes_and_handles_empty_inputs() {
         Ok(vec![])
     );
 }
+
+#[test]
+fn exact_below_f32_resolution() {
+    // Points and queries on a large common offset with differences far below f32 resolution
+    // (offset 1e3, f32 spacing there ~6e-5, differences ~1e-7): an f32 search alone cannot
+    // tell them apart; the answer must still be the exact f64 nearest point.
+    let mut rng = Rng(11);
+    let d = 24;
+    let offset = Mat::from_fn(1, d, |_, _| 1e3 * (1.0 + rng.uniform()));
+    let jitter =
+        |rng: &mut Rng, n: usize| Mat::from_fn(n, d, |_, j| offset[(0, j)] + 1e-7 * rng.uniform());
+    let p = jitter(&mut rng, 300);
+    let q = jitter(&mut rng, 200);
+    let want = naive(q.as_ref(), p.as_ref());
+    for par in [Par::Seq, Par::rayon(2)] {
+        assert_eq!(
+            nearest_neighbors(q.as_ref(), p.as_ref(), par).unwrap(),
+            want
+        );
+    }
+    // Inner products: the same scale problem on the winning margin.
+    let got = max_inner_product(q.as_ref(), p.as_ref(), Par::Seq).unwrap();
+    for (i, &g) in got.iter().enumerate() {
+        let dot = |j: usize| (0..d).map(|c| q[(i, c)] * p[(j, c)]).sum::<f64>();
+        let best = (0..p.nrows()).map(dot).fold(f64::NEG_INFINITY, f64::max);
+        assert_eq!(dot(g as usize), best, "query {i}");
+    }
+}
+
+#[test]
+fn non_finite_and_huge_inputs_take_the_f64_path() {
+    // Entries beyond the f32 screen's range: results must still equal the naive search.
+    let mut rng = Rng(5);
+    let p = Mat::from_fn(400, 8, |_, _| 1e18 * rng.uniform());
+    let q = Mat::from_fn(300, 8, |_, _| 1e18 * rng.uniform());
+    let want = naive(q.as_ref(), p.as_ref());
+    assert_eq!(
+        nearest_neighbors(q.as_ref(), p.as_ref(), Par::Seq).unwrap(),
+        want
+    );
+    let mut with_nan = p.clone();
+    with_nan[(3, 2)] = f64::NAN;
+    let got = nearest_neighbors(q.as_ref(), with_nan.as_ref(), Par::Seq).unwrap();
+    assert!(got.iter().all(|&i| i != 3), "a NaN point never wins");
+}

@@ -118,43 +118,32 @@ pub fn reduced_operators(
     let gx_f = csr_times(&grads.grad_x, descr.as_ref());
     let gy_f = csr_times(&grads.grad_y, descr.as_ref());
 
-    // All operators in two GEMMs: Phi^+ [f_1 .* Phi | f_2 .* Phi | ...] (and the same for the
-    // orientation integrands), split into [k, k] blocks afterwards.
+    // Per descriptor f: X_f = Phi^+ (f .* Phi) and O_f = Phi^+ <J grad f, grad Phi>, each one
+    // [k, n] x [n, k] GEMM on a reused [n, k] integrand (in cache, unlike all descriptors'
+    // integrands side by side, which are [n, nf k] = 38 MB at 5k vertices).
     let nf = descr.ncols();
-    let mut mult_in = Mat::<f64>::zeros(n, nf * k);
-    let mut orient_in = Mat::<f64>::zeros(n, nf * k);
+    let mut integrand = Mat::<f64>::zeros(n, k);
+    let mut multiplication = Vec::with_capacity(nf);
+    let mut orientation = Vec::with_capacity(nf);
     for f in 0..nf {
+        let (df, gxf, gyf) = (descr.col(f), gx_f.col(f), gy_f.col(f));
         for c in 0..k {
-            let col = f * k + c;
-            for r in 0..n {
-                mult_in[(r, col)] = descr[(r, f)] * phi[(r, c)];
-                // <J grad f, grad phi_c>, J grad f = (-gy, gx) in the frame (b_x, b_y).
-                orient_in[(r, col)] =
-                    -gy_f[(r, f)] * gx_phi[(r, c)] + gx_f[(r, f)] * gy_phi[(r, c)];
+            let (pc, out) = (phi.col(c), integrand.col_as_slice_mut(c));
+            for (r, o) in out.iter_mut().enumerate() {
+                *o = df[r] * pc[r];
             }
         }
+        multiplication.push(phi_t_m * integrand.as_ref());
+        for c in 0..k {
+            let (gxc, gyc) = (gx_phi.col_as_slice(c), gy_phi.col_as_slice(c));
+            let out = integrand.col_as_slice_mut(c);
+            // <J grad f, grad phi_c>, J grad f = (-gy, gx) in the frame (b_x, b_y).
+            for (r, o) in out.iter_mut().enumerate() {
+                *o = -gyf[r] * gxc[r] + gxf[r] * gyc[r];
+            }
+        }
+        orientation.push(phi_t_m * integrand.as_ref());
     }
-    let mut mult_all = Mat::<f64>::zeros(k, nf * k);
-    let mut orient_all = Mat::<f64>::zeros(k, nf * k);
-    matmul(
-        mult_all.as_mut(),
-        Accum::Replace,
-        phi_t_m,
-        mult_in.as_ref(),
-        1.0,
-        Par::Seq,
-    );
-    matmul(
-        orient_all.as_mut(),
-        Accum::Replace,
-        phi_t_m,
-        orient_in.as_ref(),
-        1.0,
-        Par::Seq,
-    );
-    let block = |all: &Mat<f64>, f: usize| all.as_ref().subcols(f * k, k).to_owned();
-    let multiplication = (0..nf).map(|f| block(&mult_all, f)).collect();
-    let orientation = (0..nf).map(|f| block(&orient_all, f)).collect();
     Ok(ReducedOperators {
         spectral_descr,
         multiplication,

@@ -24,6 +24,9 @@ pub enum BenchKind {
     Train,
     /// DiffusionNet alone: eval forward and train-mode forward + backward (FAUST_r 080).
     Dnet,
+    /// The axiomatic method's per-pair stages on two prepared shapes (FAUST_r 080 -> 081) at
+    /// each `--levels` subdivision level: medians and peak RSS.
+    Pair,
 }
 
 #[derive(Args)]
@@ -62,6 +65,9 @@ pub struct BenchArgs {
     /// `--weights`, `train` also compares the subsampled loss's gradient with the full one.
     #[arg(long, value_delimiter = ',', default_values_t = vec![2000, 0])]
     sample: Vec<usize>,
+    /// Subdivision levels for `pair` (0: the 5k-vertex meshes, 1: ~20k, 2: ~80k).
+    #[arg(long, value_delimiter = ',', default_values_t = vec![0])]
+    levels: Vec<u32>,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -116,6 +122,13 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             args.repeats,
             &args.sample,
             args.weights.as_deref(),
+        ),
+        BenchKind::Pair => super::bench_pair::run(
+            &args.shared,
+            &params,
+            &args.levels,
+            args.repeats,
+            args.threads,
         ),
         BenchKind::Dnet => super::bench_dnet::run(
             &args.shared,

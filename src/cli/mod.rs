@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod bench_dnet;
 pub mod bench_learned;
+pub mod bench_pair;
 pub mod bench_train;
 pub mod eval;
 pub mod matching;

@@ -6,8 +6,16 @@
 //! then streams through memory and the output of each block is independent of every other block,
 //! so the result does not depend on the thread count.
 //!
-//! Memory: `O(b * n_p)` scores per worker (b is ~1024 queries, less for very large `n_p`), never
-//! an `n_q x n_p` matrix.
+//! The GEMM runs in f32 ([`screen`]): twice the f64 throughput and half the score block, which
+//! is sized to stay in cache. A rigorous bound on the f32 rounding error turns each query's f32
+//! scores into a short candidate list that is rescored exactly in f64, so the winner is the f64
+//! one, not an f32 approximation. Inputs outside the screened range (non-finite, huge) take the
+//! f64 GEMM path below.
+//!
+//! Memory: `O(b * n_p)` scores per worker (b is ~1024 queries for f64, ~50 for the f32 screen,
+//! less for very large `n_p`), never an `n_q x n_p` matrix.
+
+mod screen;
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par};
@@ -34,18 +42,22 @@ pub enum KnnError {
 /// For each query (row of `queries: [n_q, d]`), the index of the closest row of
 /// `points: [n_p, d]` in Euclidean distance. Returns `[n_q]`.
 ///
-/// Ties (bit-identical scores, e.g. duplicate points) go to the lowest point index. Rows with
-/// NaN scores never win (a query whose every score is NaN gets index 0). `par` parallelizes over
-/// query blocks; the result is identical for every `par`.
-///
-/// The scores `2 q.p - |p|^2` come from a GEMM, so two points whose distances to the query agree
-/// to ~1e-15 relative of `|p|^2` may be ordered either way; that is the price of BLAS-3 speed.
+/// The winner is the point with the smallest squared distance `sum_j (q_j - p_j)^2` evaluated
+/// in f64 among the candidates of the f32 screen (which provably contain the exact nearest
+/// point); ties (bit-identical distances, e.g. duplicate points) go to the lowest point index.
+/// Inputs with non-finite or huge (> 1e15) entries are searched by an f64 GEMM instead, where
+/// rows with NaN scores never win (a query whose every score is NaN gets index 0) and points whose
+/// distances agree to ~1e-15 relative of `|p|^2` may be ordered either way. `par` parallelizes
+/// over query blocks and does not change the result.
 pub fn nearest_neighbors(
     queries: MatRef<'_, f64>,
     points: MatRef<'_, f64>,
     par: Par,
 ) -> Result<Vec<u32>, KnnError> {
     check(queries, points)?;
+    if let Some(found) = screen::search(queries, points, screen::Score::Euclidean, par) {
+        return Ok(found);
+    }
     let bias: Vec<f64> = (0..points.nrows())
         .map(|i| squared_norm(points, i))
         .collect();
@@ -86,6 +98,9 @@ pub fn max_inner_product(
     par: Par,
 ) -> Result<Vec<u32>, KnnError> {
     check(queries, points)?;
+    if let Some(found) = screen::search(queries, points, screen::Score::InnerProduct, par) {
+        return Ok(found);
+    }
     let bias = vec![0.0; points.nrows()];
     Ok(argmax_scores(queries, points, 1.0, &bias, par))
 }
@@ -112,11 +127,15 @@ fn squared_norm(m: MatRef<'_, f64>, i: usize) -> f64 {
     (0..m.ncols()).map(|j| m[(i, j)] * m[(i, j)]).sum()
 }
 
-/// Queries per block: at most [`QUERY_BLOCK`] and at most [`MAX_BLOCK_ENTRIES`] / n_p, and, when
+/// Queries per block: at most [`QUERY_BLOCK`] and at most `max_entries / n_p`, and, when
 /// running in parallel, small enough that every thread gets a block (5000 queries on 2 threads
 /// give 6 blocks of 834 rather than 5 of 1024, which would leave one thread idle for a block).
 fn block_size(n_q: usize, n_p: usize, threads: usize) -> usize {
-    let cap = (MAX_BLOCK_ENTRIES / n_p.max(1)).clamp(16, QUERY_BLOCK);
+    block_size_within(n_q, n_p, threads, MAX_BLOCK_ENTRIES)
+}
+
+fn block_size_within(n_q: usize, n_p: usize, threads: usize, max_entries: usize) -> usize {
+    let cap = (max_entries / n_p.max(1)).clamp(16, QUERY_BLOCK);
     let mut n_blocks = n_q.div_ceil(cap);
     if threads > 1 {
         n_blocks = n_blocks.max(threads).div_ceil(threads) * threads;
@@ -124,7 +143,8 @@ fn block_size(n_q: usize, n_p: usize, threads: usize) -> usize {
     n_q.div_ceil(n_blocks.max(1)).max(1)
 }
 
-/// `out[q] = argmax_p (scale * <queries[q], points[p]> - bias[p])`, blocked over queries.
+/// `out[q] = argmax_p (scale * <queries[q], points[p]> - bias[p])`, blocked over queries, in f64
+/// (the path for inputs the f32 screen does not take).
 fn argmax_scores(
     queries: MatRef<'_, f64>,
     points: MatRef<'_, f64>,

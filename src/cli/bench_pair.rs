@@ -1,0 +1,90 @@
+//! `pdcmatch bench pair`: the axiomatic method's per-pair work (oriented fmap, ZoomOut, PDC
+//! refinement) on two prepared shapes, medians per stage, at several resolutions (each
+//! midpoint subdivision multiplies the vertex count by about 4), with the peak RSS growth.
+//! Preparation is done once per resolution and not counted: the figure is the pair.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::Context;
+use pdcmatch::CancelFlag;
+use pdcmatch::axiomatic::{AxiomaticMatcher, AxiomaticParams};
+use pdcmatch::mesh::{ReadInfo, ReadLimits, read_mesh};
+use pdcmatch::pipeline::Matcher;
+use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_mesh};
+use pdcmatch::shapes;
+
+use super::bench::peak_rss_mib;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+fn prepare(path: &Path, subdivide: u32, params: &PrepareParams) -> anyhow::Result<PreparedShape> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let (mut mesh, _) = read_mesh(&bytes, path.to_str(), &ReadLimits::default())?;
+    for _ in 0..subdivide {
+        mesh = shapes::subdivide_midpoint(&mesh);
+    }
+    Ok(prepare_mesh(
+        mesh,
+        &ReadInfo::default(),
+        params,
+        &CancelFlag::new(),
+    )?)
+}
+
+/// Runs the bench: FAUST_r 080 -> 081 at each level of `subdivisions`, `repeats` pairs each
+/// (at least 1; levels above 0 run once), `threads` for the pair kernels (0 = all cores).
+pub fn run(
+    shared: &Path,
+    params: &PrepareParams,
+    subdivisions: &[u32],
+    repeats: usize,
+    threads: usize,
+) -> anyhow::Result<()> {
+    let source_path = shared.join("data/FAUST_r/off/tr_reg_080.off");
+    let target_path = shared.join("data/FAUST_r/off/tr_reg_081.off");
+    let matcher = AxiomaticMatcher::new(AxiomaticParams {
+        threads,
+        ..AxiomaticParams::default()
+    });
+    println!(
+        "axiomatic pair FAUST_r tr_reg_080 -> tr_reg_081, {threads} thread(s) (0 = all), medians in ms (preparation excluded)"
+    );
+    for &level in subdivisions {
+        let source = prepare(&source_path, level, params)?;
+        let target = prepare(&target_path, level, params)?;
+        let rss_before = peak_rss_mib().unwrap_or(f64::NAN);
+        let runs = if level == 0 { repeats.max(1) } else { 1 };
+        let mut stages: Vec<(String, Vec<f64>)> = Vec::new();
+        let mut totals = Vec::with_capacity(runs);
+        for _ in 0..runs {
+            let t = Instant::now();
+            let result = matcher.match_shapes(&source, &target, &CancelFlag::new())?;
+            totals.push(t.elapsed().as_secs_f64() * 1e3);
+            for (stage, ms) in &result.timings.0 {
+                match stages.iter_mut().find(|(s, _)| s == stage) {
+                    Some((_, v)) => v.push(*ms),
+                    None => stages.push((stage.clone(), vec![*ms])),
+                }
+            }
+        }
+        let per_stage: Vec<String> = stages
+            .into_iter()
+            .map(|(s, v)| format!("{s} {:.1}", median(v)))
+            .collect();
+        println!(
+            "{} -> {} vertices: pair {:.1} ms ({} run(s)); {}; peak RSS {:.0} MiB ({:.0} MiB before the pair)",
+            source.mesh.n_vertices(),
+            target.mesh.n_vertices(),
+            median(totals),
+            runs,
+            per_stage.join(", "),
+            peak_rss_mib().unwrap_or(f64::NAN),
+            rss_before,
+        );
+    }
+    Ok(())
+}
