@@ -1,10 +1,13 @@
 //! Per-shape preparation: bytes -> validated, normalized mesh -> operators, eigenbasis,
 //! gradient operators and WKS. One code path for the CLI, evaluation, training and the server.
 
+use std::sync::{Arc, OnceLock};
+
 use faer::Mat;
 use faer::sparse::SparseColMat;
 use thiserror::Error;
 
+use crate::axiomatic::fmap_energy::ReducedOperators;
 use crate::cancel::CancelFlag;
 use crate::mesh::{
     MeshError, MeshReport, Normalization, ReadInfo, ReadLimits, TriMesh, read_mesh, try_normalize,
@@ -70,6 +73,9 @@ pub struct PreparedShape {
     /// WKS descriptors `[n, n_energies]` from the first `k_descriptor` eigenpairs.
     pub wks: Mat<f64>,
     pub timings: Timings,
+    /// The axiomatic method's per-shape oriented-fmap operators, computed on first use and
+    /// kept with the shape (a cached template pays for them once, not once per pair).
+    pub axiomatic_operators: OnceLock<Arc<ReducedOperators>>,
 }
 
 impl PreparedShape {
@@ -150,5 +156,6 @@ pub fn prepare_mesh_with_basis(
         gradients,
         wks,
         timings,
+        axiomatic_operators: OnceLock::new(),
     })
 }

@@ -110,3 +110,45 @@ fn axiomatic_tracks_a_bent_shuffled_copy_within_an_edge_length() {
     let (mean, _) = run(0.6);
     assert!(mean < 0.03, "mean geodesic error {mean}");
 }
+
+#[test]
+fn oriented_fmap_operators_are_memoized_per_shape_and_parameters() {
+    use pdcmatch::axiomatic::fmap_energy::{
+        OrientedFmapParams, reduced_operators, shape_operators,
+    };
+    use std::sync::Arc;
+    let mut params = PrepareParams::default();
+    params.eigen.k = 40;
+    let shape = prepare_mesh(
+        asymmetric(),
+        &ReadInfo::default(),
+        &params,
+        &CancelFlag::new(),
+    )
+    .unwrap();
+    let fmap = OrientedFmapParams::default();
+    let first = shape_operators(&shape, &fmap).unwrap();
+    let again = shape_operators(&shape, &fmap).unwrap();
+    assert!(
+        Arc::ptr_eq(&first, &again),
+        "the second call reuses the first result"
+    );
+    // The memo holds exactly what a fresh build gives.
+    let fresh = reduced_operators(&shape, &fmap).unwrap();
+    assert_eq!(first.spectral_descr, fresh.spectral_descr);
+    assert_eq!(first.multiplication, fresh.multiplication);
+    assert_eq!(first.orientation, fresh.orientation);
+    // Other parameters are computed for themselves and do not replace the memo.
+    let other = OrientedFmapParams {
+        k: 20,
+        descriptor_stride: 8,
+        ..fmap.clone()
+    };
+    let built = shape_operators(&shape, &other).unwrap();
+    assert_eq!((built.k, built.descriptor_stride), (20, 8));
+    assert_eq!(built.multiplication[0].nrows(), 20);
+    assert!(Arc::ptr_eq(
+        &shape_operators(&shape, &fmap).unwrap(),
+        &first
+    ));
+}

@@ -60,7 +60,11 @@ impl Default for OrientedFmapParams {
 
 /// Per-shape reduced operators for [`oriented_fmap`]: `[k, p]` spectral descriptors and, per
 /// descriptor, the `[k, k]` multiplication and orientation operators.
+#[derive(Debug)]
 pub struct ReducedOperators {
+    /// The basis size and descriptor stride they were built with.
+    pub k: usize,
+    pub descriptor_stride: usize,
     pub spectral_descr: Mat<f64>,
     pub multiplication: Vec<Mat<f64>>,
     pub orientation: Vec<Mat<f64>>,
@@ -83,6 +87,26 @@ fn csr_times(g: &faer::sparse::SparseRowMat<usize, f64>, x: MatRef<'_, f64>) -> 
         }
     }
     y
+}
+
+/// The reduced operators of `shape` for `params`: the ones memoized in the shape when they were
+/// built with the same basis size and stride, else built now (and memoized if none were).
+pub fn shape_operators(
+    shape: &PreparedShape,
+    params: &OrientedFmapParams,
+) -> Result<std::sync::Arc<ReducedOperators>, MatchError> {
+    let k = params.k.min(shape.basis.k());
+    let stride = params.descriptor_stride.max(1);
+    if let Some(ops) = shape.axiomatic_operators.get()
+        && ops.k == k
+        && ops.descriptor_stride == stride
+    {
+        return Ok(ops.clone());
+    }
+    let ops = std::sync::Arc::new(reduced_operators(shape, params)?);
+    // Another thread may have set it meanwhile: either value is the same computation.
+    let _ = shape.axiomatic_operators.set(ops.clone());
+    Ok(ops)
 }
 
 /// Builds the reduced operators of `shape` for the first `k` eigenpairs.
@@ -145,6 +169,8 @@ pub fn reduced_operators(
         orientation.push(phi_t_m * integrand.as_ref());
     }
     Ok(ReducedOperators {
+        k,
+        descriptor_stride: stride,
         spectral_descr,
         multiplication,
         orientation,

@@ -16,7 +16,7 @@ use crate::pipeline::{MatchError, MatchResult, Matcher};
 use crate::prepare::PreparedShape;
 use crate::spectral::eigen::par_for;
 use crate::timing::Timings;
-use fmap_energy::{OrientedFmapParams, oriented_fmap, reduced_operators};
+use fmap_energy::{OrientedFmapParams, oriented_fmap, shape_operators};
 
 /// Parameters of [`AxiomaticMatcher`].
 #[derive(Clone, Debug)]
@@ -83,8 +83,8 @@ impl Matcher for AxiomaticMatcher {
         // 1. Oriented fmap at small k, pulling target functions back to the source.
         let (ops_s, ops_t) = timings.time("fmap_operators", || {
             Ok::<_, MatchError>((
-                reduced_operators(source, &p.fmap)?,
-                reduced_operators(target, &p.fmap)?,
+                shape_operators(source, &p.fmap)?,
+                shape_operators(target, &p.fmap)?,
             ))
         })?;
         let fmap0 = timings.time("fmap_solve", || {

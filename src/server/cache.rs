@@ -88,6 +88,12 @@ pub fn shape_bytes(s: &PreparedShape) -> u64 {
     }
     if let Some(g) = &s.gradients {
         bytes += (g.grad_x.compute_nnz() + g.grad_y.compute_nnz()) as u64 * 16;
+        // The axiomatic method's operators memoized in the shape on first use (after the
+        // cache weighed it), at the default parameters.
+        let fmap = crate::axiomatic::fmap_energy::OrientedFmapParams::default();
+        let k = fmap.k.min(s.basis.k());
+        let nf = s.wks.ncols().div_ceil(fmap.descriptor_stride.max(1));
+        bytes += mat(k, k) * 2 * nf as u64 + mat(k, nf);
     }
     bytes
 }
