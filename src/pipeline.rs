@@ -80,8 +80,8 @@ pub trait Matcher: Send + Sync {
 pub enum Method {
     /// Weight-free: WKS, oriented functional map, ZoomOut, PDC refinement.
     Axiomatic,
-    /// DiffusionNet features (the embedded model, or `--weights`) -> the reference's inference
-    /// path -> PDC refinement (the default).
+    /// The default: DiffusionNet features (the embedded model, or `--weights`) -> the
+    /// reference's inference path -> PDC confidences (refinement with `--refine`).
     #[default]
     Learned,
 }
@@ -96,25 +96,29 @@ pub enum MatcherError {
 }
 
 /// The matcher for `method` (`weights`: the checkpoint of a learned method, the embedded model
-/// when `None`, and rejected for the weight-free one; `refine`: run the PDC refinement;
-/// `threads`: per-pair kernels).
+/// when `None`, and rejected for the weight-free one; `refine`: run the PDC refinement, `None`
+/// for the method's default (on for `axiomatic`, off for `learned`); `threads`: per-pair
+/// kernels).
 pub fn matcher_for(
     method: Method,
     weights: Option<&Path>,
-    refine: bool,
+    refine: Option<bool>,
     threads: usize,
 ) -> Result<Box<dyn Matcher>, MatcherError> {
     match (method, weights) {
-        (Method::Axiomatic, None) => Ok(Box::new(axiomatic(refine, threads))),
+        (Method::Axiomatic, None) => Ok(Box::new(axiomatic(
+            refine.unwrap_or(crate::axiomatic::AxiomaticParams::default().refine),
+            threads,
+        ))),
         (Method::Axiomatic, Some(w)) => {
             Err(MatcherError::UnexpectedWeights(w.display().to_string()))
         }
         (Method::Learned, weights) => {
             let mut params = crate::learned::LearnedParams {
-                refine,
                 threads,
                 ..Default::default()
             };
+            params.refine = refine.unwrap_or(params.refine);
             params.refine_params.em.threads = threads;
             let matcher = match weights {
                 Some(w) => crate::learned::LearnedMatcher::from_safetensors(w, params)?,

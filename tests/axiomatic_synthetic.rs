@@ -59,7 +59,7 @@ fn run(bend: f64) -> (f64, f64) {
     let cancel = CancelFlag::new();
     let src = prepare_mesh(source, &ReadInfo::default(), &params, &cancel).unwrap();
     let tgt = prepare_mesh(target, &ReadInfo::default(), &params, &cancel).unwrap();
-    let result = matcher_for(Method::Axiomatic, None, true, 1)
+    let result = matcher_for(Method::Axiomatic, None, Some(true), 1)
         .unwrap()
         .match_shapes(&src, &tgt, &cancel)
         .unwrap();

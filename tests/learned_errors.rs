@@ -45,21 +45,21 @@ fn sphere(k: usize, gradients: bool) -> PreparedShape {
 
 #[test]
 fn learned_without_weights_is_the_embedded_model_and_axiomatic_rejects_weights() {
-    let embedded = matcher_for(Method::Learned, None, true, 1).expect("embedded model");
+    let embedded = matcher_for(Method::Learned, None, None, 1).expect("embedded model");
     assert_eq!(embedded.name(), "learned");
     assert_eq!(Method::default(), Method::Learned);
     assert!(matches!(
-        matcher_for(Method::Axiomatic, Some(Path::new("w.safetensors")), true, 1),
+        matcher_for(Method::Axiomatic, Some(Path::new("w.safetensors")), None, 1),
         Err(MatcherError::UnexpectedWeights(_))
     ));
-    assert!(matcher_for(Method::Axiomatic, None, true, 1).is_ok());
+    assert!(matcher_for(Method::Axiomatic, None, None, 1).is_ok());
 }
 
 #[test]
 fn missing_and_malformed_weights_are_typed_errors() {
     let missing = temp("does-not-exist.safetensors");
     assert!(matches!(
-        matcher_for(Method::Learned, Some(&missing), false, 1),
+        matcher_for(Method::Learned, Some(&missing), Some(false), 1),
         Err(MatcherError::Learned(LearnedError::Io { .. }))
     ));
     let garbage = temp("garbage.safetensors");
@@ -196,7 +196,7 @@ fn random_network_matches_both_branches_and_bad_inputs_are_typed() {
 #[test]
 fn a_server_computing_fewer_eigenpairs_than_the_network_needs_refuses_to_start() {
     let m: std::sync::Arc<dyn Matcher> =
-        std::sync::Arc::from(matcher_for(Method::Learned, None, true, 1).expect("embedded"));
+        std::sync::Arc::from(matcher_for(Method::Learned, None, None, 1).expect("embedded"));
     assert_eq!(m.min_eigenpairs(), 128);
     let small = pdcmatch::server::ServerConfig {
         k: 80,

@@ -204,7 +204,7 @@ fn faust_r_subset_matches_reference_run() {
     let matcher = pdcmatch::pipeline::matcher_for(
         pdcmatch::pipeline::Method::Learned,
         Some(&weights(&shared)),
-        false,
+        Some(false),
         0,
     )
     .expect("matcher");

@@ -38,9 +38,12 @@ pub struct EvalArgs {
     /// Evaluate only the first N pairs of the (X outer, Y inner) ordered pair list.
     #[arg(long)]
     limit: Option<usize>,
-    /// Skip the PDC refinement.
-    #[arg(long)]
+    /// Skip the PDC refinement. Default: on for `axiomatic`, off for `learned`.
+    #[arg(long, conflicts_with = "refine")]
     no_refine: bool,
+    /// Run the PDC refinement (the default for `axiomatic` only).
+    #[arg(long)]
+    refine: bool,
     #[arg(long, default_value_t = 200)]
     k: usize,
     #[arg(long, default_value_t = 0, env = "PDCMATCH_THREADS")]
@@ -103,7 +106,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let matcher = matcher_for(
         args.method,
         args.weights.as_deref(),
-        !args.no_refine,
+        super::refine_flag(args.refine, args.no_refine),
         args.threads,
     )?;
     let cache = DistanceCache::new(Some(args.cache_dir.clone()));

@@ -29,9 +29,13 @@ pub struct MatchArgs {
     /// Eigenpairs per shape.
     #[arg(long, default_value_t = 200, env = "PDCMATCH_K")]
     k: usize,
-    /// Skip the PDC refinement (confidences still come from one EM on the map).
-    #[arg(long)]
+    /// Skip the PDC refinement (confidences still come from one EM on the map). Default: on
+    /// for `axiomatic`, off for `learned`.
+    #[arg(long, conflicts_with = "refine")]
     no_refine: bool,
+    /// Run the PDC refinement (the default for `axiomatic` only).
+    #[arg(long)]
+    refine: bool,
     /// Threads for the numerical kernels (0 = all cores).
     #[arg(long, default_value_t = 0, env = "PDCMATCH_THREADS")]
     threads: usize,
@@ -64,7 +68,7 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
     let matcher = matcher_for(
         args.method,
         args.weights.as_deref(),
-        !args.no_refine,
+        super::refine_flag(args.refine, args.no_refine),
         args.threads,
     )?;
     let result = matcher
