@@ -13,14 +13,11 @@ use pdcmatch::CancelFlag;
 use pdcmatch::features::{DiffusionNet, DiffusionNetConfig, InputKind, ShapeInputs};
 use pdcmatch::prepare::{PrepareParams, prepare_bytes};
 
+use super::bench::median;
+
 /// Reference forward (official PyTorch, 2 threads, this machine), used if the results file is
 /// missing.
 const REFERENCE_FORWARD_MS: f64 = 124.0;
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
-}
 
 fn reference_forward_ms(shared: &Path) -> Option<f64> {
     let text = std::fs::read_to_string(shared.join("reference/reference-results.json")).ok()?;

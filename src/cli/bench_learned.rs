@@ -15,14 +15,7 @@ use pdcmatch::learned::{LearnedMatcher, LearnedParams};
 use pdcmatch::pipeline::Matcher;
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_bytes};
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    if v.is_empty() {
-        f64::NAN
-    } else {
-        v[v.len() / 2]
-    }
-}
+use super::bench::median;
 
 fn prepare(path: &Path, params: &PrepareParams) -> anyhow::Result<PreparedShape> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;

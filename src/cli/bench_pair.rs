@@ -14,12 +14,7 @@ use pdcmatch::pipeline::Matcher;
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_mesh};
 use pdcmatch::shapes;
 
-use super::bench::peak_rss_mib;
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
-}
+use super::bench::{median, peak_rss_mib};
 
 fn prepare(path: &Path, subdivide: u32, params: &PrepareParams) -> anyhow::Result<PreparedShape> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;

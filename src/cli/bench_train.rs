@@ -11,10 +11,7 @@ use pdcmatch::prepare::PrepareParams;
 use pdcmatch::train::data::{LoadedShape, TrainData, prepare_cached};
 use pdcmatch::train::{TrainConfig, TrainShape, Trainer};
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
-}
+use super::bench::median;
 
 pub fn run(
     shared: &Path,

@@ -12,7 +12,7 @@
 //! one, not an f32 approximation. Inputs outside the screened range (non-finite, huge) take the
 //! f64 GEMM path below.
 //!
-//! Memory: `O(b * n_p)` scores per worker (b is ~1024 queries for f64, ~50 for the f32 screen,
+//! Memory: `O(b * n_p)` scores per worker (b is ~1024 queries for f64, ~200 for the f32 screen,
 //! less for very large `n_p`), never an `n_q x n_p` matrix.
 
 mod screen;
