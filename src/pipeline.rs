@@ -129,6 +129,46 @@ pub fn matcher_for(
     }
 }
 
+/// The learned method with per-pair test-time adaptation ([`crate::learned::adapt`]):
+/// `weights` as in [`matcher_for`] (the embedded model when `None`), `refine` and `threads`
+/// likewise.
+pub fn adapted_matcher_for(
+    weights: Option<&Path>,
+    refine: Option<bool>,
+    threads: usize,
+    adapt: crate::learned::AdaptParams,
+) -> Result<Box<dyn Matcher>, MatcherError> {
+    use crate::learned::embedded::{MODEL_BYTES, MODEL_NAME, ORIGIN, model_id};
+    let mut params = crate::learned::LearnedParams {
+        threads,
+        ..Default::default()
+    };
+    params.refine = refine.unwrap_or(params.refine);
+    params.refine_params.em.threads = threads;
+    let (bytes, origin, model): (std::sync::Arc<[u8]>, String, String) = match weights {
+        Some(w) => {
+            let bytes = std::fs::read(w).map_err(|e| crate::learned::LearnedError::Io {
+                path: w.display().to_string(),
+                message: e.to_string(),
+            })?;
+            let stem = w
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "weights".into());
+            let model = model_id(&stem, &bytes);
+            (bytes.into(), w.display().to_string(), model)
+        }
+        None => (
+            MODEL_BYTES.into(),
+            ORIGIN.to_string(),
+            model_id(MODEL_NAME, MODEL_BYTES),
+        ),
+    };
+    Ok(Box::new(crate::learned::AdaptedMatcher::new(
+        bytes, &origin, &model, params, adapt,
+    )?))
+}
+
 fn axiomatic(refine: bool, threads: usize) -> crate::axiomatic::AxiomaticMatcher {
     let mut params = crate::axiomatic::AxiomaticParams {
         refine,

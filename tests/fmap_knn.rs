@@ -2,7 +2,8 @@
 
 use faer::{Mat, MatRef, Par};
 use pdcmatch::knn::{
-    KnnError, max_inner_product, nearest_neighbors, nearest_neighbors_with_distance,
+    KnnError, max_inner_product, nearest_neighbors, nearest_neighbors_spatial,
+    nearest_neighbors_with_distance,
 };
 
 /// SplitMix64: a seeded, dependency-free generator for test data.
@@ -215,4 +216,76 @@ fn non_finite_and_huge_inputs_take_the_f64_path() {
     with_nan[(3, 2)] = f64::NAN;
     let got = nearest_neighbors(q.as_ref(), with_nan.as_ref(), Par::Seq).unwrap();
     assert!(got.iter().all(|&i| i != 3), "a NaN point never wins");
+}
+
+/// A joint space as the refinement builds it: a sharp spatial block (3 columns) followed by a
+/// `d`-column block of comparable scale, with queries near (noisy copies of) their points.
+fn joint(rng: &mut Rng, n: usize, d: usize, noise: f64) -> (Mat<f64>, Mat<f64>) {
+    let points = random(rng, n, 3 + d);
+    let queries = Mat::from_fn(n, 3 + d, |i, c| points[(i, c)] + noise * rng.uniform());
+    (queries, points)
+}
+
+#[test]
+fn spatial_pruned_search_is_exact() {
+    let mut rng = Rng(7);
+    for (n, d, noise) in [
+        (1500, 60, 0.05),
+        (1200, 8, 0.5),
+        (900, 0, 0.1),
+        (800, 30, 2.0),
+    ] {
+        let (q, p) = joint(&mut rng, n, d, noise);
+        let want = naive(q.as_ref(), p.as_ref());
+        // No seed, good seeds (the identity), bad seeds (random), out-of-range seeds.
+        let good: Vec<u32> = (0..n as u32).collect();
+        let bad: Vec<u32> = (0..n).map(|_| rng.below(n) as u32).collect();
+        let out_of_range = vec![u32::MAX; n];
+        for seeds in [None, Some(&good), Some(&bad), Some(&out_of_range)] {
+            let got =
+                nearest_neighbors_spatial(q.as_ref(), p.as_ref(), seeds.map(|s| &s[..]), Par::Seq)
+                    .unwrap();
+            assert_eq!(got, want, "n {n}, d {d}, noise {noise}");
+        }
+        let par =
+            nearest_neighbors_spatial(q.as_ref(), p.as_ref(), Some(&bad), Par::rayon(2)).unwrap();
+        assert_eq!(par, want);
+        // Same indices as the GEMM search, which the refinement used before.
+        assert_eq!(
+            nearest_neighbors(q.as_ref(), p.as_ref(), Par::Seq).unwrap(),
+            want
+        );
+    }
+}
+
+#[test]
+fn spatial_pruned_search_ties_and_errors() {
+    // Duplicated points: the lowest index wins whatever the seed says.
+    let mut rng = Rng(11);
+    let base = random(&mut rng, 300, 6);
+    let p = Mat::from_fn(600, 6, |i, c| base[(i % 300, c)]);
+    let q = Mat::from_fn(300, 6, |i, c| base[(i, c)]);
+    let seeds: Vec<u32> = (300..600).collect();
+    let got = nearest_neighbors_spatial(q.as_ref(), p.as_ref(), Some(&seeds), Par::Seq).unwrap();
+    assert_eq!(got, (0..300).collect::<Vec<u32>>());
+    // Fewer than three coordinates, mismatched dimensions or seed count: typed errors.
+    let flat = Mat::<f64>::zeros(4, 2);
+    assert!(nearest_neighbors_spatial(flat.as_ref(), flat.as_ref(), None, Par::Seq).is_err());
+    assert!(matches!(
+        nearest_neighbors_spatial(q.as_ref(), base.as_ref().subcols(0, 5), None, Par::Seq),
+        Err(KnnError::DimensionMismatch { .. })
+    ));
+    assert!(
+        nearest_neighbors_spatial(q.as_ref(), p.as_ref(), Some(&seeds[..5]), Par::Seq).is_err()
+    );
+    // NaN seeds' distances and NaN points never win.
+    let mut with_nan = p.clone();
+    for c in 0..6 {
+        with_nan[(0, c)] = f64::NAN;
+    }
+    let got =
+        nearest_neighbors_spatial(q.as_ref(), with_nan.as_ref(), Some(&vec![0; 300]), Par::Seq)
+            .unwrap();
+    assert_eq!(got[0], 300);
+    assert_eq!(&got[1..], &(1..300).collect::<Vec<u32>>()[..]);
 }

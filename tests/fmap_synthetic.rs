@@ -201,6 +201,7 @@ fn zoomout_repairs_a_noisy_truncated_fmap() {
         both_directions: true,
         par: Par::rayon(2),
         subsample: None,
+        project_at_full: true,
     };
     let out = zoomout(noisy.as_ref(), &p.bs, &p.bt, &params, &CancelFlag::new()).unwrap();
     let gt = &p.gt_source_from_target;
@@ -264,6 +265,33 @@ fn zoomout_repairs_a_noisy_truncated_fmap() {
         100.0 * x2
     );
     assert!(e2 < 0.25 * e0 && x2 >= 0.95, "subsampled: {e2}, {x2}");
+    // Without the full-resolution projection: one full-resolution search, from the sampled
+    // least-squares fmap, which must still repair the noisy start.
+    let direct = zoomout(
+        noisy.as_ref(),
+        &p.bs,
+        &p.bt,
+        &ZoomOutParams {
+            subsample: Some(400),
+            project_at_full: false,
+            ..params
+        },
+        &CancelFlag::new(),
+    )
+    .unwrap();
+    let (e3, x3) = (
+        mean_error(&p.source, &direct.source_from_target, gt),
+        exact_fraction(&direct.source_from_target, gt),
+    );
+    eprintln!(
+        "ZoomOut subsample 400, no projection: mean error {e3:.5}, exact {:.1}%",
+        100.0 * x3
+    );
+    assert!(
+        e3 < 0.25 * e0 && x3 >= 0.9,
+        "subsampled, no projection: {e3}, {x3}"
+    );
+    assert_ne!(direct.fmap_target_from_source, fast.fmap_target_from_source);
     assert!(matches!(
         zoomout(
             noisy.as_ref(),

@@ -111,6 +111,7 @@ fn timings_at_5k() {
             both_directions: false,
             par,
             subsample: None,
+            project_at_full: true,
         };
         let c20 = cxy.as_ref().submatrix(0, 0, 20, 20);
         let z = zoomout(c20, &bx, &by, &zp, &CancelFlag::new()).unwrap();

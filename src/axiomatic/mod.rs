@@ -27,6 +27,10 @@ pub struct AxiomaticParams {
     pub zoomout_step: usize,
     /// Intermediate ZoomOut steps on this many sampled vertices per shape (None: all).
     pub zoomout_subsample: Option<usize>,
+    /// ZoomOut's extra full-resolution projection after the sampled steps (see
+    /// [`ZoomOutParams::project_at_full`]). Off: on the first 40 FAUST_r test pairs it cost one
+    /// full-resolution search per pair and did not help (error x100 3.362 with, 3.266 without).
+    pub zoomout_project_at_full: bool,
     /// PDC refinement (and confidences). With `refine = false` the confidences still come from
     /// one EM on the ZoomOut map.
     pub refine: bool,
@@ -42,6 +46,7 @@ impl Default for AxiomaticParams {
             zoomout_k_end: 120,
             zoomout_step: 5,
             zoomout_subsample: Some(1000),
+            zoomout_project_at_full: false,
             refine: true,
             refine_params: RefineParams::default(),
             threads: 1,
@@ -114,6 +119,7 @@ impl Matcher for AxiomaticMatcher {
                     both_directions: false,
                     par,
                     subsample: p.zoomout_subsample,
+                    project_at_full: p.zoomout_project_at_full,
                 },
                 cancel,
             )

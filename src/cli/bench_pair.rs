@@ -8,9 +8,8 @@ use std::time::Instant;
 
 use anyhow::Context;
 use pdcmatch::CancelFlag;
-use pdcmatch::axiomatic::{AxiomaticMatcher, AxiomaticParams};
 use pdcmatch::mesh::{ReadInfo, ReadLimits, read_mesh};
-use pdcmatch::pipeline::Matcher;
+use pdcmatch::pipeline::{Method, matcher_for};
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_mesh};
 use pdcmatch::shapes;
 
@@ -41,10 +40,8 @@ pub fn run(
 ) -> anyhow::Result<()> {
     let source_path = shared.join("data/FAUST_r/off/tr_reg_080.off");
     let target_path = shared.join("data/FAUST_r/off/tr_reg_081.off");
-    let matcher = AxiomaticMatcher::new(AxiomaticParams {
-        threads,
-        ..AxiomaticParams::default()
-    });
+    // The same construction as `match`, `eval` and the server (EM threads included).
+    let matcher = matcher_for(Method::Axiomatic, None, None, threads)?;
     println!(
         "axiomatic pair FAUST_r tr_reg_080 -> tr_reg_081, {threads} thread(s) (0 = all), medians in ms (preparation excluded)"
     );

@@ -10,7 +10,7 @@ use pdcmatch::eval::dataset::{BenchmarkSet, Split};
 use pdcmatch::eval::geodesic_error::DistanceCache;
 use pdcmatch::eval::plot::write_pck_plot;
 use pdcmatch::eval::report::run_evaluation;
-use pdcmatch::pipeline::{Method, matcher_for};
+use pdcmatch::pipeline::Method;
 use pdcmatch::prepare::PrepareParams;
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -44,6 +44,11 @@ pub struct EvalArgs {
     /// Run the PDC refinement (the default for `axiomatic` only).
     #[arg(long)]
     refine: bool,
+    /// Test-time adaptation (`learned` only): N Adam steps of the unsupervised losses on each
+    /// pair before matching it, from the shipped weights every time (the paper's FAUST_a and
+    /// SCAPE_a setting: 12). About 2 s per step for two 5k-vertex shapes on 2 cores.
+    #[arg(long, default_value_t = 0)]
+    adapt: usize,
     #[arg(long, default_value_t = 200)]
     k: usize,
     #[arg(long, default_value_t = 0, env = "PDCMATCH_THREADS")]
@@ -103,11 +108,12 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let mut params = PrepareParams::default();
     params.eigen.k = args.k;
     params.eigen.threads = args.threads;
-    let matcher = matcher_for(
+    let matcher = super::build_matcher(
         args.method,
         args.weights.as_deref(),
         super::refine_flag(args.refine, args.no_refine),
         args.threads,
+        args.adapt,
     )?;
     let cache = DistanceCache::new(Some(args.cache_dir.clone()));
     let progress = std::io::stderr().is_terminal();

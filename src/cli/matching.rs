@@ -7,7 +7,7 @@ use clap::{Args, ValueEnum};
 use faer::Mat;
 use pdcmatch::CancelFlag;
 use pdcmatch::mesh::{PlyEncoding, TriMesh, write::write_ply};
-use pdcmatch::pipeline::{MatchResult, Method, matcher_for};
+use pdcmatch::pipeline::{MatchResult, Method};
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_bytes};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -36,6 +36,11 @@ pub struct MatchArgs {
     /// Run the PDC refinement (the default for `axiomatic` only).
     #[arg(long)]
     refine: bool,
+    /// Test-time adaptation (`learned` only): N Adam steps of the unsupervised losses on each
+    /// pair before matching it, from the shipped weights every time (the paper's FAUST_a and
+    /// SCAPE_a setting: 12). About 2 s per step for two 5k-vertex shapes on 2 cores.
+    #[arg(long, default_value_t = 0)]
+    adapt: usize,
     /// Threads for the numerical kernels (0 = all cores).
     #[arg(long, default_value_t = 0, env = "PDCMATCH_THREADS")]
     threads: usize,
@@ -65,11 +70,12 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
     params.eigen.threads = args.threads;
     let source = prepare(&args.source, &params)?;
     let target = prepare(&args.target, &params)?;
-    let matcher = matcher_for(
+    let matcher = super::build_matcher(
         args.method,
         args.weights.as_deref(),
         super::refine_flag(args.refine, args.no_refine),
         args.threads,
+        args.adapt,
     )?;
     let result = matcher
         .match_shapes(&source, &target, &CancelFlag::new())

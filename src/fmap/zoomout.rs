@@ -29,6 +29,11 @@ pub struct ZoomOutParams {
     /// `(m / n)^2` of a full one. `m` must be at least `k_end`; `None` (or `m >= n`) is exact
     /// full-resolution ZoomOut.
     pub subsample: Option<usize>,
+    /// With `subsample`: before the final point map, one full-resolution "map -> fmap"
+    /// projection at `k_end` (one more full-resolution search; it denoises the sampled
+    /// least-squares fmap's high frequencies). `false` takes the final map straight from the
+    /// sampled fmap: one full-resolution search in all. Ignored without `subsample`.
+    pub project_at_full: bool,
 }
 
 impl Default for ZoomOutParams {
@@ -39,6 +44,7 @@ impl Default for ZoomOutParams {
             both_directions: false,
             par: Par::Seq,
             subsample: None,
+            project_at_full: true,
         }
     }
 }
@@ -46,7 +52,8 @@ impl Default for ZoomOutParams {
 /// The outcome of [`zoomout`].
 #[derive(Clone, Debug)]
 pub struct ZoomOutResult {
-    /// `[k_end, k_end]`: the fmap induced by the last point map before the final one.
+    /// `[k_end, k_end]`: the fmap induced by the last point map before the final one (with
+    /// `subsample` and without `project_at_full`, its least-squares fit on the samples).
     pub fmap_target_from_source: Mat<f64>,
     /// `[n_t]`: the point map of the final fmap (for each target vertex, its source vertex).
     pub source_from_target: Vec<u32>,
@@ -65,8 +72,9 @@ pub struct ZoomOutResult {
 /// each size the point map `source_from_target` of the current fmap is computed and the fmap
 /// of the next size is `Phi_t^+[:k] Phi_s[source_from_target, :k]`. The returned point map is
 /// that of the final fmap. With `params.subsample = Some(m)` the intermediate steps run on `m`
-/// sampled vertices per shape (least-squares fmaps); then one full-resolution point map and
-/// its M-projected fmap at `k_end`, and the final point map, on all vertices.
+/// sampled vertices per shape (least-squares fmaps); then (with `project_at_full`) one
+/// full-resolution point map and its M-projected fmap at `k_end`, and the final point map, on
+/// all vertices.
 /// Memory `O((n_s + n_t) k_end)` plus one nearest-neighbour block.
 /// `cancel` is checked before every iteration.
 pub fn zoomout(
@@ -123,6 +131,9 @@ pub fn zoomout(
                 pinv_t: None,
             };
             let steps = upsample(&mut fmap, sampled, params, cancel)?;
+            if !params.project_at_full {
+                return finish(fmap, source, target, params, steps);
+            }
             // One full-resolution "map -> fmap" pass at k_end: the sampled least-squares fmap is
             // noisy in its high frequencies, the full M-projection is not.
             let map = source_from_target_from_fmap(
@@ -148,6 +159,18 @@ pub fn zoomout(
             upsample(&mut fmap, full, params, cancel)?
         }
     };
+    finish(fmap, source, target, params, iterations)
+}
+
+/// The final full-resolution point map(s) of `fmap`.
+fn finish(
+    fmap: Mat<f64>,
+    source: &Eigenbasis,
+    target: &Eigenbasis,
+    params: &ZoomOutParams,
+    iterations: usize,
+) -> Result<ZoomOutResult, FmapError> {
+    let par = params.par;
     // The final point map is always at full resolution.
     let source_from_target = source_from_target_from_fmap(
         fmap.as_ref(),

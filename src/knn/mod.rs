@@ -16,6 +16,9 @@
 //! less for very large `n_p`), never an `n_q x n_p` matrix.
 
 mod screen;
+mod spatial;
+
+pub use spatial::nearest_neighbors_spatial;
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par};

@@ -17,7 +17,7 @@ pub const MODEL_BYTES: &[u8] =
 pub const MODEL_NAME: &str = "pdcmatch_faust_scape";
 
 /// Label of the embedded model in errors and logs.
-const ORIGIN: &str = "<embedded pdcmatch_faust_scape>";
+pub(crate) const ORIGIN: &str = "<embedded pdcmatch_faust_scape>";
 
 /// `"<name>-<first 12 hex digits of blake3(bytes)>"`, the id [`LearnedMatcher`] reports.
 pub fn model_id(stem: &str, bytes: &[u8]) -> String {

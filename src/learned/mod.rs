@@ -7,6 +7,7 @@
 //! reference's. The network (f32, eval mode) runs once per shape content: its features are kept
 //! across calls in a bounded cache (`LearnedParams::feature_cache_bytes`, 0 = off).
 
+pub mod adapt;
 pub mod embedded;
 mod feature_cache;
 pub mod pair;
@@ -24,6 +25,7 @@ use crate::pipeline::{MatchError, MatchResult, Matcher};
 use crate::prepare::PreparedShape;
 use crate::spectral::eigen::par_for;
 use crate::timing::Timings;
+pub use adapt::{AdaptParams, AdaptedMatcher};
 use feature_cache::{FeatureCache, feature_key};
 pub use pair::{BasisRef, Branch, PairMaps, normalized_rows, reference_pair};
 

@@ -22,6 +22,11 @@ pub enum GramPrecision {
     F32,
 }
 
+/// Row ranges assembled independently (and in parallel when threads are given) and summed in
+/// a fixed order: a constant count, not the thread count, so the result does not depend on
+/// how many threads ran it.
+const PARTS: usize = 4;
+
 /// Scratch and outputs of one pass's normal equations.
 pub(crate) struct NormalEquations {
     /// `[k, k]`: `U^T (p .* U)`, lower triangle only (the Cholesky reads nothing else, and
@@ -29,9 +34,17 @@ pub(crate) struct NormalEquations {
     pub gram: Mat<f64>,
     /// `[k, d]`: `U^T (p .* (Y - X))`.
     pub rhs: Mat<f64>,
+    parts: Vec<Part>,
+}
+
+/// One contiguous row range's share of the sums, with its block scratch.
+struct Part {
+    rows: std::ops::Range<usize>,
+    gram: Mat<f64>,
+    rhs: Mat<f64>,
     /// `[BLOCK_ROWS, k]`: `p .* U` for one block.
     scaled: Mat<f64>,
-    /// f32 mode: `U` as f32 `[n, k]`, its scaled block and the block Gram `[k, k]`.
+    /// f32 mode: `U`'s rows of this part as f32, its scaled block and the block Gram `[k, k]`.
     low: Option<(Mat<f32>, Mat<f32>, Mat<f32>)>,
 }
 
@@ -39,28 +52,72 @@ impl NormalEquations {
     pub fn new(evecs: MatRef<'_, f64>, d: usize, precision: GramPrecision) -> Self {
         let (n, k) = evecs.shape();
         let block = BLOCK_ROWS.min(n);
-        let low = match precision {
-            GramPrecision::F64 => None,
-            GramPrecision::F32 => Some((
-                Mat::<f32>::from_fn(n, k, |i, j| evecs[(i, j)] as f32),
-                Mat::<f32>::zeros(block, k),
-                Mat::<f32>::zeros(k, k),
-            )),
-        };
+        let n_parts = if n >= PARTS * BLOCK_ROWS { PARTS } else { 1 };
+        let parts = (0..n_parts)
+            .map(|i| {
+                let rows = (i * n / n_parts)..((i + 1) * n / n_parts);
+                let low = match precision {
+                    GramPrecision::F64 => None,
+                    GramPrecision::F32 => Some((
+                        Mat::<f32>::from_fn(rows.len(), k, |r, j| {
+                            evecs[(rows.start + r, j)] as f32
+                        }),
+                        Mat::<f32>::zeros(block, k),
+                        Mat::<f32>::zeros(k, k),
+                    )),
+                };
+                Part {
+                    rows,
+                    gram: Mat::zeros(k, k),
+                    rhs: Mat::zeros(k, d),
+                    scaled: Mat::zeros(block, k),
+                    low,
+                }
+            })
+            .collect();
         Self {
             gram: Mat::zeros(k, k),
             rhs: Mat::zeros(k, d),
-            scaled: Mat::zeros(block, k),
-            low,
+            parts,
         }
     }
 
     /// Overwrites `gram` (lower triangle) and `rhs` for posteriors `p: [n]` and
     /// `pd = p .* (Y - X): [n, d]`, with `evecs: [n, k]` the same basis as in [`Self::new`].
     pub fn assemble(&mut self, evecs: MatRef<'_, f64>, p: &[f64], pd: MatRef<'_, f64>, par: Par) {
-        let (n, k) = evecs.shape();
-        for (b, i0) in (0..n).step_by(BLOCK_ROWS).enumerate() {
-            let m = BLOCK_ROWS.min(n - i0);
+        use rayon::prelude::*;
+        if par.degree() > 1 && self.parts.len() > 1 {
+            self.parts
+                .par_iter_mut()
+                .for_each(|part| part.assemble(evecs, p, pd));
+        } else {
+            for part in &mut self.parts {
+                part.assemble(evecs, p, pd);
+            }
+        }
+        let k = self.gram.nrows();
+        for (i, part) in self.parts.iter().enumerate() {
+            for j in 0..k {
+                for r in j..k {
+                    let v = part.gram[(r, j)];
+                    self.gram[(r, j)] = if i == 0 { v } else { self.gram[(r, j)] + v };
+                }
+            }
+            if i == 0 {
+                self.rhs.copy_from(&part.rhs);
+            } else {
+                self.rhs += &part.rhs;
+            }
+        }
+    }
+}
+
+impl Part {
+    fn assemble(&mut self, evecs: MatRef<'_, f64>, p: &[f64], pd: MatRef<'_, f64>) {
+        let k = evecs.ncols();
+        let par = Par::Seq;
+        for (b, i0) in self.rows.clone().step_by(BLOCK_ROWS).enumerate() {
+            let m = BLOCK_ROWS.min(self.rows.end - i0);
             let ub = evecs.subrows(i0, m);
             let pb = &p[i0..i0 + m];
             let accum = if b == 0 { Accum::Replace } else { Accum::Add };
@@ -82,8 +139,9 @@ impl NormalEquations {
                     );
                 }
                 Some((u32s, scaled32, g32)) => {
+                    let local = i0 - self.rows.start;
                     for j in 0..k {
-                        let src = &u32s.col_as_slice(j)[i0..i0 + m];
+                        let src = &u32s.col_as_slice(j)[local..local + m];
                         let out = &mut scaled32.col_as_slice_mut(j)[..m];
                         for ((o, &u), &pi) in out.iter_mut().zip(src).zip(pb) {
                             *o = pi as f32 * u;
@@ -93,7 +151,7 @@ impl NormalEquations {
                         g32.as_mut(),
                         BlockStructure::TriangularLower,
                         Accum::Replace,
-                        u32s.as_ref().subrows(i0, m).transpose(),
+                        u32s.as_ref().subrows(local, m).transpose(),
                         BlockStructure::Rectangular,
                         scaled32.as_ref().subrows(0, m),
                         BlockStructure::Rectangular,

@@ -21,7 +21,7 @@ use super::norm2;
 use super::{EmParams, EmResult, pdc_em};
 use crate::cancel::CancelFlag;
 use crate::fmap::fmap_from_pointmap;
-use crate::knn::nearest_neighbors;
+use crate::knn::nearest_neighbors_spatial;
 use crate::prepare::PreparedShape;
 
 /// Parameters of [`pdc_refine`].
@@ -246,7 +246,10 @@ pub fn pdc_refine(
         let mut next = map.clone();
         if !queried.is_empty() {
             let q_rows = Mat::from_fn(queried.len(), q.ncols(), |r, c| q[(queried[r], c)]);
-            let found = nearest_neighbors(q_rows.as_ref(), p.as_ref(), par)
+            // The spatial block leads the joint space, so the current matches bound a 3D
+            // kd-tree search: exact, and a few dozen distances per query instead of n_t.
+            let seeds: Vec<u32> = queried.iter().map(|&i| map[i]).collect();
+            let found = nearest_neighbors_spatial(q_rows.as_ref(), p.as_ref(), Some(&seeds), par)
                 .map_err(|e| PdcError::ShapeMismatch(e.to_string()))?;
             for (&i, j) in queried.iter().zip(found) {
                 next[i] = j;

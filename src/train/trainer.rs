@@ -111,6 +111,9 @@ pub struct Trainer {
     pub vars: BTreeMap<String, Var>,
     pub adam: Adam,
     pub state: LoopState,
+    /// Dropout in the training forward passes (on, as the reference's train mode; test-time
+    /// adaptation runs the network in eval mode).
+    pub dropout: bool,
     _varmap: VarMap,
 }
 
@@ -162,6 +165,7 @@ impl Trainer {
                 epoch: 1,
                 ..Default::default()
             },
+            dropout: true,
             _varmap: varmap,
         })
     }
@@ -176,12 +180,12 @@ impl Trainer {
         let step = self.state.step + 1;
         let seed = mix(self.cfg.seed, step);
         let (sx, sy) = (&data.shapes[x].train, &data.shapes[y].train);
-        let fx = self
-            .net
-            .forward_dropout(&sx.inputs, Dropout::Seeded(mix(seed, 1)))?;
-        let fy = self
-            .net
-            .forward_dropout(&sy.inputs, Dropout::Seeded(mix(seed, 2)))?;
+        let dropout = |stream| match self.dropout {
+            true => Dropout::Seeded(mix(seed, stream)),
+            false => Dropout::Off,
+        };
+        let fx = self.net.forward_dropout(&sx.inputs, dropout(1))?;
+        let fy = self.net.forward_dropout(&sy.inputs, dropout(2))?;
         let t_forward = t0.elapsed().as_secs_f64();
         let m = self.cfg.loss.sample;
         let samp_x = sample_vertices(sx.n_vertices(), m, mix(seed, 3));
@@ -328,11 +332,20 @@ impl Trainer {
     /// (`param.<name>`), leaving the optimizer and loop state as they are: the start of a new
     /// run from another run's weights. Every parameter must be present with its shape.
     pub fn load_weights(&mut self, path: &Path) -> Result<(), TrainError> {
-        let err = |message: String| TrainError::Checkpoint {
+        let bytes = std::fs::read(path).map_err(|e| TrainError::Checkpoint {
             path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        self.load_weights_bytes(&bytes, &path.display().to_string())
+    }
+
+    /// [`Self::load_weights`] from the bytes of a safetensors file (`origin` labels errors).
+    pub fn load_weights_bytes(&mut self, bytes: &[u8], origin: &str) -> Result<(), TrainError> {
+        let err = |message: String| TrainError::Checkpoint {
+            path: origin.to_string(),
             message,
         };
-        let tensors = candle_core::safetensors::load(path, &candle_core::Device::Cpu)
+        let tensors = candle_core::safetensors::load_buffer(bytes, &candle_core::Device::Cpu)
             .map_err(|e| err(e.to_string()))?;
         for (name, var) in &self.vars {
             let t = tensors

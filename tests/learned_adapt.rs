@@ -1,0 +1,105 @@
+//! Test-time adaptation of the learned method (`--adapt N`): the steps lower the pair's loss,
+//! every pair starts again from the shipped weights (the same pair twice gives the same map),
+//! and the adapted map differs from the unadapted one. Runs on small synthetic shapes with
+//! the embedded model, without ../shared.
+
+use std::sync::Arc;
+
+use pdcmatch::CancelFlag;
+use pdcmatch::learned::embedded::MODEL_BYTES;
+use pdcmatch::learned::{AdaptParams, AdaptedMatcher, LearnedMatcher, LearnedParams};
+use pdcmatch::mesh::ReadInfo;
+use pdcmatch::pipeline::{MatchError, Matcher, adapted_matcher_for};
+use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_mesh};
+use pdcmatch::shapes;
+
+fn torus(bend: f64) -> PreparedShape {
+    let mut t = shapes::torus(30, 14, 1.0, 0.35);
+    for p in &mut t.positions {
+        let x = p[0];
+        p[2] += bend * x * x;
+    }
+    let mut params = PrepareParams::default();
+    // The embedded model diffuses with 128 eigenpairs.
+    params.eigen.k = 130;
+    prepare_mesh(t, &ReadInfo::default(), &params, &CancelFlag::new()).expect("prepare")
+}
+
+fn adapted(steps: usize) -> AdaptedMatcher {
+    AdaptedMatcher::new(
+        Arc::from(MODEL_BYTES),
+        "<embedded>",
+        "embedded",
+        LearnedParams::default(),
+        AdaptParams {
+            steps,
+            lr: 1e-3,
+            sample: 0,
+            seed: 7,
+        },
+    )
+    .expect("adapted matcher")
+}
+
+#[test]
+fn adaptation_lowers_the_loss_and_restarts_from_the_weights_every_pair() {
+    let (source, target) = (torus(0.0), torus(0.3));
+    let m = adapted(6);
+    assert_eq!(m.model(), "embedded+adapt6");
+    let a = m
+        .adapt_pair(&source, &target, &CancelFlag::new())
+        .expect("adapt");
+    assert_eq!(a.losses.len(), 6);
+    assert!(a.losses.iter().all(|l| l.is_finite()));
+    assert!(
+        a.losses[5] < a.losses[0],
+        "loss before the first and the last step: {:?}",
+        a.losses
+    );
+    let first = m
+        .match_shapes(&source, &target, &CancelFlag::new())
+        .expect("match");
+    let again = m
+        .match_shapes(&source, &target, &CancelFlag::new())
+        .expect("match");
+    assert_eq!(first.target_from_source, again.target_from_source);
+    assert_eq!(first.model.as_deref(), Some("embedded+adapt6"));
+    assert!(first.timings.get("adapt").is_some_and(|ms| ms > 0.0));
+    let plain = LearnedMatcher::embedded(LearnedParams::default())
+        .expect("embedded")
+        .match_shapes(&source, &target, &CancelFlag::new())
+        .expect("match");
+    assert_ne!(first.target_from_source, plain.target_from_source);
+    assert!(first.confidence.iter().all(|c| (0.0..=1.0).contains(c)));
+}
+
+#[test]
+fn zero_steps_is_the_plain_learned_map_and_cancel_stops_adaptation() {
+    let (source, target) = (torus(0.0), torus(0.3));
+    let zero = adapted(0)
+        .match_shapes(&source, &target, &CancelFlag::new())
+        .expect("match");
+    let plain = LearnedMatcher::embedded(LearnedParams::default())
+        .expect("embedded")
+        .match_shapes(&source, &target, &CancelFlag::new())
+        .expect("match");
+    assert_eq!(zero.target_from_source, plain.target_from_source);
+    let cancel = CancelFlag::new();
+    cancel.cancel();
+    assert!(matches!(
+        adapted(3).match_shapes(&source, &target, &cancel),
+        Err(MatchError::Cancelled)
+    ));
+    // The pipeline's constructor: the embedded model by default, a missing file is an error.
+    let m = adapted_matcher_for(None, None, 1, AdaptParams::default()).expect("embedded");
+    assert_eq!(m.name(), "learned");
+    assert!(
+        adapted_matcher_for(
+            Some(std::path::Path::new("/nonexistent.safetensors")),
+            None,
+            1,
+            AdaptParams::default()
+        )
+        .is_err()
+    );
+}
