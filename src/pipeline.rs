@@ -114,12 +114,7 @@ pub fn matcher_for(
             Err(MatcherError::UnexpectedWeights(w.display().to_string()))
         }
         (Method::Learned, weights) => {
-            let mut params = crate::learned::LearnedParams {
-                threads,
-                ..Default::default()
-            };
-            params.refine = refine.unwrap_or(params.refine);
-            params.refine_params.em.threads = threads;
+            let params = learned_params(refine, threads);
             let matcher = match weights {
                 Some(w) => crate::learned::LearnedMatcher::from_safetensors(w, params)?,
                 None => crate::learned::LearnedMatcher::embedded(params)?,
@@ -139,23 +134,10 @@ pub fn adapted_matcher_for(
     adapt: crate::learned::AdaptParams,
 ) -> Result<Box<dyn Matcher>, MatcherError> {
     use crate::learned::embedded::{MODEL_BYTES, MODEL_NAME, ORIGIN, model_id};
-    let mut params = crate::learned::LearnedParams {
-        threads,
-        ..Default::default()
-    };
-    params.refine = refine.unwrap_or(params.refine);
-    params.refine_params.em.threads = threads;
+    let params = learned_params(refine, threads);
     let (bytes, origin, model): (std::sync::Arc<[u8]>, String, String) = match weights {
         Some(w) => {
-            let bytes = std::fs::read(w).map_err(|e| crate::learned::LearnedError::Io {
-                path: w.display().to_string(),
-                message: e.to_string(),
-            })?;
-            let stem = w
-                .file_stem()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_else(|| "weights".into());
-            let model = model_id(&stem, &bytes);
+            let (bytes, model) = crate::learned::read_weights(w)?;
             (bytes.into(), w.display().to_string(), model)
         }
         None => (
@@ -167,6 +149,17 @@ pub fn adapted_matcher_for(
     Ok(Box::new(crate::learned::AdaptedMatcher::new(
         bytes, &origin, &model, params, adapt,
     )?))
+}
+
+/// The learned method's defaults with the caller's refinement choice and threads.
+fn learned_params(refine: Option<bool>, threads: usize) -> crate::learned::LearnedParams {
+    let mut params = crate::learned::LearnedParams {
+        threads,
+        ..Default::default()
+    };
+    params.refine = refine.unwrap_or(params.refine);
+    params.refine_params.em.threads = threads;
+    params
 }
 
 fn axiomatic(refine: bool, threads: usize) -> crate::axiomatic::AxiomaticMatcher {

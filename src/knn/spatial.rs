@@ -106,21 +106,11 @@ impl Tree {
                 }
                 continue;
             }
-            // Nearer child last, so it is popped (and tightens the bound) first.
-            let (l, r) = (&self.nodes[node.left], &self.nodes[node.right]);
-            if box_distance(q, l) <= box_distance(q, r) {
-                stack.push(node.right);
-                stack.push(node.left);
-            } else {
-                stack.push(node.left);
-                stack.push(node.right);
-            }
+            self.push_children(q, node, stack);
         }
         best_index
     }
-}
 
-impl Tree {
     /// The row nearest to `q` in the leading three coordinates alone.
     fn nearest_xyz(&self, q: &[f64], stack: &mut Vec<usize>) -> usize {
         let (mut best, mut best_row) = (f64::INFINITY, 0);
@@ -141,16 +131,20 @@ impl Tree {
                 }
                 continue;
             }
-            let (l, r) = (&self.nodes[node.left], &self.nodes[node.right]);
-            if box_distance(q, l) <= box_distance(q, r) {
-                stack.push(node.right);
-                stack.push(node.left);
-            } else {
-                stack.push(node.left);
-                stack.push(node.right);
-            }
+            self.push_children(q, node, stack);
         }
         best_row
+    }
+
+    /// Pushes an inner node's children, the nearer one (in 3D) last so it is popped, and
+    /// tightens the bound, first.
+    fn push_children(&self, q: &[f64], node: &Node, stack: &mut Vec<usize>) {
+        let (l, r) = (&self.nodes[node.left], &self.nodes[node.right]);
+        if box_distance(q, l) <= box_distance(q, r) {
+            stack.extend([node.right, node.left]);
+        } else {
+            stack.extend([node.left, node.right]);
+        }
     }
 }
 

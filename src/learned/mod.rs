@@ -93,6 +93,21 @@ pub enum LearnedError {
     },
 }
 
+/// The bytes of a weights file and its model id (the file stem and the first 12 hex digits of
+/// the blake3 hash of the bytes).
+pub fn read_weights(path: &Path) -> Result<(Vec<u8>, String), LearnedError> {
+    let bytes = std::fs::read(path).map_err(|e| LearnedError::Io {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })?;
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "weights".into());
+    let model = embedded::model_id(&stem, &bytes);
+    Ok((bytes, model))
+}
+
 /// L2-normalized features of a pair's source and target (`[n_source, 256]`, `[n_target, 256]`).
 type PairFeatures = [Arc<Mat<f64>>; 2];
 
@@ -111,15 +126,7 @@ impl LearnedMatcher {
     /// Loads converted reference weights (`pdcmatch_<name>.safetensors`). The model id is the
     /// file stem and the first 12 hex digits of the blake3 hash of the file's bytes.
     pub fn from_safetensors(path: &Path, params: LearnedParams) -> Result<Self, LearnedError> {
-        let bytes = std::fs::read(path).map_err(|e| LearnedError::Io {
-            path: path.display().to_string(),
-            message: e.to_string(),
-        })?;
-        let stem = path
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_else(|| "weights".into());
-        let model = embedded::model_id(&stem, &bytes);
+        let (bytes, model) = read_weights(path)?;
         let net = DiffusionNet::from_safetensors_bytes(
             &bytes,
             &path.display().to_string(),
