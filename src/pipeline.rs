@@ -91,30 +91,51 @@ pub enum Method {
 pub enum MatcherError {
     #[error("method axiomatic takes no weights (got {0})")]
     UnexpectedWeights(String),
+    #[error("{option} applies to the learned method only")]
+    NotApplicable { option: &'static str },
     #[error(transparent)]
     Learned(#[from] crate::learned::LearnedError),
 }
 
+/// The caller's choices for [`matcher_for`]; `None` = the method's default.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct MatcherOptions {
+    /// PDC refinement (default: on for `axiomatic`, off for `learned`).
+    pub refine: Option<bool>,
+    /// ZoomOut of the network's map (`learned` only; default on,
+    /// [`crate::learned::LearnedParams::zoomout_from`]). Off: the reference's exact path.
+    pub zoomout: Option<bool>,
+    /// Threads of the per-pair kernels (1 = sequential, 0 = all cores / the caller's pool).
+    pub threads: usize,
+}
+
 /// The matcher for `method` (`weights`: the checkpoint of a learned method, the embedded model
-/// when `None`, and rejected for the weight-free one; `refine`: run the PDC refinement, `None`
-/// for the method's default (on for `axiomatic`, off for `learned`); `threads`: per-pair
-/// kernels).
+/// when `None`, and rejected for the weight-free one).
 pub fn matcher_for(
     method: Method,
     weights: Option<&Path>,
-    refine: Option<bool>,
-    threads: usize,
+    options: &MatcherOptions,
 ) -> Result<Box<dyn Matcher>, MatcherError> {
     match (method, weights) {
-        (Method::Axiomatic, None) => Ok(Box::new(axiomatic(
-            refine.unwrap_or(crate::axiomatic::AxiomaticParams::default().refine),
-            threads,
-        ))),
         (Method::Axiomatic, Some(w)) => {
             Err(MatcherError::UnexpectedWeights(w.display().to_string()))
         }
+        (Method::Axiomatic, None) => {
+            if options.zoomout.is_some() {
+                // Axiomatic always runs ZoomOut: it is how its small fmap becomes a point map.
+                return Err(MatcherError::NotApplicable {
+                    option: "--zoomout / --no-zoomout",
+                });
+            }
+            Ok(Box::new(axiomatic(
+                options
+                    .refine
+                    .unwrap_or(crate::axiomatic::AxiomaticParams::default().refine),
+                options.threads,
+            )))
+        }
         (Method::Learned, weights) => {
-            let params = learned_params(refine, threads);
+            let params = learned_params(options);
             let matcher = match weights {
                 Some(w) => crate::learned::LearnedMatcher::from_safetensors(w, params)?,
                 None => crate::learned::LearnedMatcher::embedded(params)?,
@@ -125,16 +146,14 @@ pub fn matcher_for(
 }
 
 /// The learned method with per-pair test-time adaptation ([`crate::learned::adapt`]):
-/// `weights` as in [`matcher_for`] (the embedded model when `None`), `refine` and `threads`
-/// likewise.
+/// `weights` as in [`matcher_for`] (the embedded model when `None`).
 pub fn adapted_matcher_for(
     weights: Option<&Path>,
-    refine: Option<bool>,
-    threads: usize,
+    options: &MatcherOptions,
     adapt: crate::learned::AdaptParams,
 ) -> Result<Box<dyn Matcher>, MatcherError> {
     use crate::learned::embedded::{MODEL_BYTES, MODEL_NAME, ORIGIN, model_id};
-    let params = learned_params(refine, threads);
+    let params = learned_params(options);
     let (bytes, origin, model): (std::sync::Arc<[u8]>, String, String) = match weights {
         Some(w) => {
             let (bytes, model) = crate::learned::read_weights(w)?;
@@ -151,14 +170,17 @@ pub fn adapted_matcher_for(
     )?))
 }
 
-/// The learned method's defaults with the caller's refinement choice and threads.
-fn learned_params(refine: Option<bool>, threads: usize) -> crate::learned::LearnedParams {
+/// The learned method's defaults with the caller's choices.
+fn learned_params(options: &MatcherOptions) -> crate::learned::LearnedParams {
     let mut params = crate::learned::LearnedParams {
-        threads,
+        threads: options.threads,
         ..Default::default()
     };
-    params.refine = refine.unwrap_or(params.refine);
-    params.refine_params.em.threads = threads;
+    params.refine = options.refine.unwrap_or(params.refine);
+    if options.zoomout == Some(false) {
+        params.zoomout_from = None;
+    }
+    params.refine_params.em.threads = options.threads;
     params
 }
 

@@ -2,7 +2,7 @@
 
 use pdcmatch::CancelFlag;
 use pdcmatch::mesh::{ReadInfo, TriMesh};
-use pdcmatch::pipeline::{Method, matcher_for};
+use pdcmatch::pipeline::{MatcherOptions, Method, matcher_for};
 use pdcmatch::prepare::{PrepareParams, prepare_mesh};
 use pdcmatch::shapes;
 use pdcmatch::spectral::geodesic::EdgeGraph;
@@ -59,10 +59,18 @@ fn run(bend: f64) -> (f64, f64) {
     let cancel = CancelFlag::new();
     let src = prepare_mesh(source, &ReadInfo::default(), &params, &cancel).unwrap();
     let tgt = prepare_mesh(target, &ReadInfo::default(), &params, &cancel).unwrap();
-    let result = matcher_for(Method::Axiomatic, None, Some(true), 1)
-        .unwrap()
-        .match_shapes(&src, &tgt, &cancel)
-        .unwrap();
+    let result = matcher_for(
+        Method::Axiomatic,
+        None,
+        &MatcherOptions {
+            refine: Some(true),
+            threads: 1,
+            ..Default::default()
+        },
+    )
+    .unwrap()
+    .match_shapes(&src, &tgt, &cancel)
+    .unwrap();
     assert_eq!(result.target_from_source.len(), src.n_vertices());
     assert!(result.confidence.iter().all(|c| (0.0..=1.0).contains(c)));
 

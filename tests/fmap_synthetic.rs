@@ -7,7 +7,7 @@ use pdcmatch::CancelFlag;
 use pdcmatch::fmap::{
     FmapError, FmapRegularizer, FmapSolveParams, ZoomOutParams, fmap_from_pointmap,
     regularized_fmap, source_from_target_from_fmap, spectral_descriptors,
-    target_from_source_from_fmap, zoomout,
+    target_from_source_from_fmap, zoomout, zoomout_target_from_source,
 };
 use pdcmatch::mesh::TriMesh;
 use pdcmatch::shapes;
@@ -353,6 +353,59 @@ fn zoomout_validates_parameters_and_honours_cancel() {
             p.bt.evecs_t_mass.as_ref(),
             Par::Seq
         ),
+        Err(FmapError::ShapeMismatch(_))
+    ));
+}
+
+/// ZoomOut from a point map (the learned method's post-step): a `target_from_source` with 30% of
+/// its entries sent to random target vertices becomes nearly the ground truth, because the
+/// induced low-frequency fmap averages the scrambled entries out.
+#[test]
+fn zoomout_from_a_scrambled_pointmap_recovers_the_truth() {
+    let p = pair(45, 28, 60);
+    let perm = &p.gt_source_from_target;
+    let mut truth = vec![0u32; perm.len()];
+    for (v, &u) in perm.iter().enumerate() {
+        truth[u as usize] = v as u32;
+    }
+    let scramble = permutation(truth.len(), 7);
+    let mut noisy = truth.clone();
+    for u in 0..noisy.len() {
+        if scramble[u] as usize % 10 < 3 {
+            noisy[u] = scramble[(u * 7919) % scramble.len()];
+        }
+    }
+    let params = ZoomOutParams {
+        k_end: 60,
+        step: 10,
+        ..Default::default()
+    };
+    let out =
+        zoomout_target_from_source(&noisy, &p.bs, &p.bt, 20, &params, &CancelFlag::new()).unwrap();
+    // Errors on the flat source: where the matched target vertex truly comes from.
+    let identity: Vec<u32> = (0..truth.len() as u32).collect();
+    let back = |m: &[u32]| m.iter().map(|&v| perm[v as usize]).collect::<Vec<u32>>();
+    let (e0, e1) = (
+        mean_error(&p.source, &back(&noisy), &identity),
+        mean_error(&p.source, &back(&out), &identity),
+    );
+    let (x0, x1) = (exact_fraction(&noisy, &truth), exact_fraction(&out, &truth));
+    eprintln!(
+        "ZoomOut from a 30%-scrambled map: mean error {e0:.4} -> {e1:.5}, exact {:.1}% -> {:.1}%",
+        100.0 * x0,
+        100.0 * x1
+    );
+    assert!(e1 < 0.1 * e0, "mean error {e0} -> {e1}");
+    assert!(x1 > 0.9, "exact fraction {x1}");
+    // The start size must fit the bases and k_end.
+    for k_start in [0, 61] {
+        assert!(matches!(
+            zoomout_target_from_source(&noisy, &p.bs, &p.bt, k_start, &params, &CancelFlag::new()),
+            Err(FmapError::InvalidParameter(_))
+        ));
+    }
+    assert!(matches!(
+        zoomout_target_from_source(&noisy[1..], &p.bs, &p.bt, 20, &params, &CancelFlag::new()),
         Err(FmapError::ShapeMismatch(_))
     ));
 }

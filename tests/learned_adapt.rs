@@ -9,7 +9,7 @@ use pdcmatch::CancelFlag;
 use pdcmatch::learned::embedded::MODEL_BYTES;
 use pdcmatch::learned::{AdaptParams, AdaptedMatcher, LearnedMatcher, LearnedParams};
 use pdcmatch::mesh::ReadInfo;
-use pdcmatch::pipeline::{MatchError, Matcher, adapted_matcher_for};
+use pdcmatch::pipeline::{MatchError, Matcher, MatcherOptions, adapted_matcher_for};
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_mesh};
 use pdcmatch::shapes;
 
@@ -91,13 +91,16 @@ fn zero_steps_is_the_plain_learned_map_and_cancel_stops_adaptation() {
         Err(MatchError::Cancelled)
     ));
     // The pipeline's constructor: the embedded model by default, a missing file is an error.
-    let m = adapted_matcher_for(None, None, 1, AdaptParams::default()).expect("embedded");
+    let one_thread = MatcherOptions {
+        threads: 1,
+        ..Default::default()
+    };
+    let m = adapted_matcher_for(None, &one_thread, AdaptParams::default()).expect("embedded");
     assert_eq!(m.name(), "learned");
     assert!(
         adapted_matcher_for(
             Some(std::path::Path::new("/nonexistent.safetensors")),
-            None,
-            1,
+            &one_thread,
             AdaptParams::default()
         )
         .is_err()

@@ -10,7 +10,13 @@ use pdcmatch::CancelFlag;
 use pdcmatch::features::{DiffusionNet, DiffusionNetConfig, InputKind};
 use pdcmatch::learned::{Branch, LearnedError, LearnedMatcher, LearnedParams};
 use pdcmatch::mesh::ReadInfo;
-use pdcmatch::pipeline::{MatchError, Matcher, MatcherError, Method, matcher_for};
+use pdcmatch::pipeline::{MatchError, Matcher, MatcherError, MatcherOptions, Method, matcher_for};
+
+const ONE_THREAD: MatcherOptions = MatcherOptions {
+    refine: None,
+    zoomout: None,
+    threads: 1,
+};
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_mesh};
 use pdcmatch::shapes;
 
@@ -45,21 +51,43 @@ fn sphere(k: usize, gradients: bool) -> PreparedShape {
 
 #[test]
 fn learned_without_weights_is_the_embedded_model_and_axiomatic_rejects_weights() {
-    let embedded = matcher_for(Method::Learned, None, None, 1).expect("embedded model");
+    let embedded = matcher_for(Method::Learned, None, &ONE_THREAD).expect("embedded model");
     assert_eq!(embedded.name(), "learned");
     assert_eq!(Method::default(), Method::Learned);
     assert!(matches!(
-        matcher_for(Method::Axiomatic, Some(Path::new("w.safetensors")), None, 1),
+        matcher_for(
+            Method::Axiomatic,
+            Some(Path::new("w.safetensors")),
+            &ONE_THREAD
+        ),
         Err(MatcherError::UnexpectedWeights(_))
     ));
-    assert!(matcher_for(Method::Axiomatic, None, None, 1).is_ok());
+    assert!(matcher_for(Method::Axiomatic, None, &ONE_THREAD).is_ok());
+    // The learned method's ZoomOut switch does not apply to axiomatic (whose ZoomOut is not
+    // optional): a typed error instead of a silently ignored flag.
+    let no_zoomout = MatcherOptions {
+        zoomout: Some(false),
+        ..ONE_THREAD
+    };
+    assert!(matches!(
+        matcher_for(Method::Axiomatic, None, &no_zoomout),
+        Err(MatcherError::NotApplicable { .. })
+    ));
+    assert!(matcher_for(Method::Learned, None, &no_zoomout).is_ok());
 }
 
 #[test]
 fn missing_and_malformed_weights_are_typed_errors() {
     let missing = temp("does-not-exist.safetensors");
     assert!(matches!(
-        matcher_for(Method::Learned, Some(&missing), Some(false), 1),
+        matcher_for(
+            Method::Learned,
+            Some(&missing),
+            &MatcherOptions {
+                refine: Some(false),
+                ..ONE_THREAD
+            },
+        ),
         Err(MatcherError::Learned(LearnedError::Io { .. }))
     ));
     let garbage = temp("garbage.safetensors");
@@ -196,7 +224,7 @@ fn random_network_matches_both_branches_and_bad_inputs_are_typed() {
 #[test]
 fn a_server_computing_fewer_eigenpairs_than_the_network_needs_refuses_to_start() {
     let m: std::sync::Arc<dyn Matcher> =
-        std::sync::Arc::from(matcher_for(Method::Learned, None, None, 1).expect("embedded"));
+        std::sync::Arc::from(matcher_for(Method::Learned, None, &ONE_THREAD).expect("embedded"));
     assert_eq!(m.min_eigenpairs(), 128);
     let small = pdcmatch::server::ServerConfig {
         k: 80,

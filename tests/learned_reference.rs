@@ -137,6 +137,8 @@ fn end_to_end_from_raw_off_matches_the_fixture() {
         &weights(&shared),
         LearnedParams {
             refine: false,
+            // The reference's exact path: no ZoomOut of its map.
+            zoomout_from: None,
             threads: 0,
             ..Default::default()
         },
@@ -167,7 +169,7 @@ fn end_to_end_from_raw_off_matches_the_fixture() {
         .expect("rows");
     let err = pair_errors(&rows, &corr_t, &corr_s, &maps.target_from_source).expect("errors");
     let mean100 = 100.0 * err.iter().sum::<f64>() / err.len() as f64;
-    // The MatchResult path (refinement off) must give the same map.
+    // The MatchResult path (ZoomOut and refinement off) must give the same map.
     let result =
         pdcmatch::pipeline::Matcher::match_shapes(&matcher, &source, &target, &CancelFlag::new())
             .expect("match");
@@ -204,8 +206,11 @@ fn faust_r_subset_matches_reference_run() {
     let matcher = pdcmatch::pipeline::matcher_for(
         pdcmatch::pipeline::Method::Learned,
         Some(&weights(&shared)),
-        Some(false),
-        0,
+        &pdcmatch::pipeline::MatcherOptions {
+            refine: Some(false),
+            zoomout: Some(false),
+            threads: 0,
+        },
     )
     .expect("matcher");
     let report = pdcmatch::eval::report::run_evaluation(

@@ -1,7 +1,8 @@
 //! `pdcmatch bench learned`: the learned method's costs on FAUST_r next to the reference's CPU
 //! figures (`timings` in ../shared/reference/reference-results.json, same machine):
 //! DiffusionNet forward on one prepared 5k-vertex shape, the per-pair stages, and the whole
-//! pair with nothing cached (read + prepare both shapes + features + matching, no refinement,
+//! pair with nothing cached (read + prepare both shapes + features + matching, no ZoomOut or
+//! refinement,
 //! as the reference's `end_to_end_per_pair.uncached_measured`).
 
 use std::path::{Path, PathBuf};
@@ -73,11 +74,13 @@ pub fn run(
         .map(|(ms, ok)| if ok { ms } else { f64::NAN })
         .collect();
 
-    // 2. The whole pair, nothing cached, refinement off (the reference's measured pair).
+    // 2. The whole pair, nothing cached, ZoomOut and refinement off: the reference's measured
+    // pair, stage for stage (the default's ZoomOut shows as `zoomout` in `match` timings).
     let matcher = LearnedMatcher::from_safetensors(
         &weights,
         LearnedParams {
             refine: false,
+            zoomout_from: None,
             threads,
             feature_cache_bytes: 0,
             ..Default::default()

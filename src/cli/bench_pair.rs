@@ -9,7 +9,7 @@ use std::time::Instant;
 use anyhow::Context;
 use pdcmatch::CancelFlag;
 use pdcmatch::mesh::{ReadInfo, ReadLimits, read_mesh};
-use pdcmatch::pipeline::{Method, matcher_for};
+use pdcmatch::pipeline::{MatcherOptions, Method, matcher_for};
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_mesh};
 use pdcmatch::shapes;
 
@@ -41,7 +41,14 @@ pub fn run(
     let source_path = shared.join("data/FAUST_r/off/tr_reg_080.off");
     let target_path = shared.join("data/FAUST_r/off/tr_reg_081.off");
     // The same construction as `match`, `eval` and the server (EM threads included).
-    let matcher = matcher_for(Method::Axiomatic, None, None, threads)?;
+    let matcher = matcher_for(
+        Method::Axiomatic,
+        None,
+        &MatcherOptions {
+            threads,
+            ..Default::default()
+        },
+    )?;
     println!(
         "axiomatic pair FAUST_r tr_reg_080 -> tr_reg_081, {threads} thread(s) (0 = all), medians in ms (preparation excluded)"
     );

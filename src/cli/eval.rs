@@ -38,12 +38,8 @@ pub struct EvalArgs {
     /// Evaluate only the first N pairs of the (X outer, Y inner) ordered pair list.
     #[arg(long)]
     limit: Option<usize>,
-    /// Skip the PDC refinement. Default: on for `axiomatic`, off for `learned`.
-    #[arg(long, conflicts_with = "refine")]
-    no_refine: bool,
-    /// Run the PDC refinement (the default for `axiomatic` only).
-    #[arg(long)]
-    refine: bool,
+    #[command(flatten)]
+    pipeline: super::PipelineFlags,
     /// Test-time adaptation (`learned` only): N Adam steps of the unsupervised losses on each
     /// pair before matching it, from the shipped weights every time (the paper's FAUST_a and
     /// SCAPE_a setting: 12). About 2 s per step for two 5k-vertex shapes on 2 cores.
@@ -111,8 +107,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let matcher = super::build_matcher(
         args.method,
         args.weights.as_deref(),
-        super::refine_flag(args.refine, args.no_refine),
-        args.threads,
+        &args.pipeline.options(args.threads),
         args.adapt,
     )?;
     let cache = DistanceCache::new(Some(args.cache_dir.clone()));

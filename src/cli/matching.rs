@@ -29,13 +29,8 @@ pub struct MatchArgs {
     /// Eigenpairs per shape.
     #[arg(long, default_value_t = 200, env = "PDCMATCH_K")]
     k: usize,
-    /// Skip the PDC refinement (confidences still come from one EM on the map). Default: on
-    /// for `axiomatic`, off for `learned`.
-    #[arg(long, conflicts_with = "refine")]
-    no_refine: bool,
-    /// Run the PDC refinement (the default for `axiomatic` only).
-    #[arg(long)]
-    refine: bool,
+    #[command(flatten)]
+    pipeline: super::PipelineFlags,
     /// Test-time adaptation (`learned` only): N Adam steps of the unsupervised losses on each
     /// pair before matching it, from the shipped weights every time (the paper's FAUST_a and
     /// SCAPE_a setting: 12). About 2 s per step for two 5k-vertex shapes on 2 cores.
@@ -73,8 +68,7 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
     let matcher = super::build_matcher(
         args.method,
         args.weights.as_deref(),
-        super::refine_flag(args.refine, args.no_refine),
-        args.threads,
+        &args.pipeline.options(args.threads),
         args.adapt,
     )?;
     let result = matcher

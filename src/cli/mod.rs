@@ -11,15 +11,43 @@ pub mod serve;
 pub mod spectrum;
 pub mod train;
 
-use pdcmatch::pipeline::{Matcher, Method, adapted_matcher_for, matcher_for};
+use pdcmatch::pipeline::{Matcher, MatcherOptions, Method, adapted_matcher_for, matcher_for};
 
-/// `--refine` / `--no-refine` (mutually exclusive) as the matcher's refinement choice; neither:
-/// the method's default.
-pub fn refine_flag(refine: bool, no_refine: bool) -> Option<bool> {
-    match (refine, no_refine) {
+/// `--X` / `--no-X` (mutually exclusive) as an on/off choice; neither: the method's default.
+pub fn on_off_flag(on: bool, off: bool) -> Option<bool> {
+    match (on, off) {
         (true, _) => Some(true),
         (_, true) => Some(false),
         _ => None,
+    }
+}
+
+/// The pipeline switches `match` and `eval` share.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct PipelineFlags {
+    /// Skip the PDC refinement (confidences still come from one EM on the map). Default: on
+    /// for `axiomatic`, off for `learned`.
+    #[arg(long, conflicts_with = "refine")]
+    no_refine: bool,
+    /// Run the PDC refinement (the default for `axiomatic` only).
+    #[arg(long)]
+    refine: bool,
+    /// `learned` only: skip the ZoomOut of the network's map, i.e. run the reference's exact
+    /// test-time path (parity checks).
+    #[arg(long, conflicts_with = "zoomout")]
+    no_zoomout: bool,
+    /// `learned` only: ZoomOut of the network's map from 100 to 200 eigenpairs (the default).
+    #[arg(long)]
+    zoomout: bool,
+}
+
+impl PipelineFlags {
+    pub fn options(&self, threads: usize) -> MatcherOptions {
+        MatcherOptions {
+            refine: on_off_flag(self.refine, self.no_refine),
+            zoomout: on_off_flag(self.zoomout, self.no_zoomout),
+            threads,
+        }
     }
 }
 
@@ -28,12 +56,11 @@ pub fn refine_flag(refine: bool, no_refine: bool) -> Option<bool> {
 pub fn build_matcher(
     method: Method,
     weights: Option<&std::path::Path>,
-    refine: Option<bool>,
-    threads: usize,
+    options: &MatcherOptions,
     adapt: usize,
 ) -> anyhow::Result<Box<dyn Matcher>> {
     if adapt == 0 {
-        return Ok(matcher_for(method, weights, refine, threads)?);
+        return Ok(matcher_for(method, weights, options)?);
     }
     if method != Method::Learned {
         anyhow::bail!(
@@ -44,15 +71,15 @@ pub fn build_matcher(
         steps: adapt,
         ..Default::default()
     };
-    Ok(adapted_matcher_for(weights, refine, threads, params)?)
+    Ok(adapted_matcher_for(weights, options, params)?)
 }
 
 #[cfg(test)]
 mod tests {
     #[test]
     fn refine_flags_map_to_the_matcher_choice() {
-        assert_eq!(super::refine_flag(false, false), None);
-        assert_eq!(super::refine_flag(true, false), Some(true));
-        assert_eq!(super::refine_flag(false, true), Some(false));
+        assert_eq!(super::on_off_flag(false, false), None);
+        assert_eq!(super::on_off_flag(true, false), Some(true));
+        assert_eq!(super::on_off_flag(false, true), Some(false));
     }
 }

@@ -27,7 +27,7 @@ pub use solve::{
     FmapRegularizer, FmapSolveParams, laplacian_mask, regularized_fmap, resolvent_mask,
     spectral_descriptors,
 };
-pub use zoomout::{ZoomOutParams, ZoomOutResult, zoomout};
+pub use zoomout::{ZoomOutParams, ZoomOutResult, zoomout, zoomout_target_from_source};
 
 use crate::knn::KnnError;
 

@@ -162,6 +162,40 @@ pub fn zoomout(
     finish(fmap, source, target, params, iterations)
 }
 
+/// ZoomOut started from a point map, for callers that hold `target_from_source: [n_s]` (for
+/// each source vertex, its target vertex; e.g. a learned method's map): its induced
+/// `fmap_source_from_target = Phi_s^+ Phi_t[target_from_source]` at `k_start` is upsampled to
+/// `params.k_end` and the refined `target_from_source` returned. This is [`zoomout`] with the
+/// roles of the shapes exchanged, since that is the direction whose point map is
+/// `target_from_source`. `params.both_directions` is ignored.
+pub fn zoomout_target_from_source(
+    target_from_source: &[u32],
+    source: &Eigenbasis,
+    target: &Eigenbasis,
+    k_start: usize,
+    params: &ZoomOutParams,
+    cancel: &CancelFlag,
+) -> Result<Vec<u32>, FmapError> {
+    let k_avail = source.evecs_t_mass.nrows().min(target.evecs.ncols());
+    if k_start == 0 || k_start > k_avail.min(params.k_end) {
+        return Err(FmapError::InvalidParameter(format!(
+            "ZoomOut start size {k_start} must be in 1..={} (k_end and the basis sizes)",
+            k_avail.min(params.k_end)
+        )));
+    }
+    let start = fmap_from_pointmap(
+        target_from_source,
+        target.evecs.as_ref().subcols(0, k_start),
+        source.evecs_t_mass.as_ref().subrows(0, k_start),
+        params.par,
+    )?;
+    let params = ZoomOutParams {
+        both_directions: false,
+        ..*params
+    };
+    Ok(zoomout(start.as_ref(), target, source, &params, cancel)?.source_from_target)
+}
+
 /// The final full-resolution point map(s) of `fmap`.
 fn finish(
     fmap: Mat<f64>,

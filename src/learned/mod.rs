@@ -1,6 +1,7 @@
 //! The `learned` method: DiffusionNet features of both shapes -> the reference's test-time
-//! inference path ([`pair::reference_pair`], SPEC section 8) -> optional PDC refinement ->
-//! confidences from the PDC EM.
+//! inference path ([`pair::reference_pair`], SPEC section 8) -> ZoomOut of that map (isometric
+//! branch; `LearnedParams::zoomout_from`, off for the reference's exact path) -> optional PDC
+//! refinement -> confidences from the PDC EM.
 //!
 //! Directions: `source` = the reference's Y, `target` = X, so the point map is the reference's
 //! `p2p` (Y -> X) and, in the evaluation harness (source = Y, target = X), the errors are the
@@ -20,6 +21,7 @@ use faer::{Mat, Par};
 
 use crate::cancel::CancelFlag;
 use crate::features::{DiffusionNet, FeatureError, InputKind, ShapeInputs};
+use crate::fmap::{FmapError, ZoomOutParams, zoomout_target_from_source};
 use crate::pdc::refine::{Descriptors, RefineParams, pdc_refine};
 use crate::pipeline::{MatchError, MatchResult, Matcher};
 use crate::prepare::PreparedShape;
@@ -43,6 +45,13 @@ pub struct LearnedParams {
     pub k_fmap: usize,
     /// Eigenpairs DiffusionNet diffuses with (the reference: 128).
     pub k_eig: usize,
+    /// Spectral upsampling of the network's map (isometric branch): ZoomOut from this many
+    /// eigenpairs to `k_fmap` in steps of `zoomout_step`, full resolution. `None`: the
+    /// reference's map as is. The reference's `Cxy` fits all 200 eigenpairs to a map whose
+    /// high frequencies are noise; restarting lower and growing the basis with the map keeps
+    /// the fmap consistent with a point map at every size.
+    pub zoomout_from: Option<usize>,
+    pub zoomout_step: usize,
     /// Run the PDC refinement from the network's map. Off: confidences are the EM posteriors
     /// of the unrefined map (`max_rounds = 0`).
     pub refine: bool,
@@ -60,6 +69,10 @@ impl Default for LearnedParams {
             input: None,
             k_fmap: 200,
             k_eig: 128,
+            // Chosen on the held-out training shapes (FAUST_r tr_reg_075..079, SCAPE
+            // mesh046..050, 25 pairs each), not on test pairs; see the model card.
+            zoomout_from: Some(100),
+            zoomout_step: 20,
             // Off: on the maps of a well-trained model refinement moves more correct matches
             // than it repairs (first 20 FAUST_r test pairs: the embedded model 1.566 without,
             // 1.669 with; the reference weights 1.338 / 1.416). It repaired the weak maps of an
@@ -300,6 +313,38 @@ impl Matcher for LearnedMatcher {
         if cancel.is_cancelled() {
             return Err(MatchError::Cancelled);
         }
+        let k = maps.cxy.nrows();
+        let initial = match (p.zoomout_from, self.branch) {
+            (Some(k_start), Branch::Isometric) => {
+                let zoomout_params = ZoomOutParams {
+                    k_end: k,
+                    step: p.zoomout_step,
+                    both_directions: false,
+                    par,
+                    subsample: None,
+                    project_at_full: true,
+                };
+                timings
+                    .time("zoomout", || {
+                        zoomout_target_from_source(
+                            &maps.target_from_source,
+                            &source.basis,
+                            &target.basis,
+                            k_start.min(k),
+                            &zoomout_params,
+                            cancel,
+                        )
+                    })
+                    .map_err(|e| match e {
+                        FmapError::Cancelled => MatchError::Cancelled,
+                        other => MatchError::Numerical {
+                            stage: "zoomout",
+                            message: other.to_string(),
+                        },
+                    })?
+            }
+            _ => maps.target_from_source,
+        };
         let mut refine_params = p.refine_params.clone();
         if !p.refine {
             refine_params.max_rounds = 0;
@@ -309,7 +354,7 @@ impl Matcher for LearnedMatcher {
                 pdc_refine(
                     source,
                     target,
-                    &maps.target_from_source,
+                    &initial,
                     Some(Descriptors {
                         source: f_s.as_ref().as_ref(),
                         target: f_t.as_ref().as_ref(),
@@ -327,9 +372,8 @@ impl Matcher for LearnedMatcher {
                 },
             })?;
         // The documented fmap of the result is the one induced by the final map; without
-        // refinement (and for the non-isometric branch) that differs from the reference's
-        // Cxy only through p2p vs pyx, so it is recomputed rather than reused.
-        let k = maps.cxy.nrows();
+        // ZoomOut and refinement (and for the non-isometric branch) that differs from the
+        // reference's Cxy only through p2p vs pyx, so it is recomputed rather than reused.
         crate::pipeline::finish_match(
             source,
             target,

@@ -118,7 +118,9 @@ pub fn matcher_by_name_with_weights(
         .map_err(|e| anyhow::anyhow!("unknown --method {name:?}: {e}"))?;
     // threads 0: the kernels use the worker's own rayon pool.
     Ok(Arc::from(crate::pipeline::matcher_for(
-        method, weights, None, 0,
+        method,
+        weights,
+        &crate::pipeline::MatcherOptions::default(),
     )?))
 }
 
