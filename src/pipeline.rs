@@ -23,6 +23,31 @@ pub enum MatchError {
     },
 }
 
+impl MatchError {
+    /// The error of a functional-map stage: cancellation stays cancellation, anything else is a
+    /// numerical failure of `stage`.
+    pub(crate) fn from_fmap(stage: &'static str) -> impl Fn(crate::fmap::FmapError) -> Self {
+        move |e| match e {
+            crate::fmap::FmapError::Cancelled => MatchError::Cancelled,
+            other => MatchError::Numerical {
+                stage,
+                message: other.to_string(),
+            },
+        }
+    }
+
+    /// The same for a PDC stage.
+    pub(crate) fn from_pdc(stage: &'static str) -> impl Fn(crate::pdc::PdcError) -> Self {
+        move |e| match e {
+            crate::pdc::PdcError::Cancelled => MatchError::Cancelled,
+            other => MatchError::Numerical {
+                stage,
+                message: other.to_string(),
+            },
+        }
+    }
+}
+
 /// A dense correspondence from `source` to `target`.
 #[derive(Clone, Debug)]
 pub struct MatchResult {
@@ -105,6 +130,8 @@ pub struct MatcherOptions {
     /// ZoomOut of the network's map (`learned` only; default on,
     /// [`crate::learned::LearnedParams::zoomout_from`]). Off: the reference's exact path.
     pub zoomout: Option<bool>,
+    /// Its start size (`learned` only; default 100); ignored when `zoomout` is `Some(false)`.
+    pub zoomout_from: Option<usize>,
     /// Threads of the per-pair kernels (1 = sequential, 0 = all cores / the caller's pool).
     pub threads: usize,
 }
@@ -121,10 +148,10 @@ pub fn matcher_for(
             Err(MatcherError::UnexpectedWeights(w.display().to_string()))
         }
         (Method::Axiomatic, None) => {
-            if options.zoomout.is_some() {
+            if options.zoomout.is_some() || options.zoomout_from.is_some() {
                 // Axiomatic always runs ZoomOut: it is how its small fmap becomes a point map.
                 return Err(MatcherError::NotApplicable {
-                    option: "--zoomout / --no-zoomout",
+                    option: "--zoomout / --no-zoomout / --zoomout-from",
                 });
             }
             Ok(Box::new(axiomatic(
@@ -179,6 +206,8 @@ fn learned_params(options: &MatcherOptions) -> crate::learned::LearnedParams {
     params.refine = options.refine.unwrap_or(params.refine);
     if options.zoomout == Some(false) {
         params.zoomout_from = None;
+    } else if let Some(k_start) = options.zoomout_from {
+        params.zoomout_from = Some(k_start);
     }
     params.refine_params.em.threads = options.threads;
     params

@@ -15,6 +15,7 @@ use pdcmatch::pipeline::{MatchError, Matcher, MatcherError, MatcherOptions, Meth
 const ONE_THREAD: MatcherOptions = MatcherOptions {
     refine: None,
     zoomout: None,
+    zoomout_from: None,
     threads: 1,
 };
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_mesh};
@@ -74,6 +75,14 @@ fn learned_without_weights_is_the_embedded_model_and_axiomatic_rejects_weights()
         Err(MatcherError::NotApplicable { .. })
     ));
     assert!(matcher_for(Method::Learned, None, &no_zoomout).is_ok());
+    let start_80 = MatcherOptions {
+        zoomout_from: Some(80),
+        ..ONE_THREAD
+    };
+    assert!(matches!(
+        matcher_for(Method::Axiomatic, None, &start_80),
+        Err(MatcherError::NotApplicable { .. })
+    ));
 }
 
 #[test]
@@ -194,6 +203,7 @@ fn random_network_matches_both_branches_and_bad_inputs_are_typed() {
         "similarity",
         "fmap",
         "pointmap",
+        "zoomout",
         "pdc_refine",
     ] {
         assert!(r.timings.get(stage).is_some(), "stage {stage}");
@@ -205,6 +215,8 @@ fn random_network_matches_both_branches_and_bad_inputs_are_typed() {
         .match_shapes(&s, &t, &CancelFlag::new())
         .expect("xyz match");
     assert_eq!(r.target_from_source.len(), s.n_vertices());
+    // The ZoomOut belongs to the isometric branch only.
+    assert!(r.timings.get("zoomout").is_none());
 
     // No gradient operators: DiffusionNet cannot run.
     let bare = sphere(140, false);

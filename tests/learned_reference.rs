@@ -210,6 +210,7 @@ fn faust_r_subset_matches_reference_run() {
             refine: Some(false),
             zoomout: Some(false),
             threads: 0,
+            ..Default::default()
         },
     )
     .expect("matcher");

@@ -66,10 +66,6 @@ impl AxiomaticMatcher {
     }
 }
 
-fn numerical(stage: &'static str) -> impl Fn(String) -> MatchError {
-    move |message| MatchError::Numerical { stage, message }
-}
-
 impl Matcher for AxiomaticMatcher {
     fn name(&self) -> &str {
         "axiomatic"
@@ -124,13 +120,7 @@ impl Matcher for AxiomaticMatcher {
                 cancel,
             )
         });
-        let zo = zo.map_err(|e| match e {
-            crate::fmap::FmapError::Cancelled => MatchError::Cancelled,
-            other => MatchError::Numerical {
-                stage: "zoomout",
-                message: other.to_string(),
-            },
-        })?;
+        let zo = zo.map_err(MatchError::from_fmap("zoomout"))?;
 
         // 3. PDC refinement (0 rounds = confidences only).
         let mut refine_params = p.refine_params.clone();
@@ -149,10 +139,7 @@ impl Matcher for AxiomaticMatcher {
                     cancel,
                 )
             })
-            .map_err(|e| match e {
-                crate::pdc::PdcError::Cancelled => MatchError::Cancelled,
-                other => numerical("pdc_refine")(other.to_string()),
-            })?;
+            .map_err(MatchError::from_pdc("pdc_refine"))?;
 
         crate::pipeline::finish_match(source, target, refined, k_end, timings, "axiomatic", None)
     }

@@ -39,6 +39,9 @@ pub struct PipelineFlags {
     /// `learned` only: ZoomOut of the network's map from 100 to 200 eigenpairs (the default).
     #[arg(long)]
     zoomout: bool,
+    /// `learned` only: the ZoomOut's start size (default 100; at most 200).
+    #[arg(long, conflicts_with = "no_zoomout", value_parser = clap::value_parser!(u16).range(1..))]
+    zoomout_from: Option<u16>,
 }
 
 impl PipelineFlags {
@@ -46,6 +49,7 @@ impl PipelineFlags {
         MatcherOptions {
             refine: on_off_flag(self.refine, self.no_refine),
             zoomout: on_off_flag(self.zoomout, self.no_zoomout),
+            zoomout_from: self.zoomout_from.map(usize::from),
             threads,
         }
     }

@@ -21,7 +21,7 @@ use faer::{Mat, Par};
 
 use crate::cancel::CancelFlag;
 use crate::features::{DiffusionNet, FeatureError, InputKind, ShapeInputs};
-use crate::fmap::{FmapError, ZoomOutParams, zoomout_target_from_source};
+use crate::fmap::{ZoomOutParams, zoomout_target_from_source};
 use crate::pdc::refine::{Descriptors, RefineParams, pdc_refine};
 use crate::pipeline::{MatchError, MatchResult, Matcher};
 use crate::prepare::PreparedShape;
@@ -335,13 +335,7 @@ impl Matcher for LearnedMatcher {
                             cancel,
                         )
                     })
-                    .map_err(|e| match e {
-                        FmapError::Cancelled => MatchError::Cancelled,
-                        other => MatchError::Numerical {
-                            stage: "zoomout",
-                            message: other.to_string(),
-                        },
-                    })?
+                    .map_err(MatchError::from_fmap("zoomout"))?
             }
             _ => maps.target_from_source,
         };
@@ -364,13 +358,7 @@ impl Matcher for LearnedMatcher {
                     cancel,
                 )
             })
-            .map_err(|e| match e {
-                crate::pdc::PdcError::Cancelled => MatchError::Cancelled,
-                other => MatchError::Numerical {
-                    stage: "pdc_refine",
-                    message: other.to_string(),
-                },
-            })?;
+            .map_err(MatchError::from_pdc("pdc_refine"))?;
         // The documented fmap of the result is the one induced by the final map; without
         // ZoomOut and refinement (and for the non-isometric branch) that differs from the
         // reference's Cxy only through p2p vs pyx, so it is recomputed rather than reused.
