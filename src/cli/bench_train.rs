@@ -115,28 +115,44 @@ fn cosine(a: &[f64], b: &[f64]) -> f64 {
     dot / (na * nb)
 }
 
+fn norm(g: &[f64]) -> f64 {
+    g.iter().map(|x| x * x).sum::<f64>().sqrt()
+}
+
+fn difference(a: &[f64], b: &[f64]) -> Vec<f64> {
+    a.iter().zip(b).map(|(x, y)| x - y).collect()
+}
+
 /// How well the subsampled pair loss estimates the full one at a given network state
 /// (`weights`: a model file or a training checkpoint): loss ratio and the
 /// cosine between the full gradient and the subsampled ones (single draws and their mean),
-/// same dropout masks, deformation loss on.
+/// same dropout masks, deformation loss off and on. Then the size of the deformation term's
+/// own gradient (the difference of the two, the spectral part being identical) against the
+/// spectral losses', at full resolution and per sample size: after the clip to norm 1 the
+/// larger one sets the step's direction.
 fn gradient_agreement(data: &TrainData, weights: &Path, samples: &[usize]) -> anyhow::Result<()> {
     let mut trainer = Trainer::new(TrainConfig::default())?;
     trainer.load_weights(weights)?;
+    let draws = 4;
+    let sampled: Vec<usize> = samples.iter().copied().filter(|&m| m > 0).collect();
+    // [deform off, deform on] x (full resolution, draws per sample size).
+    let mut full_grads = Vec::new();
+    let mut sampled_grads: Vec<Vec<Vec<Vec<f64>>>> = Vec::new();
     for deform in [false, true] {
         let (full, g_full) = trainer.gradient_probe(data, 0, 1, 7, 0, 0, deform)?;
         println!(
             "gradient agreement with the full-resolution loss (total {:.3}, deform {:.3}, gradient norm {:.1}, {} EM passes, inliers {:.4}) at {}:",
             full.total,
             full.deform,
-            g_full.iter().map(|g| g * g).sum::<f64>().sqrt(),
+            norm(&g_full),
             full.em_passes,
             full.inlier_fraction,
             weights.display()
         );
-        for &m in samples.iter().filter(|&&m| m > 0) {
-            let draws = 4;
+        let mut per_sample = Vec::new();
+        for &m in &sampled {
             let mut mean = vec![0.0; g_full.len()];
-            let (mut cos, mut ratio) = (Vec::new(), Vec::new());
+            let (mut cos, mut ratio, mut grads) = (Vec::new(), Vec::new(), Vec::new());
             for d in 0..draws {
                 let (v, g) = trainer.gradient_probe(data, 0, 1, 7, m, 100 + d, deform)?;
                 cos.push(cosine(&g, &g_full));
@@ -144,6 +160,7 @@ fn gradient_agreement(data: &TrainData, weights: &Path, samples: &[usize]) -> an
                 for (acc, x) in mean.iter_mut().zip(&g) {
                     *acc += x / draws as f64;
                 }
+                grads.push(g);
             }
             println!(
                 "  sample {m}: loss ratio {:.3} (median of {draws}), gradient cosine {:.3} (median single draw), {:.3} (mean of {draws} draws)",
@@ -151,7 +168,36 @@ fn gradient_agreement(data: &TrainData, weights: &Path, samples: &[usize]) -> an
                 median(cos),
                 cosine(&mean, &g_full)
             );
+            per_sample.push(grads);
         }
+        full_grads.push(g_full);
+        sampled_grads.push(per_sample);
+    }
+    let deform_part = difference(&full_grads[1], &full_grads[0]);
+    println!(
+        "deformation term's gradient against the spectral losses' (norms; cosine between them):"
+    );
+    println!(
+        "  all vertices: spectral {:.0}, deformation {:.0} ({:.2}x), cosine {:.3}",
+        norm(&full_grads[0]),
+        norm(&deform_part),
+        norm(&deform_part) / norm(&full_grads[0]),
+        cosine(&deform_part, &full_grads[0])
+    );
+    for (i, &m) in sampled.iter().enumerate() {
+        let (mut spectral, mut part, mut cos) = (Vec::new(), Vec::new(), Vec::new());
+        for (off, on) in sampled_grads[0][i].iter().zip(&sampled_grads[1][i]) {
+            let d = difference(on, off);
+            spectral.push(norm(off));
+            part.push(norm(&d));
+            cos.push(cosine(&d, off));
+        }
+        let (spectral, part) = (median(spectral), median(part));
+        println!(
+            "  sample {m} (medians of {draws} draws): spectral {spectral:.0}, deformation {part:.0} ({:.2}x), cosine {:.3}",
+            part / spectral,
+            median(cos)
+        );
     }
     Ok(())
 }
