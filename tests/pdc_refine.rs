@@ -7,7 +7,8 @@ use faer::Par;
 use pdcmatch::CancelFlag;
 use pdcmatch::mesh::ReadInfo;
 use pdcmatch::pdc::PdcError;
-use pdcmatch::pdc::refine::{Descriptors, RefineParams, pdc_refine};
+use pdcmatch::pdc::auroc;
+use pdcmatch::pdc::refine::{Descriptors, RefineParams, WarmStart, pdc_refine};
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_mesh};
 use pdcmatch::shapes;
 
@@ -73,6 +74,50 @@ fn refinement_repairs_scrambled_matches() {
     assert!(before > src.n_vertices() / 5, "{before}");
     assert!(after * 10 < before, "wrong matches {before} -> {after}");
     assert!(out.confidence.iter().all(|c| (0.0..=1.0).contains(c)));
+}
+
+/// A warm-started final EM changes no match (it only scores the final map); its confidences
+/// still flag the matches that stay wrong. Warm starts in every round still repair the map.
+#[test]
+fn warm_starts_keep_the_map_and_the_confidences_meaningful() {
+    let (src, tgt) = (prepared(0.0), prepared(0.25));
+    let (start, _) = scrambled(src.n_vertices());
+    let run = |warm_start: WarmStart| {
+        let p = RefineParams {
+            warm_start,
+            ..params()
+        };
+        pdc_refine(&src, &tgt, &start, None, &p, Par::Seq, &CancelFlag::new()).expect("refine")
+    };
+    let (off, fin, every) = (
+        run(WarmStart::Off),
+        run(WarmStart::Final),
+        run(WarmStart::EveryRound),
+    );
+    assert_eq!(fin.target_from_source, off.target_from_source);
+    assert_eq!(fin.changed_fraction, off.changed_fraction);
+    let max_diff = off
+        .confidence
+        .iter()
+        .zip(&fin.confidence)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    eprintln!(
+        "final EM passes: cold {}, warm {}; max confidence difference {max_diff:.3e}",
+        off.em_passes, fin.em_passes
+    );
+    // The warm final EM lands on the cold one's fixed point (here 1.5e-7 apart, 3 passes
+    // instead of 18).
+    assert!(fin.em_passes < off.em_passes);
+    assert!(max_diff < 1e-3, "confidences differ by up to {max_diff}");
+    // Where matches stay wrong after refinement, the confidences must still rank them low.
+    let correct: Vec<bool> = (0..start.len())
+        .map(|i| fin.target_from_source[i] as usize == i)
+        .collect();
+    if correct.iter().any(|c| !c) {
+        assert!(auroc(&fin.confidence, &correct) > 0.9);
+    }
+    assert!(n_wrong(&every.target_from_source) * 10 < n_wrong(&start));
 }
 
 #[test]

@@ -2,7 +2,7 @@
 //! deformation recovery on meshes with their own eigenbasis, plus the AUROC helper.
 
 use faer::Mat;
-use pdcmatch::pdc::{EmParams, auroc, norm2, pdc_em};
+use pdcmatch::pdc::{EmParams, EmStart, PdcError, auroc, norm2, pdc_em, pdc_em_from};
 use pdcmatch::spectral::eigen::{EigenParams, Eigenbasis, eigenbasis};
 use pdcmatch::spectral::laplacian::{cotan_laplacian, lumped_mass};
 use pdcmatch::{CancelFlag, TriMesh, shapes};
@@ -153,6 +153,87 @@ fn recovers_bend_and_flags_scrambled_matches() {
     let (auc, ratio) = outlier_case(&mesh, &target, &eb, 5);
     assert!(auc >= 0.95, "AUROC {auc} < 0.95");
     assert!(ratio <= 0.02, "inlier residual ratio {ratio} > 0.02");
+}
+
+/// A warm start at the cold EM's own fixed point converges in fewer passes to the same
+/// deformation and posteriors; a start at `s2 = 0` runs no pass and keeps its displacement.
+#[test]
+fn warm_start_at_the_fixed_point_converges_faster_to_it() {
+    let mesh = shapes::torus(64, 32, 1.0, 0.35);
+    let eb = basis(&mesh, 80);
+    let (y, inlier) = scramble(&positions(&shapes::bend(&mesh, 0.8)), 0.2, 5);
+    let nrm = norm2(positions(&mesh).as_ref(), y.as_ref()).unwrap();
+    let run = |start: Option<EmStart<'_>>| {
+        pdc_em_from(
+            nrm.x.as_ref(),
+            nrm.y.as_ref(),
+            eb.evecs.as_ref(),
+            &eb.evals,
+            &EmParams::default(),
+            start,
+            &CancelFlag::new(),
+        )
+    };
+    let cold = run(None).unwrap();
+    let displacement = &cold.deformed - &nrm.x;
+    let warm = run(Some(EmStart {
+        displacement: displacement.as_ref(),
+        sigma2: cold.sigma2,
+        gamma: cold.gamma,
+    }))
+    .unwrap();
+    eprintln!("passes: cold {}, warm {}", cold.passes, warm.passes);
+    assert!(
+        warm.passes < cold.passes,
+        "{} vs {}",
+        warm.passes,
+        cold.passes
+    );
+    let moved = (0..nrm.x.nrows())
+        .map(|i| {
+            (0..3)
+                .map(|c| (warm.deformed[(i, c)] - cold.deformed[(i, c)]).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        })
+        .fold(0.0, f64::max);
+    // Normalized units: the shape's RMS radius is 1.
+    assert!(
+        moved < 1e-2,
+        "warm deformation differs from cold by up to {moved}"
+    );
+    assert!(auroc(&warm.posteriors, &inlier) >= 0.95);
+
+    let frozen = run(Some(EmStart {
+        displacement: displacement.as_ref(),
+        sigma2: 0.0,
+        gamma: 0.5,
+    }))
+    .unwrap();
+    assert_eq!(frozen.passes, 0);
+    assert!((&frozen.deformed - &cold.deformed).norm_max() < 1e-12);
+
+    let short = Mat::<f64>::zeros(nrm.x.nrows() - 1, 3);
+    let bad_shape = run(Some(EmStart {
+        displacement: short.as_ref(),
+        sigma2: 1e-3,
+        gamma: 0.9,
+    }));
+    assert!(
+        matches!(bad_shape, Err(PdcError::ShapeMismatch(_))),
+        "{bad_shape:?}"
+    );
+    for (sigma2, gamma) in [(-1.0, 0.9), (f64::NAN, 0.9), (1e-3, 1.0), (1e-3, 0.0)] {
+        let e = run(Some(EmStart {
+            displacement: displacement.as_ref(),
+            sigma2,
+            gamma,
+        }));
+        assert!(
+            matches!(e, Err(PdcError::InvalidParams(_))),
+            "{sigma2} {gamma}: {e:?}"
+        );
+    }
 }
 
 #[test]

@@ -11,7 +11,8 @@ use faer::Par;
 
 use crate::cancel::CancelFlag;
 use crate::fmap::{ZoomOutParams, zoomout};
-use crate::pdc::refine::{RefineParams, pdc_refine};
+use crate::pdc::GramPrecision;
+use crate::pdc::refine::{RefineParams, WarmStart, pdc_refine};
 use crate::pipeline::{MatchError, MatchResult, Matcher};
 use crate::prepare::PreparedShape;
 use crate::spectral::eigen::par_for;
@@ -48,10 +49,27 @@ impl Default for AxiomaticParams {
             zoomout_subsample: Some(1000),
             zoomout_project_at_full: false,
             refine: true,
-            refine_params: RefineParams::default(),
+            refine_params: axiomatic_refine_params(),
             threads: 1,
         }
     }
+}
+
+/// The refinement settings of `axiomatic`: [`RefineParams::default`] with three changes for
+/// speed, measured on all 400 FAUST_r test pairs (`pdcmatch eval --set FAUST_r --method
+/// axiomatic`; error x100, AUC, confidence AUROC). The f32 block Gram and a warm-started final
+/// EM left the result unchanged (5.34, 0.854, 0.728 before and after); then capping every EM
+/// at `max_iter` 7 (6 passes instead of up to 19) moved it to 5.37, 0.855, 0.767, for about
+/// half the refinement time. (Capping only the EMs that steer re-matching and keeping 19
+/// passes for the final one gave 5.37, 0.855, 0.765: the confidences do not need them.)
+pub fn axiomatic_refine_params() -> RefineParams {
+    let mut params = RefineParams {
+        warm_start: WarmStart::Final,
+        ..RefineParams::default()
+    };
+    params.em.max_iter = 7;
+    params.em.gram_precision = GramPrecision::F32;
+    params
 }
 
 /// WKS + oriented functional map + ZoomOut + PDC refinement.

@@ -33,9 +33,12 @@ pub enum BenchKind {
 pub struct BenchArgs {
     #[arg(value_enum)]
     kind: BenchKind,
-    /// Mesh to prepare (default: FAUST_r tr_reg_080 under --shared).
+    /// Mesh to prepare (default: FAUST_r tr_reg_080 under --shared); `pair`: the source.
     #[arg(long)]
     mesh: Option<PathBuf>,
+    /// `pair`: the target mesh (default: FAUST_r tr_reg_081 under --shared).
+    #[arg(long)]
+    target_mesh: Option<PathBuf>,
     /// The shared folder with data/ and reference/.
     #[arg(long, default_value = "../shared", env = "PDCMATCH_SHARED")]
     shared: PathBuf,
@@ -122,6 +125,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         ),
         BenchKind::Pair => super::bench_pair::run(
             &args.shared,
+            (args.mesh.as_deref(), args.target_mesh.as_deref()),
             &params,
             &args.levels,
             args.repeats,

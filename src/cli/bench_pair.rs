@@ -29,17 +29,25 @@ fn prepare(path: &Path, subdivide: u32, params: &PrepareParams) -> anyhow::Resul
     )?)
 }
 
-/// Runs the bench: FAUST_r 080 -> 081 at each level of `subdivisions`, `repeats` pairs each
-/// (at least 1; levels above 0 run once), `threads` for the pair kernels (0 = all cores).
+/// Runs the bench: `source_path -> target_path` (default FAUST_r 080 -> 081 under `shared`)
+/// at each level of `subdivisions`, `repeats` pairs each (at least 1; levels above 0 run once),
+/// `threads` for the pair kernels (0 = all cores).
 pub fn run(
     shared: &Path,
+    meshes: (Option<&Path>, Option<&Path>),
     params: &PrepareParams,
     subdivisions: &[u32],
     repeats: usize,
     threads: usize,
 ) -> anyhow::Result<()> {
-    let source_path = shared.join("data/FAUST_r/off/tr_reg_080.off");
-    let target_path = shared.join("data/FAUST_r/off/tr_reg_081.off");
+    let source_path = meshes.0.map_or_else(
+        || shared.join("data/FAUST_r/off/tr_reg_080.off"),
+        Path::to_path_buf,
+    );
+    let target_path = meshes.1.map_or_else(
+        || shared.join("data/FAUST_r/off/tr_reg_081.off"),
+        Path::to_path_buf,
+    );
     // The same construction as `match`, `eval` and the server (EM threads included).
     let matcher = matcher_for(
         Method::Axiomatic,
@@ -50,7 +58,9 @@ pub fn run(
         },
     )?;
     println!(
-        "axiomatic pair FAUST_r tr_reg_080 -> tr_reg_081, {threads} thread(s) (0 = all), medians in ms (preparation excluded)"
+        "axiomatic pair {} -> {}, {threads} thread(s) (0 = all), medians in ms (preparation excluded)",
+        source_path.display(),
+        target_path.display()
     );
     for &level in subdivisions {
         let source = prepare(&source_path, level, params)?;

@@ -212,20 +212,47 @@ fn full_distance(q: &[f64], p: &[f64]) -> f64 {
         .sum()
 }
 
-/// `|q - p|^2` summed in coordinate order, or `None` as soon as a partial sum exceeds `bound`
-/// (partial sums of squares never decrease, so such a point cannot win or tie).
+/// Relative slack of the lane-parallel screen in [`bounded_distance`]: a partial sum of `m <= 2^20`
+/// non-negative terms computed in any order is within `m * eps` (relative) of the exact one,
+/// far below this.
+const SCREEN_SLACK: f64 = 1e-9;
+
+/// `|q - p|^2` summed in coordinate order, or `None` when `p` cannot win or tie against
+/// `bound`.
+///
+/// A sequential sum is one long chain of dependent additions; the screen instead keeps eight
+/// independent lanes (vectorizable), checks their partial sum against the bound every 16
+/// coordinates (partial sums of squares never decrease), and rejects only above
+/// `bound * (1 + SCREEN_SLACK)`, so rounding of the reordered sum cannot reject a point whose
+/// exact distance wins or ties. Survivors, a few per query, are rescored in coordinate order,
+/// so the returned distance is bit-identical to [`full_distance`] and to the GEMM search's
+/// rescoring.
 fn bounded_distance(q: &[f64], p: &[f64], bound: f64) -> Option<f64> {
-    let mut s = 0.0;
-    for (chunk_q, chunk_p) in q.chunks(8).zip(p.chunks(8)) {
-        for (a, b) in chunk_q.iter().zip(chunk_p) {
-            let t = a - b;
-            s += t * t;
+    let limit = bound * (1.0 + SCREEN_SLACK);
+    let mut lanes = [0.0f64; 8];
+    let (mut qc, mut pc) = (q.chunks_exact(16), p.chunks_exact(16));
+    for (chunk_q, chunk_p) in (&mut qc).zip(&mut pc) {
+        for half in 0..2 {
+            for (j, lane) in lanes.iter_mut().enumerate() {
+                let t = chunk_q[8 * half + j] - chunk_p[8 * half + j];
+                *lane += t * t;
+            }
         }
-        if s > bound {
+        if lanes.iter().sum::<f64>() > limit {
             return None;
         }
     }
-    Some(s)
+    let tail: f64 = qc
+        .remainder()
+        .iter()
+        .zip(pc.remainder())
+        .map(|(a, b)| (a - b) * (a - b))
+        .sum();
+    if lanes.iter().sum::<f64>() + tail > limit {
+        return None;
+    }
+    let exact = full_distance(q, p);
+    (exact <= bound).then_some(exact)
 }
 
 /// For each query (row of `queries: [n_q, 3 + d]`), the index of the closest row of

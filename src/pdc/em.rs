@@ -158,6 +158,34 @@ pub fn pdc_em(
     params: &EmParams,
     cancel: &CancelFlag,
 ) -> Result<EmResult, PdcError> {
+    pdc_em_from(x, y, evecs, evals, params, None, cancel)
+}
+
+/// A warm start for [`pdc_em_from`]: a deformation fitted before (e.g. by the EM of the
+/// previous refinement round, carried into this EM's normalized frame) and its noise level.
+#[derive(Clone, Copy, Debug)]
+pub struct EmStart<'a> {
+    /// `[n, d]`: the starting displacement `T(x) - x`; the first E-step measures the residuals
+    /// `||y_i - x_i - displacement_i||^2` against it instead of against `W = 0`.
+    pub displacement: MatRef<'a, f64>,
+    /// Starting `s2` (>= 0) and inlier weight `gamma` (in (0, 1)) instead of the reference's
+    /// `mean ||y - x||^2 / d` and `params.gamma`.
+    pub sigma2: f64,
+    pub gamma: f64,
+}
+
+/// [`pdc_em`] from an optional warm start (`None`: exactly [`pdc_em`]). The returned `w` and
+/// `deformed` always come from this run's own last M-step; if no pass runs, `w` is zero and
+/// `deformed` is `x` plus the start's displacement.
+pub fn pdc_em_from(
+    x: MatRef<'_, f64>,
+    y: MatRef<'_, f64>,
+    evecs: MatRef<'_, f64>,
+    evals: &[f64],
+    params: &EmParams,
+    start: Option<EmStart<'_>>,
+    cancel: &CancelFlag,
+) -> Result<EmResult, PdcError> {
     let (n, d) = x.shape();
     let k = evecs.ncols();
     if y.shape() != (n, d) {
@@ -203,10 +231,47 @@ pub fn pdc_em(
     let dxy = Mat::<f64>::from_fn(n, d, |i, j| y[(i, j)] - x[(i, j)]);
     let mut w = Mat::<f64>::zeros(k, d);
     let mut uw = Mat::<f64>::zeros(n, d);
-    // r_i = ||V_i||^2, initially ||Y_i - X_i||^2.
-    let mut r: Vec<f64> = (0..n).map(|i| row_sq(dxy.as_ref(), i)).collect();
-    let mut s2 = r.iter().sum::<f64>() / (nf * df);
-    let mut gamma = params.gamma;
+    // r_i = ||V_i||^2, initially ||Y_i - X_i||^2 (cold) or ||Y_i - X_i - D_i||^2 (warm).
+    let (mut r, mut s2, mut gamma) = match start {
+        None => {
+            let r: Vec<f64> = (0..n).map(|i| row_sq(dxy.as_ref(), i)).collect();
+            let s2 = r.iter().sum::<f64>() / (nf * df);
+            (r, s2, params.gamma)
+        }
+        Some(st) => {
+            if st.displacement.shape() != (n, d) {
+                return Err(PdcError::ShapeMismatch(format!(
+                    "warm-start displacement is {}x{}, x is {n}x{d}",
+                    st.displacement.nrows(),
+                    st.displacement.ncols()
+                )));
+            }
+            check_finite(st.displacement, "warm-start displacement")?;
+            // s2 <= min_sigma2 is allowed: the loop then stops before its first pass, as a
+            // cold start on coincident points does.
+            if !(st.sigma2 >= 0.0 && st.sigma2.is_finite()) {
+                return Err(PdcError::InvalidParams(format!(
+                    "warm-start sigma2 = {} (must be finite and >= 0)",
+                    st.sigma2
+                )));
+            }
+            if !(st.gamma > 0.0 && st.gamma < 1.0) {
+                return Err(PdcError::InvalidParams(format!(
+                    "warm-start gamma = {} (must be in (0, 1))",
+                    st.gamma
+                )));
+            }
+            uw.copy_from(st.displacement);
+            let r = (0..n)
+                .map(|i| {
+                    (0..d)
+                        .map(|c| (dxy[(i, c)] - uw[(i, c)]).powi(2))
+                        .sum::<f64>()
+                })
+                .collect();
+            (r, st.sigma2, st.gamma)
+        }
+    };
     let mut p = vec![1.0; n];
     let (mut e, mut tecr) = (1.0f64, 1.0f64);
     let mut iter = 1usize;

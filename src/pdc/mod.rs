@@ -17,7 +17,10 @@ mod loss;
 mod norm;
 pub mod refine;
 
-pub use em::{EmParams, EmResult, EmTrace, GAMMA_CLAMP, GramPrecision, StopReason, pdc_em};
+pub use em::{
+    EmParams, EmResult, EmStart, EmTrace, GAMMA_CLAMP, GramPrecision, StopReason, pdc_em,
+    pdc_em_from,
+};
 pub use loss::{DeformLossKind, deform_loss};
 pub use norm::{NormTransform, Normalized, norm2, normalize_points};
 

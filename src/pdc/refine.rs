@@ -18,7 +18,7 @@ use faer::{Mat, MatRef, Par};
 
 use super::PdcError;
 use super::norm2;
-use super::{EmParams, EmResult, pdc_em};
+use super::{EmParams, EmResult, EmStart, pdc_em_from};
 use crate::cancel::CancelFlag;
 use crate::fmap::fmap_from_pointmap;
 use crate::knn::nearest_neighbors_spatial;
@@ -42,6 +42,9 @@ pub struct RefineParams {
     pub descriptor_weight: f64,
     /// Re-match only source vertices whose posterior is below this; `None`: all of them.
     pub rematch_below: Option<f64>,
+    /// Which EMs after the first start from the previous round's deformation, noise level and
+    /// inlier weight (carried into the new normalized frame) instead of from `W = 0`.
+    pub warm_start: WarmStart,
     pub em: EmParams,
 }
 
@@ -55,9 +58,22 @@ impl Default for RefineParams {
             spectral_weight: 1.0,
             descriptor_weight: 1.0,
             rematch_below: None,
+            warm_start: WarmStart::Off,
             em: EmParams::default(),
         }
     }
+}
+
+/// See [`RefineParams::warm_start`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum WarmStart {
+    /// Every EM starts from `W = 0`, as the reference's.
+    #[default]
+    Off,
+    /// Only the final EM (the confidences; it changes no match) starts warm.
+    Final,
+    /// Every EM after the first starts warm.
+    EveryRound,
 }
 
 /// The outcome of [`pdc_refine`].
@@ -81,34 +97,65 @@ fn positions(mesh: &crate::mesh::TriMesh) -> Mat<f64> {
     Mat::from_fn(mesh.n_vertices(), 3, |r, c| mesh.positions[r][c])
 }
 
-/// Runs the EM for the current map: `(result, y_transform center, y_transform scale)`.
+/// One EM's fit and the frame it was fitted in.
+struct FittedEm {
+    em: EmResult,
+    /// The normalized target frame: `y_n = (y - center) / scale`.
+    center: Vec<f64>,
+    scale: f64,
+}
+
+impl FittedEm {
+    /// `[n, 3]`: the deformed source in original target units.
+    fn deformed_original(&self, r: usize, c: usize) -> f64 {
+        self.em.deformed[(r, c)] * self.scale + self.center[c]
+    }
+}
+
+/// Runs the EM for the current map, warm-started from `previous` when given.
 fn em_for_map(
     source: &PreparedShape,
     target: &PreparedShape,
     target_from_source: &[u32],
     params: &RefineParams,
+    previous: Option<&FittedEm>,
     cancel: &CancelFlag,
-) -> Result<(EmResult, Vec<f64>, f64), PdcError> {
+) -> Result<FittedEm, PdcError> {
     let x = positions(&source.mesh);
     let y = Mat::from_fn(x.nrows(), 3, |r, c| {
         target.mesh.positions[target_from_source[r] as usize][c]
     });
     let normalized = norm2(x.as_ref(), y.as_ref())?;
+    let (center, scale) = (
+        normalized.y_transform.center.clone(),
+        normalized.y_transform.scale,
+    );
     let k = params.k_deform.min(source.basis.k());
     let evecs = source.basis.evecs.as_ref().subcols(0, k);
-    let result = pdc_em(
+    // The previous deformation, re-expressed in this map's normalized target frame (the
+    // frame moves with the matched points).
+    let displacement = previous.map(|prev| {
+        Mat::from_fn(x.nrows(), 3, |r, c| {
+            (prev.deformed_original(r, c) - center[c]) / scale - normalized.x[(r, c)]
+        })
+    });
+    let start = previous
+        .zip(displacement.as_ref())
+        .map(|(prev, disp)| EmStart {
+            displacement: disp.as_ref(),
+            sigma2: prev.em.sigma2 * (prev.scale / scale).powi(2),
+            gamma: prev.em.gamma,
+        });
+    let em = pdc_em_from(
         normalized.x.as_ref(),
         normalized.y.as_ref(),
         evecs,
         &source.basis.evals[..k],
         &params.em,
+        start,
         cancel,
     )?;
-    Ok((
-        result,
-        normalized.y_transform.center.clone(),
-        normalized.y_transform.scale,
-    ))
+    Ok(FittedEm { em, center, scale })
 }
 
 /// One block of the joint re-matching space: the same quantity on both shapes
@@ -198,11 +245,16 @@ pub fn pdc_refine(
     let source_embed = source.basis.evecs.as_ref().subcols(0, k_embed);
     let mut map = target_from_source.to_vec();
     let mut changed_fraction = Vec::new();
+    let mut previous: Option<FittedEm> = None;
     for _round in 0..params.max_rounds {
         if cancel.is_cancelled() {
             return Err(PdcError::Cancelled);
         }
-        let (em, center, scale) = em_for_map(source, target, &map, params, cancel)?;
+        let warm = previous
+            .as_ref()
+            .filter(|_| params.warm_start == WarmStart::EveryRound);
+        let fitted = em_for_map(source, target, &map, params, warm, cancel)?;
+        let (em, center, scale) = (&fitted.em, &fitted.center, fitted.scale);
         // Target vertices in the EM's normalized target frame.
         let target_n = Mat::from_fn(n_t, 3, |r, c| (target_all[(r, c)] - center[c]) / scale);
         let mut blocks = vec![Block {
@@ -258,14 +310,19 @@ pub fn pdc_refine(
         let changed = next.iter().zip(&map).filter(|(a, b)| a != b).count() as f64 / n_s as f64;
         changed_fraction.push(changed);
         map = next;
+        previous = Some(fitted);
         if changed < params.stable_fraction {
             break;
         }
     }
-    let (em, center, scale) = em_for_map(source, target, &map, params, cancel)?;
+    let warm = previous
+        .as_ref()
+        .filter(|_| params.warm_start != WarmStart::Off);
+    let fitted = em_for_map(source, target, &map, params, warm, cancel)?;
     let deformed_source = (0..n_s)
-        .map(|r| [0, 1, 2].map(|c| em.deformed[(r, c)] * scale + center[c]))
+        .map(|r| [0, 1, 2].map(|c| fitted.deformed_original(r, c)))
         .collect();
+    let em = fitted.em;
     Ok(Refined {
         target_from_source: map,
         confidence: em.posteriors.iter().map(|p| p.clamp(0.0, 1.0)).collect(),
