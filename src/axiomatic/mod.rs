@@ -62,6 +62,7 @@ impl Default for AxiomaticParams {
 /// at `max_iter` 7 (6 passes instead of up to 19) moved it to 5.37, 0.855, 0.767, for about
 /// half the refinement time. (Capping only the EMs that steer re-matching and keeping 19
 /// passes for the final one gave 5.37, 0.855, 0.765: the confidences do not need them.)
+/// Chosen on FAUST_r alone: on all 400 FAUST_a pairs the cap costs 3.7 % (10.43 -> 10.81).
 pub fn axiomatic_refine_params() -> RefineParams {
     let mut params = RefineParams {
         warm_start: WarmStart::Final,
