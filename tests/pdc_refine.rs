@@ -76,12 +76,12 @@ fn refinement_repairs_scrambled_matches() {
     assert!(out.confidence.iter().all(|c| (0.0..=1.0).contains(c)));
 }
 
-/// A warm-started final EM changes no match (it only scores the final map); its confidences
-/// still flag the matches that stay wrong. Warm starts in every round still repair the map.
+/// A warm-started final EM changes no match (it only scores the final map), lands on the cold
+/// EM's confidences, and flags wrong matches. Warm starts in every round still repair the map.
 #[test]
 fn warm_starts_keep_the_map_and_the_confidences_meaningful() {
     let (src, tgt) = (prepared(0.0), prepared(0.25));
-    let (start, _) = scrambled(src.n_vertices());
+    let (start, wrong) = scrambled(src.n_vertices());
     let run = |warm_start: WarmStart| {
         let p = RefineParams {
             warm_start,
@@ -110,13 +110,32 @@ fn warm_starts_keep_the_map_and_the_confidences_meaningful() {
     // instead of 18).
     assert!(fin.em_passes < off.em_passes);
     assert!(max_diff < 1e-3, "confidences differ by up to {max_diff}");
-    // Where matches stay wrong after refinement, the confidences must still rank them low.
-    let correct: Vec<bool> = (0..start.len())
-        .map(|i| fin.target_from_source[i] as usize == i)
-        .collect();
-    if correct.iter().any(|c| !c) {
-        assert!(auroc(&fin.confidence, &correct) > 0.9);
-    }
+    // Refinement repairs every match here, so score a map that stays wrong: one round that
+    // re-matches nothing (threshold 0) keeps the scrambled map, and the warm final EM's
+    // confidences must still rank its scrambled matches low.
+    let kept = pdc_refine(
+        &src,
+        &tgt,
+        &start,
+        None,
+        &RefineParams {
+            warm_start: WarmStart::Final,
+            max_rounds: 1,
+            rematch_below: Some(0.0),
+            ..params()
+        },
+        Par::Seq,
+        &CancelFlag::new(),
+    )
+    .expect("refine");
+    assert_eq!(kept.target_from_source, start);
+    let correct: Vec<bool> = (0..start.len()).map(|i| !wrong[i]).collect();
+    let auc = auroc(&kept.confidence, &correct);
+    eprintln!("warm final EM on the scrambled map: AUROC {auc:.4}");
+    assert!(
+        auc > 0.9,
+        "AUROC of warm-start confidences on the scrambled map {auc}"
+    );
     assert!(n_wrong(&every.target_from_source) * 10 < n_wrong(&start));
 }
 
