@@ -112,6 +112,8 @@ fn timings_at_5k() {
             par,
             subsample: None,
             project_at_full: true,
+            project_sample: None,
+            final_sample: None,
         };
         let c20 = cxy.as_ref().submatrix(0, 0, 20, 20);
         let z = zoomout(c20, &bx, &by, &zp, &CancelFlag::new()).unwrap();

@@ -26,12 +26,22 @@ pub struct AxiomaticParams {
     /// ZoomOut from `fmap.k` to `zoomout_k_end` in steps of `zoomout_step`.
     pub zoomout_k_end: usize,
     pub zoomout_step: usize,
-    /// Intermediate ZoomOut steps on this many sampled vertices per shape (None: all).
+    /// Intermediate ZoomOut steps on this many area-sampled vertices per shape (None: all).
     pub zoomout_subsample: Option<usize>,
     /// ZoomOut's extra full-resolution projection after the sampled steps (see
-    /// [`ZoomOutParams::project_at_full`]). Off: on the first 40 FAUST_r test pairs it cost one
-    /// full-resolution search per pair and did not help (error x100 3.362 with, 3.266 without).
+    /// [`ZoomOutParams::project_at_full`]). Off by default: on the first 100 test pairs it
+    /// improves FAUST_a from 5.85 to 5.40 (error x100) for one more full-resolution search
+    /// (+25 % of the 5k pair's time), which the pair's time budget does not have.
     pub zoomout_project_at_full: bool,
+    /// With `zoomout_project_at_full`: that projection's search against this many area-sampled
+    /// source vertices (see [`ZoomOutParams::project_sample`]; None: all). 2000: FAUST_a 5.50,
+    /// FAUST_r 3.43 (3.49 without the projection) on the first 100 test pairs, for 0.4 of a
+    /// full search at 5k.
+    pub zoomout_project_sample: Option<usize>,
+    /// ZoomOut's final point map among this many area-sampled target vertices (see
+    /// [`ZoomOutParams::final_sample`]; None: all); the refinement then re-matches on the
+    /// full mesh.
+    pub zoomout_final_sample: Option<usize>,
     /// PDC refinement (and confidences). With `refine = false` the confidences still come from
     /// one EM on the ZoomOut map.
     pub refine: bool,
@@ -48,6 +58,8 @@ impl Default for AxiomaticParams {
             zoomout_step: 5,
             zoomout_subsample: Some(1000),
             zoomout_project_at_full: false,
+            zoomout_project_sample: None,
+            zoomout_final_sample: None,
             refine: true,
             refine_params: axiomatic_refine_params(),
             threads: 1,
@@ -62,7 +74,8 @@ impl Default for AxiomaticParams {
 /// at `max_iter` 7 (6 passes instead of up to 19) moved it to 5.37, 0.855, 0.767, for about
 /// half the refinement time. (Capping only the EMs that steer re-matching and keeping 19
 /// passes for the final one gave 5.37, 0.855, 0.765: the confidences do not need them.)
-/// Chosen on FAUST_r alone: on all 400 FAUST_a pairs the cap costs 3.7 % (10.43 -> 10.81).
+/// Chosen on FAUST_r alone: on all 400 FAUST_a pairs the cap cost 3.7 % (10.43 -> 10.81, with
+/// ZoomOut's earlier uniform vertex samples).
 pub fn axiomatic_refine_params() -> RefineParams {
     let mut params = RefineParams {
         warm_start: WarmStart::Final,
@@ -135,6 +148,8 @@ impl Matcher for AxiomaticMatcher {
                     par,
                     subsample: p.zoomout_subsample,
                     project_at_full: p.zoomout_project_at_full,
+                    project_sample: p.zoomout_project_sample,
+                    final_sample: p.zoomout_final_sample,
                 },
                 cancel,
             )

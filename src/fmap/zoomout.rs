@@ -23,9 +23,9 @@ pub struct ZoomOutParams {
     pub both_directions: bool,
     /// Parallelism of the GEMMs and the nearest-neighbour searches.
     pub par: Par,
-    /// `Some(m)`: run the intermediate iterations on `m` seeded-random vertices of each shape
-    /// (fmaps by least squares on the samples, as in the ZoomOut paper's fast variant) and only
-    /// the last two point maps at full resolution. Each intermediate search then costs
+    /// `Some(m)`: run the intermediate iterations on `m` vertices of each shape, drawn (seeded)
+    /// with probability proportional to their area (fmaps by least squares on the samples, as
+    /// in the ZoomOut paper's fast variant), and only the last point maps at full resolution. Each intermediate search then costs
     /// `(m / n)^2` of a full one. `m` must be at least `k_end`; `None` (or `m >= n`) is exact
     /// full-resolution ZoomOut.
     pub subsample: Option<usize>,
@@ -34,6 +34,17 @@ pub struct ZoomOutParams {
     /// least-squares fmap's high frequencies). `false` takes the final map straight from the
     /// sampled fmap: one full-resolution search in all. Ignored without `subsample`.
     pub project_at_full: bool,
+    /// With `project_at_full`: that search matches every target vertex among this many
+    /// area-sampled source vertices (at least `k_end`) instead of all of them, so it costs
+    /// `m / n_s` of a full search; the fmap is still the M-projection over all target vertices.
+    /// `None` (or `m >= n_s`): all source vertices.
+    pub project_sample: Option<usize>,
+    /// The final `source_from_target` among this many area-sampled source vertices (at least
+    /// `k_end`) instead of all of them: every target vertex still gets a match, from a
+    /// search costing `m / n_s` of a full one. For callers that refine the map afterwards
+    /// (the axiomatic method's PDC refinement re-matches every vertex on the full mesh).
+    /// `None` (or `m >= n_s`): all. `target_from_source` (`both_directions`) is always full.
+    pub final_sample: Option<usize>,
 }
 
 impl Default for ZoomOutParams {
@@ -45,6 +56,8 @@ impl Default for ZoomOutParams {
             par: Par::Seq,
             subsample: None,
             project_at_full: true,
+            project_sample: None,
+            final_sample: None,
         }
     }
 }
@@ -112,6 +125,11 @@ pub fn zoomout(
             source.evecs.ncols()
         )));
     }
+    if let Some(m) = params.final_sample.filter(|&m| m < k_end) {
+        return Err(FmapError::InvalidParameter(format!(
+            "final_sample = {m} must be at least k_end = {k_end}"
+        )));
+    }
     let par = params.par;
     let (n_s, n_t) = (source.evecs.nrows(), target.evecs.nrows());
     let mut fmap = fmap_target_from_source.to_owned();
@@ -122,7 +140,18 @@ pub fn zoomout(
                     "subsample = {m} must be at least k_end = {k_end}"
                 )));
             }
-            let (ss, st) = (sample(n_s, m, 0x5A3_1E5), sample(n_t, m, 0x7A9_6E7));
+            if let Some(m2) = params.project_sample.filter(|&m2| m2 < k_end) {
+                return Err(FmapError::InvalidParameter(format!(
+                    "project_sample = {m2} must be at least k_end = {k_end}"
+                )));
+            }
+            // Area-proportional samples: the unweighted least squares on them then approximates
+            // the M-inner product. Uniform index samples over-weight densely meshed regions,
+            // which on the anisotropic FAUST_a meshes doubled the error.
+            let (ss, st) = (
+                sample_by_area(source, m, 0x5A3_1E5),
+                sample_by_area(target, m, 0x7A9_6E7),
+            );
             let phi_s = rows(source.evecs.as_ref().subcols(0, k_end), &ss);
             let phi_t = rows(target.evecs.as_ref().subcols(0, k_end), &st);
             let sampled = Bases {
@@ -134,14 +163,31 @@ pub fn zoomout(
             if !params.project_at_full {
                 return finish(fmap, source, target, params, steps);
             }
-            // One full-resolution "map -> fmap" pass at k_end: the sampled least-squares fmap is
-            // noisy in its high frequencies, the full M-projection is not.
-            let map = source_from_target_from_fmap(
-                fmap.as_ref(),
-                source.evecs.as_ref(),
-                target.evecs.as_ref(),
-                par,
-            )?;
+            // One "map -> fmap" pass at k_end on every target vertex: the sampled least-squares
+            // fmap is noisy in its high frequencies, the M-projection is not. The source side
+            // may be sampled: the projection only needs smooth functions pulled back, and a
+            // few thousand points resolve the first k_end eigenfunctions.
+            let map = match params.project_sample.filter(|&m2| m2 < n_s) {
+                Some(m2) => {
+                    let ss2 = sample_by_area(source, m2, 0x3C6_EF37);
+                    let phi_s2 = rows(source.evecs.as_ref().subcols(0, k_end), &ss2);
+                    source_from_target_from_fmap(
+                        fmap.as_ref(),
+                        phi_s2.as_ref(),
+                        target.evecs.as_ref(),
+                        par,
+                    )?
+                    .into_iter()
+                    .map(|i| ss2[i as usize] as u32)
+                    .collect()
+                }
+                None => source_from_target_from_fmap(
+                    fmap.as_ref(),
+                    source.evecs.as_ref(),
+                    target.evecs.as_ref(),
+                    par,
+                )?,
+            };
             fmap = fmap_from_pointmap(
                 &map,
                 source.evecs.as_ref().subcols(0, k_end),
@@ -196,7 +242,8 @@ pub fn zoomout_target_from_source(
     Ok(zoomout(start.as_ref(), target, source, &params, cancel)?.source_from_target)
 }
 
-/// The final full-resolution point map(s) of `fmap`.
+/// The final point map(s) of `fmap`: every target vertex, among all source vertices or the
+/// `final_sample` ones.
 fn finish(
     fmap: Mat<f64>,
     source: &Eigenbasis,
@@ -205,13 +252,23 @@ fn finish(
     iterations: usize,
 ) -> Result<ZoomOutResult, FmapError> {
     let par = params.par;
-    // The final point map is always at full resolution.
-    let source_from_target = source_from_target_from_fmap(
-        fmap.as_ref(),
-        source.evecs.as_ref(),
-        target.evecs.as_ref(),
-        par,
-    )?;
+    let source_from_target = match params.final_sample.filter(|&m| m < source.evecs.nrows()) {
+        Some(m3) => {
+            let k = fmap.ncols();
+            let ss3 = sample_by_area(source, m3, 0x1B8_73D5);
+            let phi = rows(source.evecs.as_ref().subcols(0, k), &ss3);
+            source_from_target_from_fmap(fmap.as_ref(), phi.as_ref(), target.evecs.as_ref(), par)?
+                .into_iter()
+                .map(|i| ss3[i as usize] as u32)
+                .collect()
+        }
+        None => source_from_target_from_fmap(
+            fmap.as_ref(),
+            source.evecs.as_ref(),
+            target.evecs.as_ref(),
+            par,
+        )?,
+    };
     let target_from_source = if params.both_directions {
         Some(target_from_source_by_pushforward(
             fmap.as_ref(),
@@ -295,18 +352,49 @@ fn least_squares_fmap(
     Ok(rhs)
 }
 
-/// `m` distinct indices of `0..n`, sorted, from a seeded partial Fisher-Yates shuffle.
-fn sample(n: usize, m: usize, seed: u64) -> Vec<usize> {
-    let mut idx: Vec<usize> = (0..n).collect();
+/// The lumped vertex masses of `basis`: every column satisfies `evecs_t_mass[j, v] =
+/// evecs[v, j] m_v`, so `m_v` is their least-squares ratio over the first `k` columns (0 for
+/// unreferenced vertices). The eigenbasis does not carry the mass vector itself.
+fn vertex_masses(basis: &Eigenbasis) -> Vec<f64> {
+    // A few columns suffice (all ratios are equal); more than one guards against a vertex
+    // where one eigenfunction vanishes (e.g. phi_0 on a second component).
+    let k = basis.evecs.ncols().min(basis.evecs_t_mass.nrows()).min(16);
+    (0..basis.evecs.nrows())
+        .map(|v| {
+            let (mut num, mut den) = (0.0, 0.0);
+            for j in 0..k {
+                let phi = basis.evecs[(v, j)];
+                num += basis.evecs_t_mass[(j, v)] * phi;
+                den += phi * phi;
+            }
+            if den > 0.0 { (num / den).max(0.0) } else { 0.0 }
+        })
+        .collect()
+}
+
+/// `m` distinct vertices drawn with probability proportional to their mass (seeded
+/// Efraimidis-Spirakis: the `m` largest keys `ln(u) / m_v`), sorted.
+fn sample_by_area(basis: &Eigenbasis, m: usize, seed: u64) -> Vec<usize> {
+    let mass = vertex_masses(basis);
     let mut s = seed;
-    for i in 0..m.min(n) {
-        s = s
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        let j = i + ((s >> 33) as usize) % (n - i);
-        idx.swap(i, j);
+    let mut keys: Vec<(f64, usize)> = mass
+        .iter()
+        .enumerate()
+        .map(|(v, &w)| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let u = ((s >> 11) as f64 + 0.5) / (1u64 << 53) as f64;
+            let key = if w > 0.0 { u.ln() / w } else { f64::NEG_INFINITY };
+            (key, v)
+        })
+        .collect();
+    let m = m.min(keys.len());
+    if m == 0 {
+        return Vec::new();
     }
-    idx.truncate(m.min(n));
+    keys.select_nth_unstable_by(m.saturating_sub(1), |a, b| b.0.total_cmp(&a.0));
+    let mut idx: Vec<usize> = keys[..m].iter().map(|&(_, v)| v).collect();
     idx.sort_unstable();
     idx
 }
@@ -314,4 +402,55 @@ fn sample(n: usize, m: usize, seed: u64) -> Vec<usize> {
 /// The rows `idx` of `m`.
 fn rows(m: MatRef<'_, f64>, idx: &[usize]) -> Mat<f64> {
     Mat::from_fn(idx.len(), m.ncols(), |i, j| m[(idx[i], j)])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A basis whose `evecs_t_mass` is `evecs^T diag(mass)` for a known mass.
+    fn basis_with_mass(mass: &[f64], k: usize) -> Eigenbasis {
+        let n = mass.len();
+        let mut s = 99u64;
+        let evecs = Mat::from_fn(n, k, |_, _| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        });
+        let evecs_t_mass = Mat::from_fn(k, n, |j, v| evecs[(v, j)] * mass[v]);
+        Eigenbasis {
+            evals: vec![0.0; k],
+            evecs,
+            evecs_t_mass,
+            residuals: vec![0.0; k],
+            stats: Default::default(),
+        }
+    }
+
+    #[test]
+    fn vertex_masses_are_recovered_from_the_basis() {
+        let mass: Vec<f64> = (0..50).map(|v| 0.1 + (v % 7) as f64).collect();
+        let got = vertex_masses(&basis_with_mass(&mass, 20));
+        for (g, m) in got.iter().zip(&mass) {
+            assert!((g - m).abs() <= 1e-12 * m, "{g} vs {m}");
+        }
+    }
+
+    #[test]
+    fn area_samples_are_distinct_sorted_seeded_and_follow_the_mass() {
+        // The first 100 vertices hold 100x the mass of the other 900: they are 10/11 of the
+        // area, so about 91 % of the samples should fall there.
+        let mass: Vec<f64> = (0..1000).map(|v| if v < 100 { 100.0 } else { 1.0 }).collect();
+        let basis = basis_with_mass(&mass, 8);
+        let a = sample_by_area(&basis, 60, 7);
+        assert_eq!(a.len(), 60);
+        assert!(a.windows(2).all(|w| w[0] < w[1]));
+        assert_eq!(a, sample_by_area(&basis, 60, 7));
+        assert_ne!(a, sample_by_area(&basis, 60, 8));
+        let heavy = a.iter().filter(|&&v| v < 100).count();
+        assert!(heavy >= 45, "{heavy} of 60 samples on the heavy vertices");
+        assert_eq!(sample_by_area(&basis, 5000, 7), (0..1000).collect::<Vec<_>>());
+        assert!(sample_by_area(&basis, 0, 7).is_empty());
+    }
 }

@@ -323,6 +323,8 @@ impl Matcher for LearnedMatcher {
                     par,
                     subsample: None,
                     project_at_full: true,
+                    project_sample: None,
+                    final_sample: None,
                 };
                 timings
                     .time("zoomout", || {
