@@ -348,7 +348,10 @@ fn zoomout_repairs_a_noisy_truncated_fmap() {
         images.len()
     );
     assert!(images.len() <= 600, "{} distinct images", images.len());
-    assert!(e5 < 0.5 * e0, "final map on source samples: {e5} (start {e0})");
+    assert!(
+        e5 < 0.5 * e0,
+        "final map on source samples: {e5} (start {e0})"
+    );
     // Only the last search is sampled: the fmap is the same as without final_sample.
     assert_eq!(
         final_sampled.fmap_target_from_source,

@@ -40,7 +40,11 @@ pub struct AxiomaticParams {
     pub zoomout_project_sample: Option<usize>,
     /// ZoomOut's final point map among this many area-sampled target vertices (see
     /// [`ZoomOutParams::final_sample`]; None: all); the refinement then re-matches on the
-    /// full mesh.
+    /// full mesh. The default, 10,000, leaves meshes up to that size exact and makes the
+    /// search on a 100k-vertex pair (85 % of its time when exact) ten times cheaper, with
+    /// still twice the sampling density of a full 5k mesh. Denser than needed: 2500 on the 5k
+    /// test meshes (half the search) gave FAUST_r 4.83 -> 4.82 but FAUST_a 7.81 -> 8.16 (error
+    /// x100, all 400 test pairs).
     pub zoomout_final_sample: Option<usize>,
     /// PDC refinement (and confidences). With `refine = false` the confidences still come from
     /// one EM on the ZoomOut map.
@@ -59,7 +63,7 @@ impl Default for AxiomaticParams {
             zoomout_subsample: Some(1000),
             zoomout_project_at_full: false,
             zoomout_project_sample: None,
-            zoomout_final_sample: None,
+            zoomout_final_sample: Some(10_000),
             refine: true,
             refine_params: axiomatic_refine_params(),
             threads: 1,

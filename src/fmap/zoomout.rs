@@ -385,7 +385,11 @@ fn sample_by_area(basis: &Eigenbasis, m: usize, seed: u64) -> Vec<usize> {
                 .wrapping_mul(6364136223846793005)
                 .wrapping_add(1442695040888963407);
             let u = ((s >> 11) as f64 + 0.5) / (1u64 << 53) as f64;
-            let key = if w > 0.0 { u.ln() / w } else { f64::NEG_INFINITY };
+            let key = if w > 0.0 {
+                u.ln() / w
+            } else {
+                f64::NEG_INFINITY
+            };
             (key, v)
         })
         .collect();
@@ -441,7 +445,9 @@ mod tests {
     fn area_samples_are_distinct_sorted_seeded_and_follow_the_mass() {
         // The first 100 vertices hold 100x the mass of the other 900: they are 10/11 of the
         // area, so about 91 % of the samples should fall there.
-        let mass: Vec<f64> = (0..1000).map(|v| if v < 100 { 100.0 } else { 1.0 }).collect();
+        let mass: Vec<f64> = (0..1000)
+            .map(|v| if v < 100 { 100.0 } else { 1.0 })
+            .collect();
         let basis = basis_with_mass(&mass, 8);
         let a = sample_by_area(&basis, 60, 7);
         assert_eq!(a.len(), 60);
@@ -450,7 +456,10 @@ mod tests {
         assert_ne!(a, sample_by_area(&basis, 60, 8));
         let heavy = a.iter().filter(|&&v| v < 100).count();
         assert!(heavy >= 45, "{heavy} of 60 samples on the heavy vertices");
-        assert_eq!(sample_by_area(&basis, 5000, 7), (0..1000).collect::<Vec<_>>());
+        assert_eq!(
+            sample_by_area(&basis, 5000, 7),
+            (0..1000).collect::<Vec<_>>()
+        );
         assert!(sample_by_area(&basis, 0, 7).is_empty());
     }
 }
