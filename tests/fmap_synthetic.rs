@@ -246,48 +246,33 @@ fn zoomout_repairs_a_noisy_truncated_fmap() {
     )
     .unwrap();
     assert_eq!(seq.source_from_target, out.source_from_target);
+    let variant = |label: &str, params: ZoomOutParams| {
+        let out = zoomout(noisy.as_ref(), &p.bs, &p.bt, &params, &CancelFlag::new()).unwrap();
+        let (e, x) = (
+            mean_error(&p.source, &out.source_from_target, gt),
+            exact_fraction(&out.source_from_target, gt),
+        );
+        eprintln!(
+            "ZoomOut {label}: mean error {e:.5}, exact {:.1}%",
+            100.0 * x
+        );
+        (out, e, x)
+    };
+    let sampled = ZoomOutParams {
+        subsample: Some(400),
+        ..params
+    };
     // Fast variant: intermediate steps on 400 of 1260 vertices, final map at full resolution.
-    let fast = zoomout(
-        noisy.as_ref(),
-        &p.bs,
-        &p.bt,
-        &ZoomOutParams {
-            subsample: Some(400),
-            ..params
-        },
-        &CancelFlag::new(),
-    )
-    .unwrap();
-    let (e2, x2) = (
-        mean_error(&p.source, &fast.source_from_target, gt),
-        exact_fraction(&fast.source_from_target, gt),
-    );
-    eprintln!(
-        "ZoomOut subsample 400: mean error {e2:.5}, exact {:.1}%",
-        100.0 * x2
-    );
+    let (fast, e2, x2) = variant("subsample 400", sampled);
     assert!(e2 < 0.25 * e0 && x2 >= 0.95, "subsampled: {e2}, {x2}");
     // Without the full-resolution projection: one full-resolution search, from the sampled
     // least-squares fmap, which must still repair the noisy start.
-    let direct = zoomout(
-        noisy.as_ref(),
-        &p.bs,
-        &p.bt,
-        &ZoomOutParams {
-            subsample: Some(400),
+    let (direct, e3, x3) = variant(
+        "subsample 400, no projection",
+        ZoomOutParams {
             project_at_full: false,
-            ..params
+            ..sampled
         },
-        &CancelFlag::new(),
-    )
-    .unwrap();
-    let (e3, x3) = (
-        mean_error(&p.source, &direct.source_from_target, gt),
-        exact_fraction(&direct.source_from_target, gt),
-    );
-    eprintln!(
-        "ZoomOut subsample 400, no projection: mean error {e3:.5}, exact {:.1}%",
-        100.0 * x3
     );
     // 82.6 % exact with area-proportional samples (the grid's boundary vertices, with half
     // the area, are drawn half as often): the mean error, a fifth of an edge, is the check.
@@ -297,25 +282,12 @@ fn zoomout_repairs_a_noisy_truncated_fmap() {
     );
     assert_ne!(direct.fmap_target_from_source, fast.fmap_target_from_source);
     // The projection's search against 600 area-sampled source vertices of 1260.
-    let proj_sampled = zoomout(
-        noisy.as_ref(),
-        &p.bs,
-        &p.bt,
-        &ZoomOutParams {
-            subsample: Some(400),
+    let (proj_sampled, e4, x4) = variant(
+        "subsample 400, projection on 600 source samples",
+        ZoomOutParams {
             project_sample: Some(600),
-            ..params
+            ..sampled
         },
-        &CancelFlag::new(),
-    )
-    .unwrap();
-    let (e4, x4) = (
-        mean_error(&p.source, &proj_sampled.source_from_target, gt),
-        exact_fraction(&proj_sampled.source_from_target, gt),
-    );
-    eprintln!(
-        "ZoomOut subsample 400, projection on 600 source samples: mean error {e4:.5}, exact {:.1}%",
-        100.0 * x4
     );
     assert!(
         e4 < 0.25 * e0 && x4 >= 0.9,
@@ -327,26 +299,16 @@ fn zoomout_repairs_a_noisy_truncated_fmap() {
     );
     // The final map among 600 area-sampled source vertices: a coarser map (every image is a
     // sample), for callers that refine it on the full mesh.
-    let final_sampled = zoomout(
-        noisy.as_ref(),
-        &p.bs,
-        &p.bt,
-        &ZoomOutParams {
-            subsample: Some(400),
+    let (final_sampled, e5, _) = variant(
+        "subsample 400, final map among 600 source samples",
+        ZoomOutParams {
             final_sample: Some(600),
-            ..params
+            ..sampled
         },
-        &CancelFlag::new(),
-    )
-    .unwrap();
+    );
     let mut images = final_sampled.source_from_target.clone();
     images.sort_unstable();
     images.dedup();
-    let e5 = mean_error(&p.source, &final_sampled.source_from_target, gt);
-    eprintln!(
-        "ZoomOut subsample 400, final map among 600 source samples: mean error {e5:.5}, {} distinct images",
-        images.len()
-    );
     assert!(images.len() <= 600, "{} distinct images", images.len());
     assert!(
         e5 < 0.5 * e0,

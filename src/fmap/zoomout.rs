@@ -25,8 +25,8 @@ pub struct ZoomOutParams {
     pub par: Par,
     /// `Some(m)`: run the intermediate iterations on `m` vertices of each shape, drawn (seeded)
     /// with probability proportional to their area (fmaps by least squares on the samples, as
-    /// in the ZoomOut paper's fast variant), and only the last point maps at full resolution. Each intermediate search then costs
-    /// `(m / n)^2` of a full one. `m` must be at least `k_end`; `None` (or `m >= n`) is exact
+    /// in the ZoomOut paper's fast variant), and only the last point maps at full resolution.
+    /// Each intermediate search then costs `(m / n)^2` of a full one. `m` must be at least `k_end`; `None` (or `m >= n`) is exact
     /// full-resolution ZoomOut.
     pub subsample: Option<usize>,
     /// With `subsample`: before the final point map, one full-resolution "map -> fmap"
@@ -167,27 +167,13 @@ pub fn zoomout(
             // fmap is noisy in its high frequencies, the M-projection is not. The source side
             // may be sampled: the projection only needs smooth functions pulled back, and a
             // few thousand points resolve the first k_end eigenfunctions.
-            let map = match params.project_sample.filter(|&m2| m2 < n_s) {
-                Some(m2) => {
-                    let ss2 = sample_by_area(source, m2, 0x3C6_EF37);
-                    let phi_s2 = rows(source.evecs.as_ref().subcols(0, k_end), &ss2);
-                    source_from_target_from_fmap(
-                        fmap.as_ref(),
-                        phi_s2.as_ref(),
-                        target.evecs.as_ref(),
-                        par,
-                    )?
-                    .into_iter()
-                    .map(|i| ss2[i as usize] as u32)
-                    .collect()
-                }
-                None => source_from_target_from_fmap(
-                    fmap.as_ref(),
-                    source.evecs.as_ref(),
-                    target.evecs.as_ref(),
-                    par,
-                )?,
-            };
+            let map = source_from_target_among(
+                fmap.as_ref(),
+                source,
+                target,
+                params.project_sample.map(|m2| (m2, 0x3C6_EF37)),
+                par,
+            )?;
             fmap = fmap_from_pointmap(
                 &map,
                 source.evecs.as_ref().subcols(0, k_end),
@@ -252,23 +238,13 @@ fn finish(
     iterations: usize,
 ) -> Result<ZoomOutResult, FmapError> {
     let par = params.par;
-    let source_from_target = match params.final_sample.filter(|&m| m < source.evecs.nrows()) {
-        Some(m3) => {
-            let k = fmap.ncols();
-            let ss3 = sample_by_area(source, m3, 0x1B8_73D5);
-            let phi = rows(source.evecs.as_ref().subcols(0, k), &ss3);
-            source_from_target_from_fmap(fmap.as_ref(), phi.as_ref(), target.evecs.as_ref(), par)?
-                .into_iter()
-                .map(|i| ss3[i as usize] as u32)
-                .collect()
-        }
-        None => source_from_target_from_fmap(
-            fmap.as_ref(),
-            source.evecs.as_ref(),
-            target.evecs.as_ref(),
-            par,
-        )?,
-    };
+    let source_from_target = source_from_target_among(
+        fmap.as_ref(),
+        source,
+        target,
+        params.final_sample.map(|m| (m, 0x1B8_73D5)),
+        par,
+    )?;
     let target_from_source = if params.both_directions {
         Some(target_from_source_by_pushforward(
             fmap.as_ref(),
@@ -285,6 +261,33 @@ fn finish(
         target_from_source,
         iterations,
     })
+}
+
+/// `source_from_target` of `fmap: [k_t, k_s]` for every target vertex, among all source
+/// vertices or, with `sample = Some((m, seed))` and `m < n_s`, among `m` area-sampled ones
+/// (the returned indices are the full mesh's either way).
+fn source_from_target_among(
+    fmap: MatRef<'_, f64>,
+    source: &Eigenbasis,
+    target: &Eigenbasis,
+    sample: Option<(usize, u64)>,
+    par: Par,
+) -> Result<Vec<u32>, FmapError> {
+    match sample.filter(|&(m, _)| m < source.evecs.nrows()) {
+        Some((m, seed)) => {
+            let picked = sample_by_area(source, m, seed);
+            let phi = rows(source.evecs.as_ref().subcols(0, fmap.ncols()), &picked);
+            let among =
+                source_from_target_from_fmap(fmap, phi.as_ref(), target.evecs.as_ref(), par)?;
+            Ok(among
+                .into_iter()
+                .map(|i| picked[i as usize] as u32)
+                .collect())
+        }
+        None => {
+            source_from_target_from_fmap(fmap, source.evecs.as_ref(), target.evecs.as_ref(), par)
+        }
+    }
 }
 
 /// The bases ZoomOut iterates on: full (`pinv_t = Phi_t^T M_t`) or sampled rows (fmaps by least
@@ -353,7 +356,7 @@ fn least_squares_fmap(
 }
 
 /// The lumped vertex masses of `basis`: every column satisfies `evecs_t_mass[j, v] =
-/// evecs[v, j] m_v`, so `m_v` is their least-squares ratio over the first `k` columns (0 for
+/// evecs[v, j] m_v`, so `m_v` is their least-squares ratio over the first 16 columns (0 for
 /// unreferenced vertices). The eigenbasis does not carry the mass vector itself.
 fn vertex_masses(basis: &Eigenbasis) -> Vec<f64> {
     // A few columns suffice (all ratios are equal); more than one guards against a vertex
