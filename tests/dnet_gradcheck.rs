@@ -27,6 +27,25 @@ fn random_csr(rng: &mut Lcg, n_rows: usize, n_cols: usize, per_row: usize) -> Sp
     SparseCsr::from_coo(n_rows, n_cols, &rows, &cols, &vals).unwrap()
 }
 
+/// Every parameter from the seeded `rng` (uniform in +-1/sqrt(fan_in) for matrices, as
+/// PyTorch's default, +-0.1 for vectors): the VarMap's own init is unseeded, and a fresh
+/// random network per run occasionally put a ReLU input within the finite-difference step
+/// of its kink (1 failure in ~7 runs).
+fn seed_parameters(vm: &VarMap, cfg: &DiffusionNetConfig, rng: &mut Lcg) {
+    let dev = Device::Cpu;
+    let data = vm.data().lock().unwrap();
+    for (name, shape) in cfg.parameter_shapes() {
+        let n: usize = shape.iter().product();
+        let bound = match shape.as_slice() {
+            [_, fan_in] => 1.0 / (*fan_in as f64).sqrt(),
+            _ => 0.1,
+        };
+        data[&name]
+            .set(&Tensor::from_vec(rng.vec(n, -bound, bound), shape.as_slice(), &dev).unwrap())
+            .unwrap();
+    }
+}
+
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
     (a - b)
         .unwrap()
@@ -157,6 +176,7 @@ fn network_gradients_match_finite_differences_f64() {
     let vm = VarMap::new();
     let net = DiffusionNet::new(VarBuilder::from_varmap(&vm, DType::F64, &dev), &cfg).unwrap();
     let mut rng = Lcg(3);
+    seed_parameters(&vm, &cfg, &mut rng);
     {
         // Diffusion times start at 0 (clamped to 1e-8: almost no diffusion); move them into
         // the range the trained models use so the check exercises the decay term.
@@ -335,6 +355,7 @@ fn fused_ops_gradients_match_finite_differences_train_mode_f64() {
     let vm = VarMap::new();
     let net = DiffusionNet::new(VarBuilder::from_varmap(&vm, DType::F64, &dev), &cfg).unwrap();
     let mut rng = Lcg(5);
+    seed_parameters(&vm, &cfg, &mut rng);
     {
         let data = vm.data().lock().unwrap();
         for b in 0..cfg.n_blocks {
