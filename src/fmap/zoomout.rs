@@ -25,7 +25,8 @@ pub struct ZoomOutParams {
     pub par: Par,
     /// `Some(m)`: run the intermediate iterations on `m` vertices of each shape, drawn (seeded)
     /// with probability proportional to their area (fmaps by least squares on the samples, as
-    /// in the ZoomOut paper's fast variant), and only the last point maps at full resolution.
+    /// in the ZoomOut paper's fast variant), and only the last point maps on every target
+    /// vertex (among all source vertices unless `project_sample` / `final_sample`).
     /// Each intermediate search then costs `(m / n)^2` of a full one. `m` must be at least `k_end`; `None` (or `m >= n`) is exact
     /// full-resolution ZoomOut.
     pub subsample: Option<usize>,
