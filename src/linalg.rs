@@ -15,6 +15,48 @@ fn chunks(n: usize) -> Vec<(usize, usize)> {
         .collect()
 }
 
+/// A row index of [`gather_rows`] (`u32` point maps and `usize` sample lists).
+pub trait RowIndex: Copy {
+    fn row(self) -> usize;
+}
+
+impl RowIndex for u32 {
+    fn row(self) -> usize {
+        self as usize
+    }
+}
+
+impl RowIndex for usize {
+    fn row(self) -> usize {
+        self
+    }
+}
+
+/// The rows `idx` of the leading `cols` columns of `m`: `[idx.len(), cols]`, row `i` is
+/// `m[idx[i], ..cols]`. Column by column over contiguous columns, which is several times
+/// faster than an element-wise `Mat::from_fn` (a bounds-checked strided read per entry).
+/// Panics if an index is out of range (callers validate maps first) or `cols > m.ncols()`.
+pub fn gather_rows<I: RowIndex>(m: MatRef<'_, f64>, idx: &[I], cols: usize) -> Mat<f64> {
+    let mut out = Mat::<f64>::zeros(idx.len(), cols);
+    for j in 0..cols {
+        let dst = out.col_as_slice_mut(j);
+        match m.col(j).try_as_col_major() {
+            Some(src) => {
+                let src = src.as_slice();
+                for (o, &i) in dst.iter_mut().zip(idx) {
+                    *o = src[i.row()];
+                }
+            }
+            None => {
+                for (o, &i) in dst.iter_mut().zip(idx) {
+                    *o = m[(i.row(), j)];
+                }
+            }
+        }
+    }
+    out
+}
+
 /// `a^T b` for tall `a: [n, p]`, `b: [n, q]` -> `[p, q]`, summing fixed row chunks in order.
 pub fn at_b(a: MatRef<'_, f64>, b: MatRef<'_, f64>, parallel: bool) -> Mat<f64> {
     let (p, q) = (a.ncols(), b.ncols());
@@ -80,6 +122,26 @@ pub fn add_ab(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn gather_rows_matches_indexing_for_contiguous_and_strided_columns() {
+        let m = Mat::<f64>::from_fn(7, 4, |i, j| (10 * i + j) as f64);
+        let idx: Vec<u32> = vec![6, 0, 3, 3];
+        for view in [m.as_ref(), m.transpose().to_owned().transpose()] {
+            let got = gather_rows(view, &idx, 3);
+            assert_eq!(got.shape(), (4, 3));
+            for (r, &i) in idx.iter().enumerate() {
+                for j in 0..3 {
+                    assert_eq!(got[(r, j)], m[(i as usize, j)]);
+                }
+            }
+        }
+        assert_eq!(gather_rows(m.as_ref(), &[2usize], 4)[(0, 3)], 23.0);
+        assert_eq!(
+            gather_rows(m.as_ref(), &Vec::<usize>::new(), 2).shape(),
+            (0, 2)
+        );
+    }
 
     #[test]
     fn chunked_kernels_match_a_plain_gemm() {

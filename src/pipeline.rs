@@ -228,6 +228,14 @@ pub fn default_matcher() -> Box<dyn Matcher> {
     Box::new(axiomatic(true, 1))
 }
 
+/// The result's functional map in [`finish_match`]: on the first `k` eigenpairs, its GEMM with
+/// `par`.
+#[derive(Clone, Copy, Debug)]
+pub struct FinalFmap {
+    pub k: usize,
+    pub par: faer::Par,
+}
+
 /// The common tail of every method: the functional map induced by the final map (first `k`
 /// eigenpairs), confidence 0 for unreferenced source vertices (they carry no surface, so their
 /// match means nothing), and the [`MatchResult`].
@@ -235,7 +243,7 @@ pub fn finish_match(
     source: &PreparedShape,
     target: &PreparedShape,
     refined: crate::pdc::refine::Refined,
-    k: usize,
+    FinalFmap { k, par }: FinalFmap,
     mut timings: Timings,
     method: &str,
     model: Option<String>,
@@ -246,7 +254,7 @@ pub fn finish_match(
                 &refined.target_from_source,
                 target.basis.evecs.as_ref().subcols(0, k),
                 source.basis.evecs_t_mass.as_ref().subrows(0, k),
-                faer::Par::Seq,
+                par,
             )
         })
         .map_err(|e| MatchError::Numerical {

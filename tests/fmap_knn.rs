@@ -1,9 +1,9 @@
-//! Exact nearest neighbours by blocked GEMM against a naive search.
+//! Exact nearest neighbours by blocked GEMM against a naive search, and the graph-local search.
 
 use faer::{Mat, MatRef, Par};
 use pdcmatch::knn::{
-    KnnError, max_inner_product, nearest_neighbors, nearest_neighbors_spatial,
-    nearest_neighbors_with_distance,
+    GraphSearchParams, KnnError, VertexGraph, max_inner_product, nearest_neighbors,
+    nearest_neighbors_on_graph, nearest_neighbors_spatial, nearest_neighbors_with_distance,
 };
 
 /// SplitMix64: a seeded, dependency-free generator for test data.
@@ -288,4 +288,153 @@ fn spatial_pruned_search_ties_and_errors() {
             .unwrap();
     assert_eq!(got[0], 300);
     assert_eq!(&got[1..], &(1..300).collect::<Vec<u32>>()[..]);
+}
+
+/// The vertex positions of `mesh` as `[n, 3]`.
+fn positions(mesh: &pdcmatch::mesh::TriMesh) -> Mat<f64> {
+    Mat::from_fn(mesh.n_vertices(), 3, |r, c| mesh.positions[r][c])
+}
+
+#[test]
+fn graph_walk_reaches_the_nearest_vertex_of_a_planar_delaunay_grid() {
+    // On a Delaunay triangulation a greedy walk toward any point ends at its nearest vertex,
+    // so from the worst start (a corner) with no rings the walk alone must find the exact
+    // nearest grid vertex of every query.
+    let mesh = pdcmatch::shapes::grid(25, 20, 1.0, 0.8);
+    let laplacian = pdcmatch::spectral::laplacian::cotan_laplacian(&mesh).unwrap();
+    let graph = VertexGraph::new(laplacian.symbolic());
+    let points = positions(&mesh);
+    let mut rng = Rng(41);
+    let queries = Mat::from_fn(300, 3, |_, c| match c {
+        0 => 0.5 + 0.55 * rng.uniform(),
+        1 => 0.4 + 0.45 * rng.uniform(),
+        _ => 0.05 * rng.uniform(),
+    });
+    let walk = GraphSearchParams {
+        rings: 0,
+        max_moves: 1000,
+    };
+    let start = vec![0u32; queries.nrows()];
+    for par in [Par::Seq, Par::rayon(2)] {
+        let got = nearest_neighbors_on_graph(
+            queries.as_ref(),
+            points.as_ref(),
+            graph,
+            &start,
+            &walk,
+            par,
+        )
+        .unwrap();
+        let want = naive(queries.as_ref(), points.as_ref());
+        for (q, (&g, &w)) in got.iter().zip(&want).enumerate() {
+            let (dg, dw) = (
+                sq_dist(queries.as_ref(), q, points.as_ref(), g as usize),
+                sq_dist(queries.as_ref(), q, points.as_ref(), w as usize),
+            );
+            assert!(
+                dg == dw,
+                "query {q}: walk ended at {g} ({dg}), nearest is {w} ({dw})"
+            );
+        }
+    }
+    // A walk capped at a few moves from the corner stops short for far queries.
+    let short = GraphSearchParams {
+        rings: 0,
+        max_moves: 3,
+    };
+    let got = nearest_neighbors_on_graph(
+        queries.as_ref(),
+        points.as_ref(),
+        graph,
+        &start,
+        &short,
+        Par::Seq,
+    )
+    .unwrap();
+    assert!(got != naive(queries.as_ref(), points.as_ref()));
+}
+
+#[test]
+fn graph_search_polishes_sampled_matches_and_never_moves_away() {
+    // Sphere vertices as points, a jittered copy as queries; the start is the nearest of 1 in
+    // 8 vertices. Rings + walk recover the exact nearest vertex of almost every query, and no
+    // answer is ever farther than its start.
+    let mesh = pdcmatch::shapes::icosphere(3, 1.0);
+    let laplacian = pdcmatch::spectral::laplacian::cotan_laplacian(&mesh).unwrap();
+    let graph = VertexGraph::new(laplacian.symbolic());
+    let points = positions(&mesh);
+    let n = points.nrows();
+    let mut rng = Rng(7);
+    let queries = Mat::from_fn(n, 3, |r, c| points[(r, c)] + 0.03 * rng.uniform());
+    let samples: Vec<usize> = (0..n).step_by(8).collect();
+    let sampled = Mat::from_fn(samples.len(), 3, |r, c| points[(samples[r], c)]);
+    let start: Vec<u32> = nearest_neighbors(queries.as_ref(), sampled.as_ref(), Par::Seq)
+        .unwrap()
+        .into_iter()
+        .map(|i| samples[i as usize] as u32)
+        .collect();
+    let exact = naive(queries.as_ref(), points.as_ref());
+    let exact_at_start = start.iter().zip(&exact).filter(|(s, e)| s == e).count();
+    let got = nearest_neighbors_on_graph(
+        queries.as_ref(),
+        points.as_ref(),
+        graph,
+        &start,
+        &GraphSearchParams::default(),
+        Par::Seq,
+    )
+    .unwrap();
+    let exact_after = got.iter().zip(&exact).filter(|(g, e)| g == e).count();
+    assert!(
+        exact_at_start < n / 4,
+        "{exact_at_start} of {n} exact before"
+    );
+    assert!(
+        exact_after * 100 >= 99 * n,
+        "{exact_after} of {n} exact after"
+    );
+    for q in 0..n {
+        let d_got = sq_dist(queries.as_ref(), q, points.as_ref(), got[q] as usize);
+        let d_start = sq_dist(queries.as_ref(), q, points.as_ref(), start[q] as usize);
+        assert!(
+            d_got <= d_start,
+            "query {q} moved away: {d_got} > {d_start}"
+        );
+    }
+}
+
+#[test]
+fn graph_search_rejects_mismatched_inputs() {
+    let mesh = pdcmatch::shapes::grid(4, 4, 1.0, 1.0);
+    let laplacian = pdcmatch::spectral::laplacian::cotan_laplacian(&mesh).unwrap();
+    let graph = VertexGraph::new(laplacian.symbolic());
+    let points = positions(&mesh);
+    let q = Mat::<f64>::zeros(2, 3);
+    let params = GraphSearchParams::default();
+    let run = |p: MatRef<f64>, start: &[u32]| {
+        nearest_neighbors_on_graph(q.as_ref(), p, graph, start, &params, Par::Seq)
+    };
+    assert_eq!(
+        run(points.subrows(0, 15), &[0, 0]),
+        Err(KnnError::GraphMismatch {
+            graph: 16,
+            points: 15
+        })
+    );
+    assert_eq!(
+        run(points.as_ref(), &[0]),
+        Err(KnnError::StartCount {
+            starts: 1,
+            queries: 2
+        })
+    );
+    assert_eq!(
+        run(points.as_ref(), &[0, 16]),
+        Err(KnnError::StartOutOfRange {
+            position: 1,
+            value: 16,
+            n: 16
+        })
+    );
+    assert_eq!(run(points.as_ref(), &[5, 0]).unwrap().len(), 2);
 }

@@ -263,41 +263,73 @@ fn canonical_taus(
     }
 }
 
-/// `sum_f` of [`add_commutativity`] for all operator pairs at once. The cross terms
-/// `sum_f X_f (x) Y_f` are one GEMM of the stacked `vec(X_f)` and `vec(Y_f)` (`[F, ks^2]^T x
-/// [F, kt^2]`), instead of F passes over the `(ks kt)^2` matrix.
-fn add_commutativity_sum(h: &mut Mat<f64>, xs: &[Mat<f64>], ys: &[Mat<f64>], w: f64) {
-    let Some((x0, y0)) = xs.first().zip(ys.first()) else {
+/// One family of operator pairs `(X_f, Y_f)` (`[ks, ks]`, `[kt, kt]`) and its weight.
+struct OperatorFamily<'a> {
+    source: &'a [Mat<f64>],
+    target: &'a [Mat<f64>],
+    weight: f64,
+}
+
+/// `sum` over the families of `weight * sum_f` [`add_commutativity`]`(X_f, Y_f)`, at once.
+/// The cross terms `sum_f w_f X_f (x) Y_f` are one GEMM of the stacked, weighted `vec(Y_f)`
+/// and the stacked `vec(X_f)` (`[F, kt^2]^T x [F, ks^2]`) instead of F passes over the
+/// `(ks kt)^2` matrix. Column `(j1, j2)` of that product is the `[kt, kt]` block
+/// `sum_f w_f X_f[j1, j2] Y_f` of `h`, contiguous, so the assembly streams through both
+/// matrices (a `[ks^2, kt^2]` layout reads them with a stride of `ks^2` doubles).
+fn add_commutativity_sum(h: &mut Mat<f64>, families: &[OperatorFamily<'_>]) {
+    let pairs: Vec<(&Mat<f64>, &Mat<f64>, f64)> = families
+        .iter()
+        .filter(|fam| fam.weight != 0.0)
+        .flat_map(|fam| {
+            fam.source
+                .iter()
+                .zip(fam.target)
+                .map(move |(x, y)| (x, y, fam.weight))
+        })
+        .collect();
+    let Some(&(x0, y0, _)) = pairs.first() else {
         return;
     };
-    let (ks, kt, nf) = (x0.nrows(), y0.nrows(), xs.len().min(ys.len()));
-    let vx = Mat::<f64>::from_fn(nf, ks * ks, |f, c| xs[f][(c % ks, c / ks)]);
-    let vy = Mat::<f64>::from_fn(nf, kt * kt, |f, c| ys[f][(c % kt, c / kt)]);
-    // cross[(j1 + j2 ks), (i1 + i2 kt)] = sum_f X_f[j1, j2] Y_f[i1, i2]
-    let cross = vx.transpose() * &vy;
+    let (ks, kt, nf) = (x0.nrows(), y0.nrows(), pairs.len());
+    let vx = Mat::<f64>::from_fn(nf, ks * ks, |f, c| pairs[f].0[(c % ks, c / ks)]);
+    let vy = Mat::<f64>::from_fn(nf, kt * kt, |f, c| {
+        pairs[f].2 * pairs[f].1[(c % kt, c / kt)]
+    });
+    // cross[(i1 + i2 kt), (j1 + j2 ks)] = sum_f w_f Y_f[i1, i2] X_f[j1, j2]
+    let mut cross = Mat::<f64>::zeros(kt * kt, ks * ks);
+    matmul(
+        cross.as_mut(),
+        Accum::Replace,
+        vy.transpose(),
+        vx.as_ref(),
+        1.0,
+        Par::Seq,
+    );
     let mut sxx = Mat::<f64>::zeros(ks, ks);
     let mut syy = Mat::<f64>::zeros(kt, kt);
-    for (x, y) in xs.iter().zip(ys) {
-        sxx += x * x.transpose();
-        syy += y.transpose() * y;
+    for &(x, y, w) in &pairs {
+        matmul(sxx.as_mut(), Accum::Add, x, x.transpose(), w, Par::Seq);
+        matmul(syy.as_mut(), Accum::Add, y.transpose(), y, w, Par::Seq);
     }
-    for j1 in 0..ks {
-        for j2 in 0..ks {
-            let col_j = j2 * kt;
+    for j2 in 0..ks {
+        for j1 in 0..ks {
+            // X (x) Y at (i1 + j1 kt, i2 + j2 kt) is b12[i1 + i2 kt]; X^T (x) Y^T there is
+            // X[j2, j1] Y[i2, i1] = b21[i2 + i1 kt].
+            let b12 = cross.col_as_slice(j1 + j2 * ks);
+            let b21 = cross.col_as_slice(j2 + j1 * ks);
+            let s = sxx[(j1, j2)];
             for i2 in 0..kt {
-                let col = i2 + col_j;
-                let c12 = j1 + j2 * ks;
-                let c21 = j2 + j1 * ks;
-                for i1 in 0..kt {
-                    // X (x) Y at (i1 + j1 kt, i2 + j2 kt) and X^T (x) Y^T (= the transpose).
-                    let mut v = -cross[(c12, i1 + i2 * kt)] - cross[(c21, i2 + i1 * kt)];
-                    if i1 == i2 {
-                        v += sxx[(j1, j2)];
+                let col = h.col_as_slice_mut(i2 + j2 * kt);
+                let dst = &mut col[j1 * kt..(j1 + 1) * kt];
+                let b12 = &b12[i2 * kt..(i2 + 1) * kt];
+                for (i1, (out, &c12)) in dst.iter_mut().zip(b12).enumerate() {
+                    *out -= c12 + b21[i2 + i1 * kt];
+                }
+                dst[i2] += s;
+                if j1 == j2 {
+                    for (out, &v) in dst.iter_mut().zip(syy.col_as_slice(i2)) {
+                        *out += v;
                     }
-                    if j1 == j2 {
-                        v += syy[(i1, i2)];
-                    }
-                    h[(i1 + j1 * kt, col)] += w * v;
                 }
             }
         }
@@ -353,27 +385,21 @@ pub fn oriented_fmap(
         }
     }
 
-    for (ops_s, ops_t, weight, tau) in [
-        (
-            &source.multiplication,
-            &target.multiplication,
-            params.w_comm,
-            taus.comm,
-        ),
-        (
-            &source.orientation,
-            &target.orientation,
-            params.w_orient,
-            taus.orient,
-        ),
-    ] {
-        if weight == 0.0 {
-            continue;
-        }
-        let w = weight / tau;
-        add_commutativity_sum(&mut h, ops_s, ops_t, w);
-    }
-
+    add_commutativity_sum(
+        &mut h,
+        &[
+            OperatorFamily {
+                source: &source.multiplication,
+                target: &target.multiplication,
+                weight: params.w_comm / taus.comm,
+            },
+            OperatorFamily {
+                source: &source.orientation,
+                target: &target.orientation,
+                weight: params.w_orient / taus.orient,
+            },
+        ],
+    );
     // A tiny ridge keeps H definite when descriptors are degenerate.
     let trace: f64 = (0..dim).map(|i| h[(i, i)]).sum();
     for i in 0..dim {
@@ -413,7 +439,42 @@ mod tests {
         let y2 = pseudo_random(kt, kt, 5);
         add_commutativity(&mut h, x2.as_ref(), y2.as_ref(), 1.0);
         let mut h_sum = Mat::<f64>::zeros(ks * kt, ks * kt);
-        add_commutativity_sum(&mut h_sum, &[x.clone(), x2], &[y.clone(), y2], 1.0);
+        add_commutativity_sum(
+            &mut h_sum,
+            &[OperatorFamily {
+                source: &[x.clone(), x2],
+                target: &[y.clone(), y2],
+                weight: 1.0,
+            }],
+        );
         assert!((&h - &h_sum).norm_max() < 1e-12 * h.norm_max());
+
+        // Two weighted families in one call equal the weighted single terms.
+        let (x3, y3) = (pseudo_random(ks, ks, 6), pseudo_random(kt, kt, 7));
+        let mut h_single = Mat::<f64>::zeros(ks * kt, ks * kt);
+        add_commutativity(&mut h_single, x.as_ref(), y.as_ref(), 0.25);
+        add_commutativity(&mut h_single, x3.as_ref(), y3.as_ref(), 3.0);
+        let mut h_families = Mat::<f64>::zeros(ks * kt, ks * kt);
+        add_commutativity_sum(
+            &mut h_families,
+            &[
+                OperatorFamily {
+                    source: std::slice::from_ref(&x),
+                    target: std::slice::from_ref(&y),
+                    weight: 0.25,
+                },
+                OperatorFamily {
+                    source: &[],
+                    target: &[],
+                    weight: 7.0,
+                },
+                OperatorFamily {
+                    source: &[x3],
+                    target: &[y3],
+                    weight: 3.0,
+                },
+            ],
+        );
+        assert!((&h_single - &h_families).norm_max() < 1e-12 * h_single.norm_max());
     }
 }

@@ -11,6 +11,7 @@ use faer::Par;
 
 use crate::cancel::CancelFlag;
 use crate::fmap::{ZoomOutParams, zoomout};
+use crate::knn::{GraphSearchParams, VertexGraph, nearest_neighbors_on_graph};
 use crate::pdc::GramPrecision;
 use crate::pdc::refine::{RefineParams, WarmStart, pdc_refine};
 use crate::pipeline::{MatchError, MatchResult, Matcher};
@@ -39,13 +40,22 @@ pub struct AxiomaticParams {
     /// full search at 5k.
     pub zoomout_project_sample: Option<usize>,
     /// ZoomOut's final point map among this many area-sampled target vertices (see
-    /// [`ZoomOutParams::final_sample`]; None: all); the refinement then re-matches on the
-    /// full mesh. The default, 10,000, leaves meshes up to that size exact and makes the
-    /// search on a 100k-vertex pair (85 % of its time when exact) ten times cheaper, with
-    /// still twice the sampling density of a full 5k mesh. Denser than needed: 2500 on the 5k
-    /// test meshes (half the search) gave FAUST_r 4.83 -> 4.82 but FAUST_a 7.81 -> 8.16 (error
-    /// x100, all 400 test pairs).
+    /// [`ZoomOutParams::final_sample`]; None: all), then polished on the full target mesh
+    /// (`zoomout_final_polish`). The exhaustive `n_s x n_t x k_end` search was a quarter of
+    /// the 5k pair's time and 85 % of a 100k pair's; among 1200 samples it costs a quarter of
+    /// that at 5k and grows linearly with the mesh. All test pairs (error x100, exact search ->
+    /// 1200 samples + polish): FAUST_r 4.826 -> 4.825, FAUST_a 7.807 -> 7.909 (+1.3 %),
+    /// SCAPE_a 14.181 -> 14.144, SMAL_r 30.144 -> 30.126. Without the polish, 2500 samples
+    /// cost FAUST_a 4.5 % (8.16).
     pub zoomout_final_sample: Option<usize>,
+    /// With `zoomout_final_sample` below the target's vertex count: each match among the
+    /// samples is polished into a match among all target vertices by a local search on the
+    /// target mesh in ZoomOut's final embedding ([`crate::knn::nearest_neighbors_on_graph`]:
+    /// two rings, then downhill along edges), which removes the sampling's quantization for a
+    /// few dozen distances per vertex. What it cannot recover are exact winners in another
+    /// basin of the distance than the best sample's (FAUST_a's 1.3 %). `None`: the sampled
+    /// matches are kept.
+    pub zoomout_final_polish: Option<GraphSearchParams>,
     /// PDC refinement (and confidences). With `refine = false` the confidences still come from
     /// one EM on the ZoomOut map.
     pub refine: bool,
@@ -63,7 +73,8 @@ impl Default for AxiomaticParams {
             zoomout_subsample: Some(1000),
             zoomout_project_at_full: false,
             zoomout_project_sample: None,
-            zoomout_final_sample: Some(10_000),
+            zoomout_final_sample: Some(1200),
+            zoomout_final_polish: Some(GraphSearchParams::default()),
             refine: true,
             refine_params: axiomatic_refine_params(),
             threads: 1,
@@ -88,6 +99,41 @@ pub fn axiomatic_refine_params() -> RefineParams {
     params.em.max_iter = 7;
     params.em.gram_precision = GramPrecision::F32;
     params
+}
+
+/// ZoomOut's final `target_from_source` (its `source_from_target`, the shapes' roles being
+/// exchanged there) polished on the target mesh: queries are the source's spectral embedding
+/// `Phi_s[:, :k]`, points the target's transported by the final fmap, `Phi_t[:, :k] C^T`, the
+/// same two embeddings as ZoomOut's final search.
+fn polish_final_map(
+    source: &PreparedShape,
+    target: &PreparedShape,
+    zo: &crate::fmap::ZoomOutResult,
+    params: &GraphSearchParams,
+    par: Par,
+) -> Result<Vec<u32>, MatchError> {
+    let fmap = &zo.fmap_target_from_source;
+    let mut points = faer::Mat::<f64>::zeros(target.n_vertices(), fmap.nrows());
+    faer::linalg::matmul::matmul(
+        points.as_mut(),
+        faer::Accum::Replace,
+        target.basis.evecs.as_ref().subcols(0, fmap.ncols()),
+        fmap.transpose(),
+        1.0,
+        par,
+    );
+    nearest_neighbors_on_graph(
+        source.basis.evecs.as_ref().subcols(0, fmap.nrows()),
+        points.as_ref(),
+        VertexGraph::new(target.laplacian.symbolic()),
+        &zo.source_from_target,
+        params,
+        par,
+    )
+    .map_err(|e| MatchError::Numerical {
+        stage: "zoomout_polish",
+        message: e.to_string(),
+    })
 }
 
 /// WKS + oriented functional map + ZoomOut + PDC refinement.
@@ -158,7 +204,15 @@ impl Matcher for AxiomaticMatcher {
                 cancel,
             )
         });
-        let zo = zo.map_err(MatchError::from_fmap("zoomout"))?;
+        let mut zo = zo.map_err(MatchError::from_fmap("zoomout"))?;
+        if let Some(polish) = &p.zoomout_final_polish
+            && p.zoomout_final_sample
+                .is_some_and(|m| m < target.n_vertices())
+        {
+            zo.source_from_target = timings.time("zoomout_polish", || {
+                polish_final_map(source, target, &zo, polish, par)
+            })?;
+        }
 
         // 3. PDC refinement (0 rounds = confidences only).
         let mut refine_params = p.refine_params.clone();
@@ -179,6 +233,14 @@ impl Matcher for AxiomaticMatcher {
             })
             .map_err(MatchError::from_pdc("pdc_refine"))?;
 
-        crate::pipeline::finish_match(source, target, refined, k_end, timings, "axiomatic", None)
+        crate::pipeline::finish_match(
+            source,
+            target,
+            refined,
+            crate::pipeline::FinalFmap { k: k_end, par },
+            timings,
+            "axiomatic",
+            None,
+        )
     }
 }

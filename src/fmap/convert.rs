@@ -127,9 +127,7 @@ pub fn fmap_from_pointmap(
         });
     }
     // Phi_s[source_from_target] [n_t, k_s]: the source basis pulled back to the target.
-    let pulled = Mat::from_fn(n_t, k_s, |v, j| {
-        evecs_source[(source_from_target[v] as usize, j)]
-    });
+    let pulled = crate::linalg::gather_rows(evecs_source, source_from_target, k_s);
     let mut fmap = Mat::zeros(k_t, k_s);
     matmul(
         fmap.as_mut(),

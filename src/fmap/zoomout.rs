@@ -155,10 +155,11 @@ pub fn zoomout(
             );
             let phi_s = rows(source.evecs.as_ref().subcols(0, k_end), &ss);
             let phi_t = rows(target.evecs.as_ref().subcols(0, k_end), &st);
+            let normal = SampledNormalEquations::new(phi_t.as_ref())?;
             let sampled = Bases {
                 phi_s: phi_s.as_ref(),
                 phi_t: phi_t.as_ref(),
-                pinv_t: None,
+                fit: Fit::LeastSquares(&normal),
             };
             let steps = upsample(&mut fmap, sampled, params, cancel)?;
             if !params.project_at_full {
@@ -187,7 +188,7 @@ pub fn zoomout(
             let full = Bases {
                 phi_s: source.evecs.as_ref(),
                 phi_t: target.evecs.as_ref(),
-                pinv_t: Some(target.evecs_t_mass.as_ref()),
+                fit: Fit::Projection(target.evecs_t_mass.as_ref()),
             };
             upsample(&mut fmap, full, params, cancel)?
         }
@@ -291,13 +292,20 @@ fn source_from_target_among(
     }
 }
 
-/// The bases ZoomOut iterates on: full (`pinv_t = Phi_t^T M_t`) or sampled rows (fmaps by least
-/// squares on the samples).
+/// The bases ZoomOut iterates on (full or sampled rows) and how a point map becomes an fmap.
 #[derive(Clone, Copy)]
 struct Bases<'a> {
     phi_s: MatRef<'a, f64>,
     phi_t: MatRef<'a, f64>,
-    pinv_t: Option<MatRef<'a, f64>>,
+    fit: Fit<'a>,
+}
+
+#[derive(Clone, Copy)]
+enum Fit<'a> {
+    /// Full rows: the M-projection through `Phi_t^T M_t: [>= k_end, n_t]`.
+    Projection(MatRef<'a, f64>),
+    /// Sampled rows: least squares on the samples.
+    LeastSquares(&'a SampledNormalEquations),
 }
 
 /// The ZoomOut loop: grows `fmap` to `[k_end, k_end]`, returns the number of steps. The last
@@ -318,14 +326,14 @@ fn upsample(
         let map =
             source_from_target_from_fmap(fmap.as_ref(), bases.phi_s, bases.phi_t, params.par)?;
         k = (k + params.step).min(k_end);
-        *fmap = match bases.pinv_t {
-            Some(pinv_t) => fmap_from_pointmap(
+        *fmap = match bases.fit {
+            Fit::Projection(pinv_t) => fmap_from_pointmap(
                 &map,
                 bases.phi_s.subcols(0, k),
                 pinv_t.subrows(0, k),
                 params.par,
             )?,
-            None => least_squares_fmap(&map, bases.phi_s.subcols(0, k), bases.phi_t.subcols(0, k))?,
+            Fit::LeastSquares(normal) => normal.solve(&map, bases.phi_s, bases.phi_t, k),
         };
         iterations += 1;
     }
@@ -335,25 +343,52 @@ fn upsample(
     Ok(iterations)
 }
 
-/// The fmap `[k, k]` minimizing `||Phi_t C - Phi_s[map]||_F` on
-/// sampled rows (`phi_t: [m_t, k]`, `phi_s: [m_s, k]`, `map: [m_t]` into the source samples),
-/// by the normal equations `(Phi_t^T Phi_t) C = Phi_t^T Phi_s[map]` and one Cholesky.
-fn least_squares_fmap(
-    map: &[u32],
-    phi_s: MatRef<'_, f64>,
-    phi_t: MatRef<'_, f64>,
-) -> Result<Mat<f64>, FmapError> {
-    let k = phi_t.ncols();
-    let pulled = Mat::from_fn(phi_t.nrows(), phi_s.ncols(), |v, j| {
-        phi_s[(map[v] as usize, j)]
-    });
-    let gram = phi_t.transpose() * phi_t;
-    let mut rhs = phi_t.transpose() * pulled.as_ref();
-    let llt = gram
-        .llt(faer::Side::Lower)
-        .map_err(|_| FmapError::NotPositiveDefinite { row: k })?;
-    faer::linalg::solvers::Solve::solve_in_place(&llt, rhs.as_mut());
-    Ok(rhs)
+/// The normal equations of the sampled least-squares fmaps at every size at once: the Cholesky
+/// factor `L: [k_end, k_end]` of `Phi_t^T Phi_t` (`phi_t: [m_t, k_end]`). The Gram of the
+/// leading `k` columns is the leading `[k, k]` block of the Gram, and its Cholesky factor the
+/// leading block of `L`, so one factorization serves every ZoomOut size.
+struct SampledNormalEquations {
+    chol: Mat<f64>,
+}
+
+impl SampledNormalEquations {
+    fn new(phi_t: MatRef<'_, f64>) -> Result<Self, FmapError> {
+        let k = phi_t.ncols();
+        let gram = phi_t.transpose() * phi_t;
+        let llt = gram
+            .llt(faer::Side::Lower)
+            .map_err(|_| FmapError::NotPositiveDefinite { row: k })?;
+        Ok(Self {
+            chol: llt.L().to_owned(),
+        })
+    }
+
+    /// The fmap `[k, k]` minimizing `||Phi_t C - Phi_s[map]||_F` over the leading `k` columns
+    /// (`phi_t: [m_t, >= k]`, `phi_s: [m_s, >= k]`, `map: [m_t]` into the source samples):
+    /// `L_k L_k^T C = Phi_t^T Phi_s[map]`.
+    fn solve(
+        &self,
+        map: &[u32],
+        phi_s: MatRef<'_, f64>,
+        phi_t: MatRef<'_, f64>,
+        k: usize,
+    ) -> Mat<f64> {
+        use faer::linalg::triangular_solve as tri;
+        let pulled = crate::linalg::gather_rows(phi_s, map, k);
+        let mut rhs = Mat::zeros(k, k);
+        faer::linalg::matmul::matmul(
+            rhs.as_mut(),
+            faer::Accum::Replace,
+            phi_t.subcols(0, k).transpose(),
+            pulled.as_ref(),
+            1.0,
+            Par::Seq,
+        );
+        let l = self.chol.as_ref().submatrix(0, 0, k, k);
+        tri::solve_lower_triangular_in_place(l, rhs.as_mut(), Par::Seq);
+        tri::solve_upper_triangular_in_place(l.transpose(), rhs.as_mut(), Par::Seq);
+        rhs
+    }
 }
 
 /// The lumped vertex masses of `basis`: every column satisfies `evecs_t_mass[j, v] =
@@ -409,7 +444,7 @@ fn sample_by_area(basis: &Eigenbasis, m: usize, seed: u64) -> Vec<usize> {
 
 /// The rows `idx` of `m`.
 fn rows(m: MatRef<'_, f64>, idx: &[usize]) -> Mat<f64> {
-    Mat::from_fn(idx.len(), m.ncols(), |i, j| m[(idx[i], j)])
+    crate::linalg::gather_rows(m, idx, m.ncols())
 }
 
 #[cfg(test)]

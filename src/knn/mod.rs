@@ -15,9 +15,11 @@
 //! Memory: `O(b * n_p)` scores per worker (b is ~1024 queries for f64, ~200 for the f32 screen,
 //! less for very large `n_p`), never an `n_q x n_p` matrix.
 
+mod graph;
 mod screen;
 mod spatial;
 
+pub use graph::{GraphSearchParams, VertexGraph, nearest_neighbors_on_graph};
 pub use spatial::nearest_neighbors_spatial;
 
 use faer::linalg::matmul::matmul;
@@ -40,6 +42,16 @@ pub enum KnnError {
     NoPoints { n_queries: usize },
     #[error("{0} points do not fit 32-bit indices")]
     TooManyPoints(usize),
+    #[error("graph has {graph} vertices but there are {points} points")]
+    GraphMismatch { graph: usize, points: usize },
+    #[error("{starts} start points for {queries} queries")]
+    StartCount { starts: usize, queries: usize },
+    #[error("start[{position}] = {value} is out of range for {n} points")]
+    StartOutOfRange {
+        position: usize,
+        value: u32,
+        n: usize,
+    },
 }
 
 /// For each query (row of `queries: [n_q, d]`), the index of the closest row of

@@ -11,7 +11,7 @@
 //! points.
 
 use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, MatRef, Par};
+use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
 use super::{QUERY_BLOCK, block_size_within};
@@ -128,29 +128,30 @@ pub(super) fn search(
                 *dst = src as f32;
             }
         }
-        // Parallelism is over query blocks; each GEMM is sequential.
-        matmul(
-            work.scores.as_mut().subcols_mut(0, nb),
-            Accum::Replace,
-            points_t32.transpose(),
-            work.q_t32.as_ref().subcols(0, nb),
-            scale as f32,
-            Par::Seq,
-        );
-        for (j, slot) in chunk.iter_mut().enumerate() {
-            let q = work.q_t.col_as_slice(j);
-            let tol = rel * norm(q) * p_max + abs;
-            *slot = best_candidate(
-                work.scores.col_as_slice(j),
-                &bias32,
-                tol,
-                &mut work.chunk_max,
-                |i| score.exact(q, points_t.col_as_slice(i)),
+        SCORES.with_borrow_mut(|scores| {
+            if scores.len() < n_p * nb {
+                scores.resize(n_p * nb, 0.0);
+            }
+            let scores = &mut scores[..n_p * nb];
+            // Parallelism is over query blocks; each GEMM is sequential.
+            matmul(
+                MatMut::from_column_major_slice_mut(scores, n_p, nb),
+                Accum::Replace,
+                points_t32.transpose(),
+                work.q_t32.as_ref().subcols(0, nb),
+                scale as f32,
+                Par::Seq,
             );
-        }
+            for ((j, slot), col) in chunk.iter_mut().enumerate().zip(scores.chunks_exact(n_p)) {
+                let q = work.q_t.col_as_slice(j);
+                let tol = rel * norm(q) * p_max + abs;
+                *slot = best_candidate(col, &bias32, tol, &mut work.chunk_max, |i| {
+                    score.exact(q, points_t.col_as_slice(i))
+                });
+            }
+        });
     };
     let alloc = || Work {
-        scores: Mat::zeros(n_p, b),
         q_t: Mat::zeros(d, b),
         q_t32: Mat::zeros(d, b),
         chunk_max: Vec::with_capacity(n_p.div_ceil(CHUNK)),
@@ -168,9 +169,15 @@ pub(super) fn search(
     Some(out)
 }
 
+thread_local! {
+    /// Each thread's score block, kept between searches: ZoomOut runs dozens of searches per
+    /// pair, and zeroing a fresh multi-megabyte block for each cost ~6 % of a 1000-point search.
+    /// At most [`SCREEN_BLOCK_ENTRIES`] (or 16 queries' worth for huge point sets) f32 per thread.
+    static SCORES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
 /// Per-worker buffers.
 struct Work {
-    scores: Mat<f32>,
     q_t: Mat<f64>,
     q_t32: Mat<f32>,
     chunk_max: Vec<f32>,

@@ -368,7 +368,7 @@ impl Matcher for LearnedMatcher {
             source,
             target,
             refined,
-            k,
+            crate::pipeline::FinalFmap { k, par },
             timings,
             "learned",
             Some(self.model.clone()),

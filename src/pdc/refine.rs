@@ -178,22 +178,54 @@ fn joint_features(blocks: &[Block<'_>], target_from_source: &[u32]) -> (Mat<f64>
     let mut col = 0;
     for b in blocks {
         let d = b.source.ncols();
-        let mut sq = 0.0;
-        for (i, &j) in target_from_source.iter().enumerate() {
-            sq += (0..d)
-                .map(|c| (b.source[(i, c)] - b.target[(j as usize, c)]).powi(2))
-                .sum::<f64>();
-        }
+        // Column by column: every column of every block is contiguous in the callers' matrices
+        // (the indexed fallback only guards strided views).
+        let sq: f64 = (0..d)
+            .map(
+                |c| match (contiguous(b.source, c), contiguous(b.target, c)) {
+                    (Some(src), Some(tgt)) => src
+                        .iter()
+                        .zip(target_from_source)
+                        .map(|(&x, &j)| (x - tgt[j as usize]).powi(2))
+                        .sum::<f64>(),
+                    _ => (0..n_s)
+                        .map(|i| {
+                            (b.source[(i, c)] - b.target[(target_from_source[i] as usize, c)])
+                                .powi(2)
+                        })
+                        .sum::<f64>(),
+                },
+            )
+            .sum();
         let scale = b.weight.sqrt() / (sq / n_s.max(1) as f64).sqrt().max(1e-12);
-        q.as_mut()
-            .subcols_mut(col, d)
-            .copy_from(b.source * faer::Scale(scale));
-        p.as_mut()
-            .subcols_mut(col, d)
-            .copy_from(b.target * faer::Scale(scale));
+        for c in 0..d {
+            scaled_copy(q.col_as_slice_mut(col + c), b.source, c, scale);
+            scaled_copy(p.col_as_slice_mut(col + c), b.target, c, scale);
+        }
         col += d;
     }
     (q, p)
+}
+
+/// `dst = scale * m[:, c]`.
+fn scaled_copy(dst: &mut [f64], m: MatRef<'_, f64>, c: usize, scale: f64) {
+    match contiguous(m, c) {
+        Some(src) => {
+            for (v, &x) in dst.iter_mut().zip(src) {
+                *v = x * scale;
+            }
+        }
+        None => {
+            for (r, v) in dst.iter_mut().enumerate() {
+                *v = m[(r, c)] * scale;
+            }
+        }
+    }
+}
+
+/// Column `c` of `m` as a slice when it is contiguous.
+fn contiguous(m: MatRef<'_, f64>, c: usize) -> Option<&[f64]> {
+    m.col(c).try_as_col_major().map(|col| col.as_slice())
 }
 
 /// Per-vertex descriptors of both shapes (`source: [n_s, d]`, `target: [n_t, d]`, e.g. the
@@ -272,7 +304,16 @@ pub fn pdc_refine(
                 par,
             )
             .map_err(|e| PdcError::ShapeMismatch(e.to_string()))?;
-            target_embed = target.basis.evecs.as_ref().subcols(0, k_embed) * fmap.transpose();
+            let mut embed = Mat::<f64>::zeros(n_t, k_embed);
+            faer::linalg::matmul::matmul(
+                embed.as_mut(),
+                faer::Accum::Replace,
+                target.basis.evecs.as_ref().subcols(0, k_embed),
+                fmap.transpose(),
+                1.0,
+                par,
+            );
+            target_embed = embed;
             blocks.push(Block {
                 source: source_embed,
                 target: target_embed.as_ref(),
@@ -297,7 +338,7 @@ pub fn pdc_refine(
         };
         let mut next = map.clone();
         if !queried.is_empty() {
-            let q_rows = Mat::from_fn(queried.len(), q.ncols(), |r, c| q[(queried[r], c)]);
+            let q_rows = crate::linalg::gather_rows(q.as_ref(), &queried, q.ncols());
             // The spatial block leads the joint space, so the current matches bound a 3D
             // kd-tree search: exact, and a few dozen distances per query instead of n_t.
             let seeds: Vec<u32> = queried.iter().map(|&i| map[i]).collect();
