@@ -11,9 +11,8 @@
 
 use faer::sparse::SymbolicSparseColMatRef;
 use faer::{MatRef, Par};
-use rayon::prelude::*;
 
-use super::{KnnError, check};
+use super::{KnnError, check, per_query};
 
 /// Vertex adjacency read off a symmetric sparsity pattern (e.g. a mesh Laplacian): the rows of
 /// column `v` are the neighbours of `v` (`v` itself, the diagonal, is skipped).
@@ -98,7 +97,7 @@ pub fn nearest_neighbors_on_graph(
     // [d, n] column-major: every row one contiguous slice.
     let points_t = points.transpose().to_owned();
     let queries_t = queries.transpose().to_owned();
-    let solve = |visited: &mut Vec<usize>, (q, out): (usize, &mut u32)| {
+    let solve = |visited: &mut Vec<usize>, q: usize| {
         let query = queries_t.col_as_slice(q);
         let dist = |p: usize| squared_distance(query, points_t.col_as_slice(p));
         let mut best = start[q] as usize;
@@ -136,22 +135,9 @@ pub fn nearest_neighbors_on_graph(
             }
             (best, best_d) = next;
         }
-        *out = best as u32;
+        best as u32
     };
-    let mut out = vec![0u32; n_q];
-    let init = || Vec::with_capacity(64);
-    if par.degree() > 1 {
-        out.par_iter_mut()
-            .enumerate()
-            .with_min_len(256)
-            .for_each_init(init, |visited, item| solve(visited, item));
-    } else {
-        let mut visited = init();
-        for item in out.iter_mut().enumerate() {
-            solve(&mut visited, item);
-        }
-    }
-    Ok(out)
+    Ok(per_query(n_q, par, || Vec::with_capacity(64), solve))
 }
 
 /// `|a - b|^2` in eight independent lanes (a single running sum is one chain of dependent

@@ -120,6 +120,30 @@ pub fn max_inner_product(
     Ok(argmax_scores(queries, points, 1.0, &bias, par))
 }
 
+/// `[n_q]` answers of `solve(scratch, query)`, in parallel over queries (chunks of at least 256)
+/// when `par` has several threads, with one `init()` scratch per worker. Each answer depends on
+/// its query alone, so the result does not depend on the thread count.
+fn per_query<S>(
+    n_q: usize,
+    par: Par,
+    init: impl Fn() -> S + Sync + Send,
+    solve: impl Fn(&mut S, usize) -> u32 + Sync + Send,
+) -> Vec<u32> {
+    let mut out = vec![0u32; n_q];
+    if par.degree() > 1 {
+        out.par_iter_mut()
+            .enumerate()
+            .with_min_len(256)
+            .for_each_init(&init, |scratch, (q, slot)| *slot = solve(scratch, q));
+    } else {
+        let mut scratch = init();
+        for (q, slot) in out.iter_mut().enumerate() {
+            *slot = solve(&mut scratch, q);
+        }
+    }
+    out
+}
+
 fn check(queries: MatRef<'_, f64>, points: MatRef<'_, f64>) -> Result<(), KnnError> {
     if queries.ncols() != points.ncols() {
         return Err(KnnError::DimensionMismatch {

@@ -13,9 +13,8 @@
 //! candidates, and ties go to the lowest point index, so both searches return the same indices.
 
 use faer::{MatRef, Par};
-use rayon::prelude::*;
 
-use super::{KnnError, check};
+use super::{KnnError, check, per_query};
 
 /// Points per leaf: below this a box test costs more than scoring the points.
 const LEAF: usize = 12;
@@ -293,23 +292,15 @@ pub fn nearest_neighbors_spatial(
     let tree = Tree::new(points);
     // [dim, n_q] column-major: each query one contiguous column.
     let queries_t = queries.transpose().to_owned();
-    let solve = |stack: &mut Vec<usize>, (i, out): (usize, &mut u32)| {
+    let solve = |stack: &mut Vec<usize>, i: usize| {
         let seed = seeds.map(|s| s[i]).filter(|&s| (s as usize) < n_p);
         let found = tree.nearest(queries_t.col_as_slice(i), seed, stack);
-        *out = if found == u32::MAX { 0 } else { found };
+        if found == u32::MAX { 0 } else { found }
     };
-    let mut out = vec![0u32; queries.nrows()];
-    let init = || Vec::with_capacity(64);
-    if par.degree() > 1 {
-        out.par_iter_mut()
-            .enumerate()
-            .with_min_len(256)
-            .for_each_init(init, |state, item| solve(state, item));
-    } else {
-        let mut state = init();
-        for item in out.iter_mut().enumerate() {
-            solve(&mut state, item);
-        }
-    }
-    Ok(out)
+    Ok(per_query(
+        queries.nrows(),
+        par,
+        || Vec::with_capacity(64),
+        solve,
+    ))
 }
