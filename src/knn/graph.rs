@@ -140,8 +140,8 @@ pub fn nearest_neighbors_on_graph(
     Ok(per_query(n_q, par, || Vec::with_capacity(64), solve))
 }
 
-/// `|a - b|^2` in eight independent lanes (a single running sum is one chain of dependent
-/// additions the compiler may not reorder, four times slower at d = 120).
+/// `|a - b|^2` in eight independent lanes: a single running sum is one chain of dependent
+/// additions, which the compiler may not reorder and so cannot vectorize.
 fn squared_distance(a: &[f64], b: &[f64]) -> f64 {
     let mut lanes = [0.0f64; 8];
     let (mut a8, mut b8) = (a.chunks_exact(8), b.chunks_exact(8));
