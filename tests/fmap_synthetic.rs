@@ -319,46 +319,30 @@ fn zoomout_repairs_a_noisy_truncated_fmap() {
         final_sampled.fmap_target_from_source,
         fast.fmap_target_from_source
     );
-    assert!(matches!(
-        zoomout(
-            noisy.as_ref(),
-            &p.bs,
-            &p.bt,
-            &ZoomOutParams {
-                final_sample: Some(79),
-                ..params
-            },
-            &CancelFlag::new()
-        ),
-        Err(FmapError::InvalidParameter(_))
-    ));
-    assert!(matches!(
-        zoomout(
-            noisy.as_ref(),
-            &p.bs,
-            &p.bt,
-            &ZoomOutParams {
-                subsample: Some(400),
-                project_sample: Some(79),
-                ..params
-            },
-            &CancelFlag::new()
-        ),
-        Err(FmapError::InvalidParameter(_))
-    ));
-    assert!(matches!(
-        zoomout(
-            noisy.as_ref(),
-            &p.bs,
-            &p.bt,
-            &ZoomOutParams {
-                subsample: Some(50),
-                ..params
-            },
-            &CancelFlag::new()
-        ),
-        Err(FmapError::InvalidParameter(_))
-    ));
+    // Sample counts below k_end (80) are rejected.
+    for bad in [
+        ZoomOutParams {
+            final_sample: Some(79),
+            ..params
+        },
+        ZoomOutParams {
+            subsample: Some(400),
+            project_sample: Some(79),
+            ..params
+        },
+        ZoomOutParams {
+            subsample: Some(50),
+            ..params
+        },
+    ] {
+        assert!(
+            matches!(
+                zoomout(noisy.as_ref(), &p.bs, &p.bt, &bad, &CancelFlag::new()),
+                Err(FmapError::InvalidParameter(_))
+            ),
+            "{bad:?}"
+        );
+    }
 }
 
 #[test]
