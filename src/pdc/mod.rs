@@ -12,7 +12,7 @@
 //! is never formed (`U^T P U = U^T (p .* U)`).
 
 mod em;
-mod gram;
+pub(crate) mod gram;
 mod loss;
 mod norm;
 pub mod refine;

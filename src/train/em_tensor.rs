@@ -1,6 +1,8 @@
 //! The PDC EM (SPEC section 6) on candle tensors, every pass unrolled so the deformation loss
 //! differentiates through it back into the soft map, as the reference does. `O(m k^2)` per
-//! pass: the reference's dense `diag(P)` is never formed (`U^T P U = U^T (p .* U)`).
+//! pass: the reference's dense `diag(P)` is never formed (`U^T P U = U^T (p .* U)`), and each
+//! M-step is one op whose backward uses the rank-3 structure of its cotangent
+//! ([`super::mstep_op`]).
 //!
 //! Gradient conventions as the reference: `gamma` is read out as a number (no gradient), and
 //! posteriors clamped at `min_p` carry none (candle's `maximum` passes no gradient to the
@@ -9,7 +11,7 @@
 
 use candle_core::{D, DType, Tensor};
 
-use super::solve_op::spd_solve;
+use super::mstep_op::{EmBasis, basis_apply, em_m_step};
 use crate::pdc::EmParams;
 use crate::pdc::GAMMA_CLAMP;
 
@@ -57,8 +59,7 @@ pub fn pdc_em_tensor(
     }
     let dev = x.device();
     let dtype = x.dtype();
-    let evals_t = Tensor::from_vec(evals.to_vec(), k, dev)?.to_dtype(dtype)?;
-    let eye = Tensor::eye(k, dtype, dev)?;
+    let basis = EmBasis::new(u, evals)?;
     let y_minus_x = (y - x)?;
 
     let mut w = Tensor::zeros((k, d), dtype, dev)?;
@@ -95,16 +96,8 @@ pub fn pdc_em_tensor(
                 .sum::<f64>();
         tecr = (energy - energy_old) / energy;
         // M-step: (U^T P U + lambda s2 K) W = U^T P (Y - X).
-        let pu = u.broadcast_mul(&p_clamped.unsqueeze(1)?)?; // [m, k]
-        let gram = pu.t()?.matmul(u)?; // [k, k]
-        let reg = eye.broadcast_mul(
-            &evals_t
-                .broadcast_mul(&(&s2 * params.lambda)?)?
-                .unsqueeze(0)?,
-        )?;
-        let rhs = pu.t()?.matmul(&y_minus_x)?; // [k, d]
-        w = spd_solve(&(gram + reg)?.contiguous()?, &rhs.contiguous()?)?;
-        t = (x + u.matmul(&w)?)?;
+        w = em_m_step(&basis, params.lambda, &p_clamped, &y_minus_x, &s2)?;
+        t = (x + basis_apply(&basis, &w)?)?;
         let v = (y - &t)?;
         let p_col = p_clamped.unsqueeze(1)?;
         s2 = (v.sqr()?.broadcast_mul(&p_col)?.sum_all()? / (p_clamped.sum_all()? * d as f64)?)?;

@@ -3,7 +3,7 @@
 //!
 //! - [`solve_op`]: differentiable SPD solves (candle has none).
 //! - [`softmap_op`]: soft maps applied blockwise, never materialized (`softmax(q k^T / tau) v`).
-//! - [`em_tensor`]: the PDC EM with every pass on the autograd tape.
+//! - [`em_tensor`]: the PDC EM with every pass on the autograd tape; [`mstep_op`]: its M-step.
 //! - [`pair_loss`]: bijectivity, orthogonality, coupling and deformation losses of a pair.
 //! - [`adam`]: Adam, clipping and the cosine schedule, with savable state.
 //! - [`data`], [`validate`]: training shapes and pairs; held-out validation.
@@ -13,6 +13,7 @@ pub mod adam;
 pub mod checkpoint;
 pub mod data;
 pub mod em_tensor;
+pub mod mstep_op;
 pub mod pair_loss;
 pub mod run;
 pub mod softmap_op;

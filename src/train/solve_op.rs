@@ -55,7 +55,11 @@ fn tensor_from_mat(m: &Mat<f64>, like: &Tensor) -> candle_core::Result<Tensor> {
 }
 
 /// Lower Cholesky factor of `a` in place; `what` names the system in the error.
-fn factor_in_place(a: &mut Mat<f64>, mem: &mut MemBuffer, what: &str) -> candle_core::Result<()> {
+pub(super) fn factor_in_place(
+    a: &mut Mat<f64>,
+    mem: &mut MemBuffer,
+    what: &str,
+) -> candle_core::Result<()> {
     cholesky_in_place(
         a.as_mut(),
         LltRegularization::default(),
@@ -67,7 +71,7 @@ fn factor_in_place(a: &mut Mat<f64>, mem: &mut MemBuffer, what: &str) -> candle_
     .map_err(|_| candle_core::Error::Msg(format!("solve: {what} is not positive definite")))
 }
 
-fn solve_with(l: &Mat<f64>, rhs: &mut Mat<f64>, mem: &mut MemBuffer) {
+pub(super) fn solve_with(l: &Mat<f64>, rhs: &mut Mat<f64>, mem: &mut MemBuffer) {
     solve_in_place_with_conj(
         l.as_ref(),
         Conj::No,
@@ -77,7 +81,7 @@ fn solve_with(l: &Mat<f64>, rhs: &mut Mat<f64>, mem: &mut MemBuffer) {
     );
 }
 
-fn scratch(k: usize) -> MemBuffer {
+pub(super) fn scratch(k: usize) -> MemBuffer {
     // The triangular solves need no scratch; the factorization's is reused for them.
     MemBuffer::new(cholesky_in_place_scratch::<f64>(
         k,
