@@ -2,7 +2,8 @@
 //! differentiable solves and an unrolled EM, and the training loop.
 //!
 //! - [`solve_op`]: differentiable SPD solves (candle has none).
-//! - [`softmap_op`]: soft maps applied blockwise, never materialized (`softmax(q k^T / tau) v`).
+//! - [`softmap_op`]: soft maps applied blockwise, never materialized (`softmax(q k^T / tau) v`);
+//!   [`softmap_pair_op`]: both directions of a pair from one score matrix.
 //! - [`em_tensor`]: the PDC EM with every pass on the autograd tape; [`mstep_op`]: its M-step.
 //! - [`pair_loss`]: bijectivity, orthogonality, coupling and deformation losses of a pair.
 //! - [`adam`]: Adam, clipping and the cosine schedule, with savable state.
@@ -17,6 +18,7 @@ pub mod mstep_op;
 pub mod pair_loss;
 pub mod run;
 pub mod softmap_op;
+pub mod softmap_pair_op;
 pub mod solve_op;
 pub mod trainer;
 pub mod validate;

@@ -20,7 +20,7 @@ use candle_core::{D, Tensor};
 use faer::Mat;
 
 use super::em_tensor::{normalize_points_tensor, pdc_em_tensor};
-use super::softmap_op::soft_map_apply;
+use super::softmap_pair_op::soft_maps_of_pair;
 use super::solve_op::row_regularized_solve;
 use crate::features::{FeatureError, InputKind, ShapeInputs};
 use crate::fmap::resolvent_mask;
@@ -343,8 +343,8 @@ pub fn pair_loss(
     } else {
         phi_y_s
     };
-    let pxy_v = soft_map_apply(&fx, &fy, &v_y, inv_tau)?; // Pxy v_y, [m_x, k (+ 3)]
-    let pyx_phi_x = soft_map_apply(&fy, &fx, &phi_x_s, inv_tau)?; // Pyx Phi_x, [m_y, k]
+    // Pxy v_y: [m_x, k (+ 3)] and Pyx Phi_x: [m_y, k].
+    let (pxy_v, pyx_phi_x) = soft_maps_of_pair(&fx, &fy, &v_y, &phi_x_s, inv_tau)?;
     let c_xy_est = projector_on(y, k, sample_y)?.matmul(&pyx_phi_x)?;
     let c_yx_est = projector_on(x, k, sample_x)?.matmul(&pxy_v.narrow(1, 0, k)?)?;
     let l_align = (sq_frobenius(&(&c_xy - c_xy_est)?)? + sq_frobenius(&(&c_yx - c_yx_est)?)?)?;

@@ -56,7 +56,7 @@ fn dims(q: &Shape, k: &Shape, v: &Shape) -> candle_core::Result<Dims> {
 }
 
 /// Overwrites `s: [rows, m_k]` (scores) with its row softmax of `s * inv_tau`.
-fn softmax_rows<T: Real>(s: &mut [T], m_k: usize, inv_tau: T) {
+pub(super) fn softmax_rows<T: Real>(s: &mut [T], m_k: usize, inv_tau: T) {
     par_rows(s, m_k, |_, rows| {
         for row in rows.chunks_mut(m_k) {
             let max = row.iter().fold(
