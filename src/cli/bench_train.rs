@@ -19,6 +19,8 @@ pub fn run(
     samples: &[usize],
     agreement_weights: Option<&Path>,
 ) -> anyhow::Result<()> {
+    // As `pdcmatch train` runs: freed tensors stay in the process between steps.
+    let kept = super::heap::keep_freed_memory();
     let params = PrepareParams::default();
     let mut shapes = Vec::new();
     for name in ["tr_reg_080", "tr_reg_081"] {
@@ -41,6 +43,14 @@ pub fn run(
         "training step on FAUST_r tr_reg_080/081 ({} / {} vertices), median of {repeats}, seconds",
         data.shapes[0].train.n_vertices(),
         data.shapes[1].train.n_vertices()
+    );
+    println!(
+        "heap: {}",
+        if kept {
+            "freed memory kept between steps (glibc mallopt, as `pdcmatch train`)"
+        } else {
+            "allocator defaults (the glibc settings of `pdcmatch train` were not applied)"
+        }
     );
     println!(
         "{:<14} {:>8} {:>9} {:>8} {:>9} {:>8} {:>10}",

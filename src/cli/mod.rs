@@ -6,6 +6,7 @@ pub mod bench_learned;
 pub mod bench_pair;
 pub mod bench_train;
 pub mod eval;
+pub mod heap;
 pub mod matching;
 pub mod serve;
 pub mod spectrum;

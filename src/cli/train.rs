@@ -92,6 +92,7 @@ pub struct TrainArgs {
 }
 
 pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
+    super::heap::keep_freed_memory();
     let mut cfg = TrainConfig {
         epochs: args.epochs,
         t_max: args.t_max.unwrap_or(args.epochs),

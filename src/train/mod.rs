@@ -5,6 +5,7 @@
 //! - [`softmap_op`]: soft maps applied blockwise, never materialized (`softmax(q k^T / tau) v`);
 //!   [`softmap_pair_op`]: both directions of a pair from one score matrix.
 //! - [`em_tensor`]: the PDC EM with every pass on the autograd tape; [`mstep_op`]: its M-step.
+//! - [`matmul_op`]: a matmul without cotangents for constant operands.
 //! - [`pair_loss`]: bijectivity, orthogonality, coupling and deformation losses of a pair.
 //! - [`adam`]: Adam, clipping and the cosine schedule, with savable state.
 //! - [`data`], [`validate`]: training shapes and pairs; held-out validation.
@@ -14,6 +15,7 @@ pub mod adam;
 pub mod checkpoint;
 pub mod data;
 pub mod em_tensor;
+pub mod matmul_op;
 pub mod mstep_op;
 pub mod pair_loss;
 pub mod run;

@@ -20,6 +20,7 @@ use candle_core::{D, Tensor};
 use faer::Mat;
 
 use super::em_tensor::{normalize_points_tensor, pdc_em_tensor};
+use super::matmul_op::matmul;
 use super::softmap_pair_op::soft_maps_of_pair;
 use super::solve_op::row_regularized_solve;
 use crate::features::{FeatureError, InputKind, ShapeInputs};
@@ -318,8 +319,8 @@ pub fn pair_loss(
     );
 
     // Regularized fmaps from the raw features (SPEC 4), whole meshes.
-    let a = plus_x.matmul(feat_x)?; // [k, C]
-    let b = plus_y.matmul(feat_y)?; // [k, C]
+    let a = matmul(&plus_x, feat_x)?; // [k, C]
+    let b = matmul(&plus_y, feat_y)?; // [k, C]
     let mask = resolvent_mask(&x.evals[..k], &y.evals[..k], cfg.fmap_gamma); // [k_y, k_x]
     let lam = cfg.fmap_lambda;
     let d_xy = Arc::new(Mat::from_fn(k, k, |i, j| lam * mask[(i, j)]));
@@ -345,8 +346,8 @@ pub fn pair_loss(
     };
     // Pxy v_y: [m_x, k (+ 3)] and Pyx Phi_x: [m_y, k].
     let (pxy_v, pyx_phi_x) = soft_maps_of_pair(&fx, &fy, &v_y, &phi_x_s, inv_tau)?;
-    let c_xy_est = projector_on(y, k, sample_y)?.matmul(&pyx_phi_x)?;
-    let c_yx_est = projector_on(x, k, sample_x)?.matmul(&pxy_v.narrow(1, 0, k)?)?;
+    let c_xy_est = matmul(&projector_on(y, k, sample_y)?, &pyx_phi_x)?;
+    let c_yx_est = matmul(&projector_on(x, k, sample_x)?, &pxy_v.narrow(1, 0, k)?)?;
     let l_align = (sq_frobenius(&(&c_xy - c_xy_est)?)? + sq_frobenius(&(&c_yx - c_yx_est)?)?)?;
 
     let l_bij = (l_bij * cfg.w_bij)?;
