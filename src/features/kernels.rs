@@ -3,7 +3,9 @@
 //! the counter-based dropout hash.
 //!
 //! Why not candle's own ops: candle's CPU matmul goes through the `gemm` crate's AVX2 kernels
-//! (about 100 GFLOP/s on two cores here) while faer's x86 kernels use AVX-512 (150-280), and
+//! (about 100 GFLOP/s on two cores of the first sessions' machine) while faer's x86 kernels
+//! picked AVX-512 there (150-280; they fall back to AVX2 on CPUs without it, such as the
+//! AMD EPYC of later sessions), and
 //! every candle elementwise op is a separate allocating pass (plus, in backward, a
 //! `zeros_like` + `add` per gradient). The fused ops do one pass per stage instead.
 
@@ -40,7 +42,7 @@ impl Real for f32 {
 /// degree-6 polynomial, ~2 ulp), clamped to the normal range (`exp(-87) ~ 1.6e-38`).
 ///
 /// Why not `f32::exp`: libm's `expf` is VEX-encoded while this crate builds for baseline
-/// x86-64 (SSE), and faer's AVX-512 GEMMs leave the upper vector state dirty; on this CPU
+/// x86-64 (SSE), and faer's AVX-512 GEMMs leave the upper vector state dirty; on that CPU
 /// every SSE <-> VEX switch then costs a state transition, measured at ~130 ns per call
 /// (82 ms for one block's tanh at n = 5000, more than all its GEMMs). Inline arithmetic has
 /// no call, stays SSE, and also vectorizes.
