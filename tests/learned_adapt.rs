@@ -13,11 +13,16 @@ use pdcmatch::pipeline::{MatchError, Matcher, MatcherOptions, adapted_matcher_fo
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_mesh};
 use pdcmatch::shapes;
 
+/// A torus with a bump that breaks its symmetries, bent by `bend`. (The plain torus's repeated
+/// eigenvalues make its features degenerate and the regularized fmaps ill-conditioned: its loss
+/// starts at ~1e5 and Adam's first step takes it to ~1e7, a regime where whether six steps end
+/// lower depends on rounding.)
 fn torus(bend: f64) -> PreparedShape {
     let mut t = shapes::torus(30, 14, 1.0, 0.35);
     for p in &mut t.positions {
-        let x = p[0];
-        p[2] += bend * x * x;
+        let (x, y) = (p[0], p[1]);
+        let bump = 0.25 * (-((x - 0.9).powi(2) + (y - 0.4).powi(2)) / 0.08).exp();
+        p[2] += bend * x * x + bump + 0.05 * x * y;
     }
     let mut params = PrepareParams::default();
     // The embedded model diffuses with 128 eigenpairs.
@@ -52,7 +57,7 @@ fn adaptation_lowers_the_loss_and_restarts_from_the_weights_every_pair() {
     assert_eq!(a.losses.len(), 6);
     assert!(a.losses.iter().all(|l| l.is_finite()));
     assert!(
-        a.losses[5] < a.losses[0],
+        a.losses[5] < 0.75 * a.losses[0],
         "loss before the first and the last step: {:?}",
         a.losses
     );

@@ -386,7 +386,16 @@ mod tests {
     /// tested against the composed candle ops), with unequal sizes, several backward blocks
     /// with a ragged last one, unequal value widths and the training temperature.
     fn check(dtype: DType, tol: f64, track_values: bool) {
-        let (m_x, m_y, c, d_y, d_x) = (2 * BLOCK + 17, 301, 24, 9, 5);
+        check_dims(dtype, tol, track_values, (2 * BLOCK + 17, 301, 24, 9, 5));
+        check_dims(dtype, tol, track_values, (420, 420, 256, 130, 130));
+    }
+
+    fn check_dims(
+        dtype: DType,
+        tol: f64,
+        track_values: bool,
+        (m_x, m_y, c, d_y, d_x): (usize, usize, usize, usize, usize),
+    ) {
         let inv_tau = 1.0 / 0.07;
         let fx = Var::from_tensor(&random(1, (m_x, c), dtype)).expect("fx");
         let fy = Var::from_tensor(&random(2, (m_y, c), dtype)).expect("fy");
