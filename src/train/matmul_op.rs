@@ -100,37 +100,18 @@ impl CustomOp2 for Matmul {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::{DType, Device, Var};
-
-    fn random(seed: u64, shape: (usize, usize)) -> Tensor {
-        let mut state = seed;
-        let data: Vec<f64> = (0..shape.0 * shape.1)
-            .map(|_| {
-                state = crate::features::kernels::splitmix64(state);
-                (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-            })
-            .collect();
-        Tensor::from_vec(data, shape, &Device::Cpu).expect("random tensor")
-    }
-
-    fn rel(a: &Tensor, b: &Tensor) -> f64 {
-        let n = |t: &Tensor| {
-            t.sqr()
-                .and_then(|t| t.sum_all()?.to_scalar::<f64>())
-                .expect("norm")
-        };
-        (n(&(a - b).expect("diff")) / n(b)).sqrt()
-    }
+    use crate::train::test_util::{random, rel};
+    use candle_core::{DType, Var};
 
     /// Values and gradients equal candle's matmul, with either side constant or both tracked,
     /// on transposed (non-contiguous) inputs.
     #[test]
     fn matches_candle_matmul() {
         let (m, k, n) = (37, 53, 29);
-        let w = random(9, (m, n));
+        let w = random(9, (m, n), DType::F64);
         for (track_a, track_b) in [(true, true), (false, true), (true, false)] {
-            let a = Var::from_tensor(&random(1, (k, m))).expect("a");
-            let b = Var::from_tensor(&random(2, (k, n))).expect("b");
+            let a = Var::from_tensor(&random(1, (k, m), DType::F64)).expect("a");
+            let b = Var::from_tensor(&random(2, (k, n), DType::F64)).expect("b");
             let a_in = if track_a {
                 a.as_tensor().t().expect("t")
             } else {
@@ -158,11 +139,16 @@ mod tests {
                 }
             }
         }
-        let bad = matmul(&random(1, (3, 4)), &random(2, (5, 2)));
+        let bad = matmul(
+            &random(1, (3, 4), DType::F64),
+            &random(2, (5, 2), DType::F64),
+        );
         assert!(bad.is_err());
         let mixed = matmul(
-            &random(1, (3, 4)),
-            &random(2, (4, 2)).to_dtype(DType::F32).expect("f32"),
+            &random(1, (3, 4), DType::F64),
+            &random(2, (4, 2), DType::F64)
+                .to_dtype(DType::F32)
+                .expect("f32"),
         );
         assert!(mixed.is_err());
     }

@@ -25,6 +25,9 @@ pub mod solve_op;
 pub mod trainer;
 pub mod validate;
 
+#[cfg(test)]
+mod test_util;
+
 pub use pair_loss::{
     DeformMode, LossValues, PairLoss, PairLossConfig, TrainShape, bijectivity_orthogonality,
     deform_loss_tensor, pair_loss,

@@ -20,7 +20,7 @@ use faer::linalg::matmul::matmul;
 use faer::linalg::matmul::triangular::{self as tri, BlockStructure};
 use faer::{Accum, Mat, MatRef, Par};
 
-use super::solve_op::{factor_in_place, scratch, solve_with};
+use super::solve_op::{factor_in_place, from_mat, scratch, solve_with};
 use crate::features::kernels::par;
 use crate::pdc::gram::scale_col;
 
@@ -116,7 +116,7 @@ impl CustomOp1 for BasisApply {
             1.0,
             par(),
         );
-        Ok((storage(&out, s.dtype())?, Shape::from(out.shape())))
+        Ok((from_mat(&out, s.dtype())?, Shape::from(out.shape())))
     }
 
     fn bwd(&self, w: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
@@ -240,16 +240,6 @@ impl MStep {
     }
 }
 
-fn storage(m: &Mat<f64>, dtype: DType) -> candle_core::Result<CpuStorage> {
-    let (r, c) = m.shape();
-    let it = (0..r).flat_map(|i| (0..c).map(move |j| m[(i, j)]));
-    Ok(match dtype {
-        DType::F32 => CpuStorage::F32(it.map(|v| v as f32).collect()),
-        DType::F64 => CpuStorage::F64(it.collect()),
-        other => candle_core::bail!("EM M-step: unsupported dtype {other:?}"),
-    })
-}
-
 impl CustomOp3 for MStep {
     fn name(&self) -> &'static str {
         "em-m-step"
@@ -286,7 +276,7 @@ impl CustomOp3 for MStep {
         if let Ok(mut slot) = self.factor.lock() {
             *slot = Some(Arc::new(l));
         }
-        Ok((storage(&w, s1.dtype())?, Shape::from(w.shape())))
+        Ok((from_mat(&w, s1.dtype())?, Shape::from(w.shape())))
     }
 
     fn bwd(
@@ -354,17 +344,8 @@ impl CustomOp3 for MStep {
 mod tests {
     use super::*;
     use crate::train::solve_op::spd_solve;
+    use crate::train::test_util::{random, rel};
     use candle_core::{Device, Var};
-
-    fn random(seed: u64, shape: &[usize]) -> Vec<f64> {
-        let mut state = seed;
-        (0..shape.iter().product::<usize>())
-            .map(|_| {
-                state = crate::features::kernels::splitmix64(state);
-                (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-            })
-            .collect()
-    }
 
     /// The candle ops the op replaces (the unrolled EM's M-step before it existed).
     fn composed(
@@ -384,30 +365,22 @@ mod tests {
         spd_solve(&(gram + reg)?.contiguous()?, &rhs.contiguous()?)
     }
 
-    fn rel(a: &Tensor, b: &Tensor) -> f64 {
-        let n = |t: &Tensor| {
-            t.sqr()
-                .and_then(|t| t.sum_all()?.to_scalar::<f64>())
-                .expect("norm")
-        };
-        (n(&(a - b).expect("diff")) / n(b)).sqrt()
-    }
-
     /// Values and the gradients of p, Y - X and s2 equal the composed ops' (f64), for a
     /// weighted sum of W so every column's cotangent differs.
     #[test]
     fn matches_composed_ops_values_and_gradients() {
         let (m, k, d) = (301, 24, 3);
         let dev = Device::Cpu;
-        let u = Tensor::from_vec(random(1, &[m, k]), (m, k), &dev).expect("u");
+        let u = random(1, (m, k), DType::F64);
         let evals: Vec<f64> = (0..k).map(|j| 0.1 * j as f64).collect();
         let evals_t = Tensor::from_vec(evals.clone(), k, &dev).expect("evals");
         // Posteriors in (0, 1], some near the clamp, as in the EM.
-        let p0: Vec<f64> = random(2, &[m]).iter().map(|v| 1e-5 + (v + 0.5)).collect();
-        let p = Var::from_vec(p0, m, &dev).expect("p");
-        let yx = Var::from_vec(random(3, &[m, d]), (m, d), &dev).expect("yx");
+        let p0 =
+            (random(2, (m, 1), DType::F64).flatten_all().expect("p") + (0.5 + 1e-5)).expect("p");
+        let p = Var::from_tensor(&p0).expect("p");
+        let yx = Var::from_tensor(&random(3, (m, d), DType::F64)).expect("yx");
         let s2 = Var::from_tensor(&Tensor::new(0.37f64, &dev).expect("s2")).expect("s2");
-        let weights = Tensor::from_vec(random(4, &[k, d]), (k, d), &dev).expect("weights");
+        let weights = random(4, (k, d), DType::F64);
         let lambda = 10.0 * 0.4;
 
         let basis = EmBasis::new(&u, &evals).expect("basis");
@@ -434,7 +407,7 @@ mod tests {
     #[test]
     fn mismatched_inputs_are_an_error() {
         let dev = Device::Cpu;
-        let u = Tensor::from_vec(random(1, &[10, 4]), (10, 4), &dev).expect("u");
+        let u = random(1, (10, 4), DType::F64);
         assert!(EmBasis::new(&u, &[1.0; 3]).is_err());
         let basis = EmBasis::new(&u, &[0.0, 1.0, 2.0, 3.0]).expect("basis");
         let s2 = Tensor::new(1.0f64, &dev).expect("s2");

@@ -248,36 +248,13 @@ impl CustomOp3 for SoftMapOp {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::{D, Device, Var};
-
-    fn random(seed: u64, shape: (usize, usize), dtype: DType) -> Tensor {
-        let mut state = seed;
-        let data: Vec<f64> = (0..shape.0 * shape.1)
-            .map(|_| {
-                state = crate::features::kernels::splitmix64(state);
-                (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-            })
-            .collect();
-        Tensor::from_vec(data, shape, &Device::Cpu)
-            .and_then(|t| t.to_dtype(dtype))
-            .expect("random tensor")
-    }
+    use crate::train::test_util::{random, rel};
+    use candle_core::{D, Var};
 
     /// The composed candle ops this op replaces.
     fn composed(q: &Tensor, k: &Tensor, v: &Tensor, inv_tau: f64) -> candle_core::Result<Tensor> {
         let s = (q.matmul(&k.t()?)? * inv_tau)?;
         candle_nn::ops::softmax(&s, D::Minus1)?.matmul(v)
-    }
-
-    fn rel(a: &Tensor, b: &Tensor) -> f64 {
-        let d = (a - b)
-            .and_then(|d| d.sqr()?.sum_all()?.to_scalar::<f64>())
-            .expect("diff");
-        let n = b
-            .sqr()
-            .and_then(|t| t.sum_all()?.to_scalar::<f64>())
-            .expect("norm");
-        (d / n).sqrt()
     }
 
     /// Values and all three gradients equal the composed ops' (f64, several blocks with a

@@ -357,30 +357,8 @@ impl CustomOp3 for PairOp {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::{Device, Var};
-
-    fn random(seed: u64, shape: (usize, usize), dtype: DType) -> Tensor {
-        let mut state = seed;
-        let data: Vec<f64> = (0..shape.0 * shape.1)
-            .map(|_| {
-                state = crate::features::kernels::splitmix64(state);
-                (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-            })
-            .collect();
-        Tensor::from_vec(data, shape, &Device::Cpu)
-            .and_then(|t| t.to_dtype(dtype))
-            .expect("random tensor")
-    }
-
-    fn rel(a: &Tensor, b: &Tensor) -> f64 {
-        let n = |t: &Tensor| {
-            t.to_dtype(DType::F64)
-                .and_then(|t| t.sqr()?.sum_all()?.to_scalar::<f64>())
-                .expect("norm")
-        };
-        let d = (a - b).expect("diff");
-        (n(&d) / n(b)).sqrt()
-    }
+    use crate::train::test_util::{random, rel};
+    use candle_core::Var;
 
     /// Both outputs and all four gradients equal two separate blockwise ops' (which are
     /// tested against the composed candle ops), with unequal sizes, several backward blocks

@@ -36,7 +36,7 @@ fn to_mat(storage: &CpuStorage, layout: &Layout) -> candle_core::Result<Mat<f64>
 }
 
 /// Row-major storage of `m` in `dtype`.
-fn from_mat(m: &Mat<f64>, dtype: DType) -> candle_core::Result<CpuStorage> {
+pub(super) fn from_mat(m: &Mat<f64>, dtype: DType) -> candle_core::Result<CpuStorage> {
     let (r, c) = m.shape();
     let it = (0..r).flat_map(|i| (0..c).map(move |j| m[(i, j)]));
     Ok(match dtype {
