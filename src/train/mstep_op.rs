@@ -20,7 +20,7 @@ use faer::linalg::matmul::matmul;
 use faer::linalg::matmul::triangular::{self as tri, BlockStructure};
 use faer::{Accum, Mat, MatRef, Par};
 
-use super::solve_op::{factor_in_place, from_mat, scratch, solve_with};
+use super::solve_op::{factor_in_place, from_mat, scratch, solve_with, tensor_from_mat};
 use crate::features::kernels::par;
 use crate::pdc::gram::scale_col;
 
@@ -131,13 +131,7 @@ impl CustomOp1 for BasisApply {
             1.0,
             par(),
         );
-        let rows: Vec<f64> = (0..dw.nrows())
-            .flat_map(|j| (0..d).map(move |c| (j, c)))
-            .map(|(j, c)| dw[(j, c)])
-            .collect();
-        Ok(Some(
-            Tensor::from_vec(rows, (dw.nrows(), d), w.device())?.to_dtype(w.dtype())?,
-        ))
+        Ok(Some(tensor_from_mat(&dw, w)?))
     }
 }
 

@@ -46,7 +46,7 @@ pub(super) fn from_mat(m: &Mat<f64>, dtype: DType) -> candle_core::Result<CpuSto
     })
 }
 
-fn tensor_from_mat(m: &Mat<f64>, like: &Tensor) -> candle_core::Result<Tensor> {
+pub(super) fn tensor_from_mat(m: &Mat<f64>, like: &Tensor) -> candle_core::Result<Tensor> {
     let (r, c) = m.shape();
     let data: Vec<f64> = (0..r)
         .flat_map(|i| (0..c).map(move |j| m[(i, j)]))
@@ -161,6 +161,8 @@ impl CustomOp2 for SpdSolve {
 
 /// `x = A^{-1} b` for a symmetric positive definite `a: [k, k]`, `b: [k, r]` -> `[k, r]`,
 /// differentiable in both. Errors when `a` is not positive definite.
+/// (The EM's M-step has its own fused op, [`super::mstep_op`]; this general solve is what its
+/// test composes as the reference.)
 pub fn spd_solve(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
     a.apply_op2(b, SpdSolve::default())
 }
