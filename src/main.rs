@@ -32,6 +32,8 @@ enum Command {
     Serve(pdcmatch::server::ServeArgs),
     /// Train DiffusionNet features without supervision (PDCMatch losses).
     Train(cli::train::TrainArgs),
+    /// Anisotropically remeshed copies of a set's shapes, with their ground truth.
+    Remesh(cli::remesh::RemeshArgs),
 }
 
 #[derive(Args)]
@@ -58,6 +60,7 @@ fn main() -> ExitCode {
         Command::Bench(a) => cli::bench::run(&a),
         Command::Serve(a) => cli::serve::run(&a),
         Command::Train(a) => cli::train::run(&a),
+        Command::Remesh(a) => cli::remesh::run(&a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -4,6 +4,7 @@
 //! Vertex order is identity: every reader keeps the file's vertex order and count, because
 //! correspondences are indices into the caller's own vertex list.
 
+pub mod decimate;
 mod error;
 pub mod format;
 pub mod gltf;

@@ -1,0 +1,247 @@
+//! `pdcmatch remesh`: anisotropically remeshed copies of a set's shapes, with ground truth.
+//!
+//! FAUST_a and SCAPE_a mesh one side of each body about twice as coarsely as the other (on
+//! FAUST_a the mean edge length doubles over the last quarter of the vertices along x). Their
+//! shapes are test shapes, so settings meant for such meshes are chosen here on held-out
+//! *training* shapes remeshed the same way: a target edge length that ramps from `dense` to
+//! `coarse` across a plane normal to `--direction`, reached by half-edge collapses
+//! ([`pdcmatch::mesh::decimate`]), optionally after midpoint subdivision so that the dense side
+//! can be finer than the input. Kept vertices are input vertices, so truth carries over by
+//! index; a landmark whose vertex was removed moves to the nearest kept vertex (Euclidean; at
+//! most about one coarse edge away), as FAUST_a's own truth was transferred.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use faer::{Mat, Par};
+use pdcmatch::eval::dataset::{BenchmarkSet, Correspondence};
+use pdcmatch::knn::nearest_neighbors_spatial;
+use pdcmatch::mesh::decimate::{DecimateParams, decimate_to_edge_length};
+use pdcmatch::mesh::format::{ReadLimits, read_mesh_file};
+use pdcmatch::mesh::write::write_off;
+use pdcmatch::shapes::subdivide_midpoint;
+
+#[derive(clap::Args, Debug)]
+pub struct RemeshArgs {
+    /// Folder holding the source set (e.g. ../shared/data).
+    #[arg(long)]
+    data: PathBuf,
+    /// Source set (a folder under --data), e.g. FAUST_r.
+    #[arg(long)]
+    set: String,
+    /// Comma-separated shape names to remesh (e.g. tr_reg_075,tr_reg_076).
+    #[arg(long, value_delimiter = ',', required = true)]
+    shapes: Vec<String>,
+    /// Output set folder: writes off/<name>.off and corres/<name>.vts (1-based).
+    #[arg(long)]
+    out: PathBuf,
+    /// Midpoint subdivisions before decimating (each quarters the edge length).
+    #[arg(long, default_value_t = 1)]
+    subdivide: u32,
+    /// Target edge length on the dense side, as a multiple of the input's median edge.
+    #[arg(long, default_value_t = 0.9)]
+    dense: f64,
+    /// Target edge length on the coarse side, as a multiple of the input's median edge.
+    #[arg(long, default_value_t = 1.9)]
+    coarse: f64,
+    /// Direction across which the density changes: x, y, z (the file's frame) or random (one
+    /// seeded direction per shape, uniform on the sphere: for training augmentation).
+    #[arg(long, default_value = "x")]
+    direction: String,
+    /// Seed of the random directions (with the shape's name).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Where the coarse side starts: this quantile of the vertices' coordinate along the
+    /// direction.
+    #[arg(long, default_value_t = 0.6)]
+    split: f64,
+    /// For shapes whose truth is the vertex order (SCAPE), keep every N-th vertex as a landmark.
+    #[arg(long, default_value_t = 10)]
+    landmarks_every: usize,
+}
+
+/// Median edge length after decimation over the collapse bound.
+const MEDIAN_OVER_BOUND: f64 = 1.6;
+
+fn median_edge(mesh: &pdcmatch::mesh::TriMesh) -> f64 {
+    median_edge_where(mesh, |_| true)
+}
+
+/// The unit direction named by `--direction`; `random` draws one per shape from blake3 of the
+/// seed and the name, uniform on the sphere.
+fn direction(name_of_dir: &str, seed: u64, shape: &str) -> [f64; 3] {
+    match name_of_dir {
+        "y" => [0.0, 1.0, 0.0],
+        "z" => [0.0, 0.0, 1.0],
+        "random" => {
+            let h = blake3::hash(format!("{seed}:{shape}").as_bytes());
+            let b = h.as_bytes();
+            let unit = |i: usize| {
+                let w = u64::from_le_bytes([
+                    b[i],
+                    b[i + 1],
+                    b[i + 2],
+                    b[i + 3],
+                    b[i + 4],
+                    b[i + 5],
+                    b[i + 6],
+                    b[i + 7],
+                ]);
+                (w >> 11) as f64 / (1u64 << 53) as f64
+            };
+            let z = 2.0 * unit(0) - 1.0;
+            let phi = 2.0 * std::f64::consts::PI * unit(8);
+            let r = (1.0 - z * z).max(0.0).sqrt();
+            [r * phi.cos(), r * phi.sin(), z]
+        }
+        _ => [1.0, 0.0, 0.0],
+    }
+}
+
+fn points(positions: &[[f64; 3]]) -> Mat<f64> {
+    Mat::from_fn(positions.len(), 3, |i, j| positions[i][j])
+}
+
+pub fn run(args: &RemeshArgs) -> anyhow::Result<()> {
+    if !["x", "y", "z", "random"].contains(&args.direction.as_str()) {
+        bail!("--direction is x, y, z or random, got {:?}", args.direction);
+    }
+    if !(args.dense > 0.0 && args.coarse > 0.0) {
+        bail!("--dense and --coarse must be positive");
+    }
+    if !(0.0..=1.0).contains(&args.split) {
+        bail!("--split is a quantile in [0, 1], got {}", args.split);
+    }
+    let set = BenchmarkSet::open(&args.data.join(&args.set), Some(&args.set))?;
+    for dir in ["off", "corres"] {
+        std::fs::create_dir_all(args.out.join(dir))
+            .with_context(|| format!("creating {}", args.out.join(dir).display()))?;
+    }
+    for name in &args.shapes {
+        let entry = set
+            .shape(name)
+            .with_context(|| format!("{} has no shape {name}", args.set))?;
+        remesh_one(args, name, &entry.mesh_path, &entry.correspondence)?;
+    }
+    Ok(())
+}
+
+fn remesh_one(
+    args: &RemeshArgs,
+    name: &str,
+    path: &Path,
+    truth: &Correspondence,
+) -> anyhow::Result<()> {
+    let (input, _) = read_mesh_file(path, &ReadLimits::default())
+        .with_context(|| format!("reading {}", path.display()))?;
+    let n_in = input.n_vertices();
+    let landmarks_in = match truth {
+        Correspondence::Landmarks(_) => truth.landmarks(n_in, name)?,
+        Correspondence::Identity => (0..n_in as u32)
+            .step_by(args.landmarks_every.max(1))
+            .collect(),
+    };
+    let edge = median_edge(&input);
+    let dir = direction(&args.direction, args.seed, name);
+    let along_of = move |p: [f64; 3]| p[0] * dir[0] + p[1] * dir[1] + p[2] * dir[2];
+    let mut along: Vec<f64> = input.positions.iter().map(|&p| along_of(p)).collect();
+    along.sort_unstable_by(f64::total_cmp);
+    let split_at = along[((along.len() - 1) as f64 * args.split).round() as usize];
+    let extent = along[along.len() - 1] - along[0];
+    // A short ramp (5 % of the extent) instead of a step, as FAUST_a's transition decile shows.
+    let width = 0.05 * extent.max(f64::MIN_POSITIVE);
+    // Collapsing every edge shorter than h leaves edges between h and about 2.5 h, median
+    // about 1.6 h (measured on FAUST_r), so the collapse bound is the wanted median over 1.6.
+    let bound = edge / MEDIAN_OVER_BOUND;
+    let (dense, coarse) = (args.dense * bound, args.coarse * bound);
+    let target = |p: [f64; 3]| {
+        let t = ((along_of(p) - split_at) / width + 0.5).clamp(0.0, 1.0);
+        let s = t * t * (3.0 - 2.0 * t);
+        dense + (coarse - dense) * s
+    };
+    let mut fine = input.clone();
+    for _ in 0..args.subdivide {
+        fine = subdivide_midpoint(&fine);
+    }
+    let out = decimate_to_edge_length(&fine, target, &DecimateParams::default());
+    // Subdivision keeps the input's vertices first, so input vertex i is fine vertex i.
+    let mut new_from_fine = vec![u32::MAX; fine.n_vertices()];
+    for (new, &old) in out.old_from_new.iter().enumerate() {
+        new_from_fine[old as usize] = new as u32;
+    }
+    let lost: Vec<usize> = landmarks_in
+        .iter()
+        .enumerate()
+        .filter(|(_, v)| new_from_fine[**v as usize] == u32::MAX)
+        .map(|(k, _)| k)
+        .collect();
+    let lost_positions: Vec<[f64; 3]> = lost
+        .iter()
+        .map(|&k| input.positions[landmarks_in[k] as usize])
+        .collect();
+    let nearest = nearest_neighbors_spatial(
+        points(&lost_positions).as_ref(),
+        points(&out.mesh.positions).as_ref(),
+        None,
+        Par::Seq,
+    )?;
+    let mut landmarks_out: Vec<u32> = landmarks_in
+        .iter()
+        .map(|&v| new_from_fine[v as usize])
+        .collect();
+    let mut max_moved = 0.0f64;
+    for ((&k, &to), from) in lost.iter().zip(&nearest).zip(&lost_positions) {
+        landmarks_out[k] = to;
+        let at = out.mesh.positions[to as usize];
+        let d = (0..3)
+            .map(|c| (at[c] - from[c]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        max_moved = max_moved.max(d);
+    }
+    let vts: String = landmarks_out
+        .iter()
+        .map(|v| format!("{}\n", v + 1))
+        .collect();
+    let off_path = args.out.join("off").join(format!("{name}.off"));
+    let vts_path = args.out.join("corres").join(format!("{name}.vts"));
+    std::fs::write(&off_path, write_off(&out.mesh))
+        .with_context(|| format!("writing {}", off_path.display()))?;
+    std::fs::write(&vts_path, vts).with_context(|| format!("writing {}", vts_path.display()))?;
+    let edge_dense = median_edge_where(&out.mesh, |p| along_of(p) < split_at - width);
+    let edge_coarse = median_edge_where(&out.mesh, |p| along_of(p) > split_at + width);
+    println!(
+        "{name}: {n_in} -> {} vertices; median edge {:.4} dense side, {:.4} coarse side (input {:.4}); {} of {} landmarks moved to the nearest kept vertex (at most {:.4})",
+        out.mesh.n_vertices(),
+        edge_dense,
+        edge_coarse,
+        edge,
+        lost.len(),
+        landmarks_in.len(),
+        max_moved,
+    );
+    Ok(())
+}
+
+/// Median length of the edges whose midpoint satisfies `keep`.
+fn median_edge_where(mesh: &pdcmatch::mesh::TriMesh, keep: impl Fn([f64; 3]) -> bool) -> f64 {
+    let p = &mesh.positions;
+    let mut lengths: Vec<f64> = mesh
+        .faces
+        .iter()
+        .flat_map(|f| [(f[0], f[1]), (f[1], f[2]), (f[2], f[0])])
+        .filter_map(|(a, b)| {
+            let (pa, pb) = (p[a as usize], p[b as usize]);
+            let mid = [
+                0.5 * (pa[0] + pb[0]),
+                0.5 * (pa[1] + pb[1]),
+                0.5 * (pa[2] + pb[2]),
+            ];
+            keep(mid).then(|| {
+                ((pa[0] - pb[0]).powi(2) + (pa[1] - pb[1]).powi(2) + (pa[2] - pb[2]).powi(2)).sqrt()
+            })
+        })
+        .collect();
+    lengths.sort_unstable_by(f64::total_cmp);
+    lengths.get(lengths.len() / 2).copied().unwrap_or(0.0)
+}
