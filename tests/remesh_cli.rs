@@ -36,7 +36,12 @@ fn remesh_writes_an_anisotropic_set_whose_truth_follows_the_kept_vertices() {
     std::fs::write(set_dir.join("corres/ball.vts"), vts).unwrap();
 
     let out_dir = dir.join("balls_aniso");
-    let out = remesh(&dir, &out_dir, &["--dense", "1.0", "--coarse", "2.0"]);
+    // Decimation only (no relaxation), so kept landmarks stay exactly where they were.
+    let out = remesh(
+        &dir,
+        &out_dir,
+        &["--dense", "1.0", "--coarse", "2.0", "--relax", "0"],
+    );
     assert!(
         out.status.success(),
         "{}",
@@ -90,6 +95,33 @@ fn remesh_writes_an_anisotropic_set_whose_truth_follows_the_kept_vertices() {
     let dense = edges_where(&|x| x < -0.2);
     let coarse = edges_where(&|x| x > 0.6);
     assert!(coarse > 1.6 * dense, "dense {dense}, coarse {coarse}");
+
+    // With relaxation (the default) vertices move along the surface but stay on it, and the
+    // truth still lands within a coarse edge.
+    let relaxed = remesh(&dir, &dir.join("relaxed"), &[]);
+    assert!(
+        relaxed.status.success(),
+        "{}",
+        String::from_utf8_lossy(&relaxed.stderr)
+    );
+    assert!(String::from_utf8_lossy(&relaxed.stdout).contains("Delaunay flips"));
+    let set = BenchmarkSet::open(&dir.join("relaxed"), None).unwrap();
+    let entry = set.shape("ball").unwrap();
+    let (mesh, _) = read_mesh_file(&entry.mesh_path, &ReadLimits::default()).unwrap();
+    for p in &mesh.positions {
+        let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+        assert!(
+            (r - 1.0).abs() < 3e-3,
+            "vertex left the surface: radius {r}"
+        );
+    }
+    let Correspondence::Landmarks(relaxed_landmarks) = &entry.correspondence else {
+        panic!("the remeshed set must carry landmarks");
+    };
+    for (&old, &new) in landmarks.iter().zip(relaxed_landmarks) {
+        let d = dist(ball.positions[old as usize], mesh.positions[new as usize]);
+        assert!(d < 0.25, "landmark on vertex {old} moved {d}");
+    }
 
     // Random directions are seeded: the same seed writes the same mesh.
     let again = |seed: &str, to: &str| {

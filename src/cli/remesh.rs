@@ -17,7 +17,9 @@ use faer::{Mat, Par};
 use pdcmatch::eval::dataset::{BenchmarkSet, Correspondence};
 use pdcmatch::knn::nearest_neighbors_spatial;
 use pdcmatch::mesh::decimate::{DecimateParams, decimate_to_edge_length};
+use pdcmatch::mesh::flip::{FlipParams, flip_to_delaunay};
 use pdcmatch::mesh::format::{ReadLimits, read_mesh_file};
+use pdcmatch::mesh::relax::relax_onto;
 use pdcmatch::mesh::write::write_off;
 use pdcmatch::shapes::subdivide_midpoint;
 
@@ -55,6 +57,12 @@ pub struct RemeshArgs {
     /// direction.
     #[arg(long, default_value_t = 0.6)]
     split: f64,
+    /// Rounds of tangential relaxation (projected onto the subdivided input), with Delaunay
+    /// flips before the first and after each, for a remesher's triangle quality (FAUST_r at
+    /// FAUST_a's density: smallest angle's 10th percentile 26 -> 42 degrees, FAUST_a 44).
+    /// 0: decimation only, so vertices are input vertices.
+    #[arg(long, default_value_t = 3)]
+    relax: usize,
     /// For shapes whose truth is the vertex order (SCAPE), keep every N-th vertex as a landmark.
     #[arg(long, default_value_t = 10)]
     landmarks_every: usize,
@@ -163,40 +171,37 @@ fn remesh_one(
     for _ in 0..args.subdivide {
         fine = subdivide_midpoint(&fine);
     }
-    let out = decimate_to_edge_length(&fine, target, &DecimateParams::default());
-    // Subdivision keeps the input's vertices first, so input vertex i is fine vertex i.
-    let mut new_from_fine = vec![u32::MAX; fine.n_vertices()];
-    for (new, &old) in out.old_from_new.iter().enumerate() {
-        new_from_fine[old as usize] = new as u32;
+    let mut out = decimate_to_edge_length(&fine, target, &DecimateParams::default());
+    let mut flips = 0;
+    if args.relax > 0 {
+        flips += flip_to_delaunay(&mut out.mesh, &FlipParams::default());
     }
-    let lost: Vec<usize> = landmarks_in
+    for _ in 0..args.relax {
+        relax_onto(&mut out.mesh, &fine, 1);
+        flips += flip_to_delaunay(&mut out.mesh, &FlipParams::default());
+    }
+    // Every landmark goes to the output vertex nearest its input position: a kept, unmoved
+    // vertex is its own nearest (distance 0), the others are at most about an edge away.
+    let landmark_positions: Vec<[f64; 3]> = landmarks_in
         .iter()
-        .enumerate()
-        .filter(|(_, v)| new_from_fine[**v as usize] == u32::MAX)
-        .map(|(k, _)| k)
+        .map(|&v| input.positions[v as usize])
         .collect();
-    let lost_positions: Vec<[f64; 3]> = lost
-        .iter()
-        .map(|&k| input.positions[landmarks_in[k] as usize])
-        .collect();
-    let nearest = nearest_neighbors_spatial(
-        points(&lost_positions).as_ref(),
+    let landmarks_out = nearest_neighbors_spatial(
+        points(&landmark_positions).as_ref(),
         points(&out.mesh.positions).as_ref(),
         None,
         Par::Seq,
     )?;
-    let mut landmarks_out: Vec<u32> = landmarks_in
-        .iter()
-        .map(|&v| new_from_fine[v as usize])
-        .collect();
-    let mut max_moved = 0.0f64;
-    for ((&k, &to), from) in lost.iter().zip(&nearest).zip(&lost_positions) {
-        landmarks_out[k] = to;
+    let (mut n_moved, mut max_moved) = (0usize, 0.0f64);
+    for (&to, from) in landmarks_out.iter().zip(&landmark_positions) {
         let at = out.mesh.positions[to as usize];
         let d = (0..3)
             .map(|c| (at[c] - from[c]).powi(2))
             .sum::<f64>()
             .sqrt();
+        if d > 0.0 {
+            n_moved += 1;
+        }
         max_moved = max_moved.max(d);
     }
     let vts: String = landmarks_out
@@ -211,14 +216,15 @@ fn remesh_one(
     let edge_dense = median_edge_where(&out.mesh, |p| along_of(p) < split_at - width);
     let edge_coarse = median_edge_where(&out.mesh, |p| along_of(p) > split_at + width);
     println!(
-        "{name}: {n_in} -> {} vertices; median edge {:.4} dense side, {:.4} coarse side (input {:.4}); {} of {} landmarks moved to the nearest kept vertex (at most {:.4})",
+        "{name}: {n_in} -> {} vertices; median edge {:.4} dense side, {:.4} coarse side (input {:.4}); {} of {} landmarks moved to the nearest output vertex (at most {:.4}); {flips} Delaunay flips, smallest angle's 10th percentile {:.1} degrees",
         out.mesh.n_vertices(),
         edge_dense,
         edge_coarse,
         edge,
-        lost.len(),
+        n_moved,
         landmarks_in.len(),
         max_moved,
+        smallest_angle_p10(&out.mesh),
     );
     Ok(())
 }
@@ -244,4 +250,36 @@ fn median_edge_where(mesh: &pdcmatch::mesh::TriMesh, keep: impl Fn([f64; 3]) -> 
         .collect();
     lengths.sort_unstable_by(f64::total_cmp);
     lengths.get(lengths.len() / 2).copied().unwrap_or(0.0)
+}
+
+/// The 10th percentile over faces of each face's smallest angle, in degrees.
+fn smallest_angle_p10(mesh: &pdcmatch::mesh::TriMesh) -> f64 {
+    let p = &mesh.positions;
+    let mut smallest: Vec<f64> = mesh
+        .faces
+        .iter()
+        .map(|f| {
+            (0..3)
+                .map(|k| {
+                    let (a, b, c) = (
+                        p[f[k] as usize],
+                        p[f[(k + 1) % 3] as usize],
+                        p[f[(k + 2) % 3] as usize],
+                    );
+                    let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+                    let v = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
+                    let d = u[0] * v[0] + u[1] * v[1] + u[2] * v[2];
+                    let x = [
+                        u[1] * v[2] - u[2] * v[1],
+                        u[2] * v[0] - u[0] * v[2],
+                        u[0] * v[1] - u[1] * v[0],
+                    ];
+                    (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt().atan2(d)
+                })
+                .fold(f64::INFINITY, f64::min)
+                .to_degrees()
+        })
+        .collect();
+    smallest.sort_unstable_by(f64::total_cmp);
+    smallest.get(smallest.len() / 10).copied().unwrap_or(0.0)
 }

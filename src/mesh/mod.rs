@@ -6,12 +6,14 @@
 
 pub mod decimate;
 mod error;
+pub mod flip;
 pub mod format;
 pub mod gltf;
 pub mod normalize;
 pub mod obj;
 pub mod off;
 pub mod ply;
+pub mod relax;
 pub mod stl;
 pub mod validate;
 pub mod write;
