@@ -233,6 +233,20 @@ fn init_loads_every_parameter_of_a_checkpoint_and_rejects_partial_files() {
         let diff = (want - got).unwrap().abs().unwrap().max(0).unwrap();
         assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0, "{name}");
     }
+    // The network loads the same checkpoint directly (`eval --weights <checkpoint>`), with the
+    // same parameters as the run's model file of that step.
+    let dev = candle_core::Device::Cpu;
+    let from_ckpt = pdcmatch::features::DiffusionNet::load_safetensors(&ckpt, &dev).unwrap();
+    let from_model =
+        pdcmatch::features::DiffusionNet::load_safetensors(&root.join("last.safetensors"), &dev)
+            .unwrap();
+    let times = |n: &pdcmatch::features::DiffusionNet| -> Vec<Vec<f32>> {
+        n.diffusion_times()
+            .iter()
+            .map(|t| t.flatten_all().unwrap().to_vec1().unwrap())
+            .collect()
+    };
+    assert_eq!(times(&from_ckpt), times(&from_model));
     // A file without the network's tensors is a typed error, not a partial load.
     let partial = root.join("partial.safetensors");
     let one =

@@ -327,9 +327,11 @@ impl DiffusionNet {
         })
     }
 
-    /// Loads a converted reference checkpoint (`pdcmatch_<name>.safetensors`), taking
-    /// `in_channels` from `first_linear.weight` and the rest from [`DiffusionNetConfig::pdcmatch`].
-    /// The file must hold exactly the expected 40 keys with the expected shapes.
+    /// Loads a converted reference checkpoint (`pdcmatch_<name>.safetensors`) or a model or
+    /// checkpoint written by `pdcmatch train`, taking `in_channels` from `first_linear.weight`
+    /// and the rest from [`DiffusionNetConfig::pdcmatch`]. The file must hold exactly the
+    /// expected 40 keys with the expected shapes (a training checkpoint: under `param.`, the
+    /// optimizer state beside them is ignored).
     pub fn load_safetensors(path: &Path, device: &Device) -> Result<Self, FeatureError> {
         let tensors =
             candle_core::safetensors::load(path, device).map_err(|e| FeatureError::Weights {
@@ -363,6 +365,19 @@ impl DiffusionNet {
         let err = |message: String| FeatureError::Weights {
             path: origin.to_string(),
             message,
+        };
+        // A training checkpoint (`pdcmatch train`'s checkpoint.safetensors) keeps the
+        // parameters under `param.` beside the optimizer state: take those, so that a run's
+        // state can be evaluated without exporting it first.
+        let tensors = if !tensors.contains_key("first_linear.weight")
+            && tensors.contains_key("param.first_linear.weight")
+        {
+            tensors
+                .into_iter()
+                .filter_map(|(k, v)| k.strip_prefix("param.").map(|name| (name.to_string(), v)))
+                .collect()
+        } else {
+            tensors
         };
         let in_channels = match tensors.get("first_linear.weight").map(|t| t.dims2()) {
             Some(Ok((_, c))) => c,
