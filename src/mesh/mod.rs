@@ -16,6 +16,7 @@ pub mod ply;
 pub mod relax;
 pub mod stl;
 pub mod validate;
+mod vec3;
 pub mod write;
 
 pub use error::MeshError;
