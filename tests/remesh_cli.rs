@@ -140,6 +140,9 @@ fn remesh_writes_an_anisotropic_set_whose_truth_follows_the_kept_vertices() {
     let bad = remesh(&dir, &dir.join("bad"), &["--direction", "w"]);
     assert_eq!(bad.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--direction"));
+    let huge = remesh(&dir, &dir.join("bad"), &["--subdivide", "9"]);
+    assert_eq!(huge.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&huge.stderr).contains("over the limit"));
     let missing = Command::new(env!("CARGO_BIN_EXE_pdcmatch"))
         .args(["remesh", "--set", "balls", "--shapes", "nope", "--data"])
         .arg(&dir)

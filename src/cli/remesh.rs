@@ -68,6 +68,9 @@ pub struct RemeshArgs {
     landmarks_every: usize,
 }
 
+/// Most midpoint subdivisions (a 5k-vertex body becomes 320k vertices at 3).
+const MAX_SUBDIVIDE: u32 = 3;
+
 /// Median edge length after decimation over the collapse bound.
 const MEDIAN_OVER_BOUND: f64 = 1.6;
 
@@ -117,6 +120,12 @@ pub fn run(args: &RemeshArgs) -> anyhow::Result<()> {
     if !(args.dense > 0.0 && args.coarse > 0.0) {
         bail!("--dense and --coarse must be positive");
     }
+    if args.subdivide > MAX_SUBDIVIDE {
+        bail!(
+            "--subdivide {} is over the limit of {MAX_SUBDIVIDE} (each level quadruples the mesh)",
+            args.subdivide
+        );
+    }
     if !(0.0..=1.0).contains(&args.split) {
         bail!("--split is a quantile in [0, 1], got {}", args.split);
     }
@@ -143,6 +152,12 @@ fn remesh_one(
     let (input, _) = read_mesh_file(path, &ReadLimits::default())
         .with_context(|| format!("reading {}", path.display()))?;
     let n_in = input.n_vertices();
+    if n_in < 4 || input.n_faces() == 0 {
+        bail!(
+            "{name}: {n_in} vertices and {} faces is not a surface to remesh",
+            input.n_faces()
+        );
+    }
     let landmarks_in = match truth {
         Correspondence::Landmarks(_) => truth.landmarks(n_in, name)?,
         Correspondence::Identity => (0..n_in as u32)
