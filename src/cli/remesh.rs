@@ -6,9 +6,11 @@
 //! *training* shapes remeshed the same way: a target edge length that ramps from `dense` to
 //! `coarse` across a plane normal to `--direction`, reached by half-edge collapses
 //! ([`pdcmatch::mesh::decimate`]), optionally after midpoint subdivision so that the dense side
-//! can be finer than the input. Kept vertices are input vertices, so truth carries over by
-//! index; a landmark whose vertex was removed moves to the nearest kept vertex (Euclidean; at
-//! most about one coarse edge away), as FAUST_a's own truth was transferred.
+//! can be finer than the input, then tangential relaxation with Delaunay flips
+//! ([`pdcmatch::mesh::relax`], [`pdcmatch::mesh::flip`]) for a remesher's triangle quality.
+//! Each landmark goes to the output vertex nearest its input position (Euclidean; at most
+//! about one coarse edge away), as FAUST_a's own truth was transferred; with `--relax 0` kept
+//! vertices are input vertices and their landmarks stay exactly where they were.
 
 use std::path::{Path, PathBuf};
 
