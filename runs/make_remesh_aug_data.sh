@@ -6,7 +6,7 @@
 # are the held-out validation shapes, as for FAUST_r and SCAPE.
 #   RELAX=3 sh runs/make_remesh_aug_data.sh [SHARED_DATA] [OUT] [PDCMATCH_BINARY]
 # RELAX=0 (decimation only) built runs/faust_scape_remesh_aug, RELAX=3 (the default:
-# relaxation and Delaunay flips, a remesher's triangle quality) runs/faust_scape_remesh_aug2.
+# relaxation and Delaunay flips, a remesher's triangle quality) runs/faust_scape_anneal_aug.
 # The remeshed meshes are derived from research-only data: keep OUT outside the repository.
 set -eu
 DATA=$(cd "${1:-../shared/data}" && pwd)

@@ -1,7 +1,7 @@
 //! The per-pair matcher: two prepared shapes in, a dense correspondence with per-vertex
 //! confidences out. The CLI, evaluation, training and the server all call [`Matcher`].
 
-use std::path::Path;
+use std::path::PathBuf;
 
 use faer::Mat;
 use thiserror::Error;
@@ -136,18 +136,19 @@ pub struct MatcherOptions {
     pub threads: usize,
 }
 
-/// The matcher for `method` (`weights`: the checkpoint of a learned method, the embedded model
-/// when `None`, and rejected for the weight-free one).
+/// The matcher for `method` (`weights`: the weights files of a learned method, one model or,
+/// with several, an ensemble; the embedded model when empty; rejected for the weight-free
+/// method).
 pub fn matcher_for(
     method: Method,
-    weights: Option<&Path>,
+    weights: &[PathBuf],
     options: &MatcherOptions,
 ) -> Result<Box<dyn Matcher>, MatcherError> {
     match (method, weights) {
-        (Method::Axiomatic, Some(w)) => {
+        (Method::Axiomatic, [w, ..]) => {
             Err(MatcherError::UnexpectedWeights(w.display().to_string()))
         }
-        (Method::Axiomatic, None) => {
+        (Method::Axiomatic, []) => {
             if options.zoomout.is_some() || options.zoomout_from.is_some() {
                 // Axiomatic always runs ZoomOut: it is how its small fmap becomes a point map.
                 return Err(MatcherError::NotApplicable {
@@ -164,29 +165,36 @@ pub fn matcher_for(
         (Method::Learned, weights) => {
             let params = learned_params(options);
             let matcher = match weights {
-                Some(w) => crate::learned::LearnedMatcher::from_safetensors(w, params)?,
-                None => crate::learned::LearnedMatcher::embedded(params)?,
+                [] => crate::learned::LearnedMatcher::embedded(params)?,
+                [w] => crate::learned::LearnedMatcher::from_safetensors(w, params)?,
+                files => crate::learned::LearnedMatcher::from_safetensors_files(files, params)?,
             };
             Ok(Box::new(matcher))
         }
     }
 }
 
-/// The learned method with per-pair test-time adaptation ([`crate::learned::adapt`]):
-/// `weights` as in [`matcher_for`] (the embedded model when `None`).
+/// The learned method with per-pair test-time adaptation ([`crate::learned::adapt`]) of one
+/// model: the weights file in `weights`, or when empty the embedded model (the adaptation
+/// adapts a single network; an ensemble is refused).
 pub fn adapted_matcher_for(
-    weights: Option<&Path>,
+    weights: &[PathBuf],
     options: &MatcherOptions,
     adapt: crate::learned::AdaptParams,
 ) -> Result<Box<dyn Matcher>, MatcherError> {
     use crate::learned::embedded::{MODEL_BYTES, MODEL_NAME, ORIGIN, model_id};
     let params = learned_params(options);
     let (bytes, origin, model): (std::sync::Arc<[u8]>, String, String) = match weights {
-        Some(w) => {
+        [w] => {
             let (bytes, model) = crate::learned::read_weights(w)?;
             (bytes.into(), w.display().to_string(), model)
         }
-        None => (
+        [_, _, ..] => {
+            return Err(MatcherError::NotApplicable {
+                option: "test-time adaptation of an ensemble (--adapt with several --weights)",
+            });
+        }
+        [] => (
             MODEL_BYTES.into(),
             ORIGIN.to_string(),
             model_id(MODEL_NAME, MODEL_BYTES),

@@ -61,7 +61,7 @@ fn run(bend: f64) -> (f64, f64) {
     let tgt = prepare_mesh(target, &ReadInfo::default(), &params, &cancel).unwrap();
     let result = matcher_for(
         Method::Axiomatic,
-        None,
+        &[],
         &MatcherOptions {
             refine: Some(true),
             threads: 1,

@@ -100,11 +100,11 @@ fn zero_steps_is_the_plain_learned_map_and_cancel_stops_adaptation() {
         threads: 1,
         ..Default::default()
     };
-    let m = adapted_matcher_for(None, &one_thread, AdaptParams::default()).expect("embedded");
+    let m = adapted_matcher_for(&[], &one_thread, AdaptParams::default()).expect("embedded");
     assert_eq!(m.name(), "learned");
     assert!(
         adapted_matcher_for(
-            Some(std::path::Path::new("/nonexistent.safetensors")),
+            &["/nonexistent.safetensors".into()],
             &one_thread,
             AdaptParams::default()
         )

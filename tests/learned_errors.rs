@@ -2,7 +2,7 @@
 //! randomly initialized network exercises the whole matcher without ../shared.
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
@@ -52,18 +52,18 @@ fn sphere(k: usize, gradients: bool) -> PreparedShape {
 
 #[test]
 fn learned_without_weights_is_the_embedded_model_and_axiomatic_rejects_weights() {
-    let embedded = matcher_for(Method::Learned, None, &ONE_THREAD).expect("embedded model");
+    let embedded = matcher_for(Method::Learned, &[], &ONE_THREAD).expect("embedded model");
     assert_eq!(embedded.name(), "learned");
     assert_eq!(Method::default(), Method::Learned);
     assert!(matches!(
         matcher_for(
             Method::Axiomatic,
-            Some(Path::new("w.safetensors")),
+            &[PathBuf::from("w.safetensors")],
             &ONE_THREAD
         ),
         Err(MatcherError::UnexpectedWeights(_))
     ));
-    assert!(matcher_for(Method::Axiomatic, None, &ONE_THREAD).is_ok());
+    assert!(matcher_for(Method::Axiomatic, &[], &ONE_THREAD).is_ok());
     // The learned method's ZoomOut switch does not apply to axiomatic (whose ZoomOut is not
     // optional): a typed error instead of a silently ignored flag.
     let no_zoomout = MatcherOptions {
@@ -71,16 +71,16 @@ fn learned_without_weights_is_the_embedded_model_and_axiomatic_rejects_weights()
         ..ONE_THREAD
     };
     assert!(matches!(
-        matcher_for(Method::Axiomatic, None, &no_zoomout),
+        matcher_for(Method::Axiomatic, &[], &no_zoomout),
         Err(MatcherError::NotApplicable { .. })
     ));
-    assert!(matcher_for(Method::Learned, None, &no_zoomout).is_ok());
+    assert!(matcher_for(Method::Learned, &[], &no_zoomout).is_ok());
     let start_80 = MatcherOptions {
         zoomout_from: Some(80),
         ..ONE_THREAD
     };
     assert!(matches!(
-        matcher_for(Method::Axiomatic, None, &start_80),
+        matcher_for(Method::Axiomatic, &[], &start_80),
         Err(MatcherError::NotApplicable { .. })
     ));
 }
@@ -91,7 +91,7 @@ fn missing_and_malformed_weights_are_typed_errors() {
     assert!(matches!(
         matcher_for(
             Method::Learned,
-            Some(&missing),
+            &[missing.clone()],
             &MatcherOptions {
                 refine: Some(false),
                 ..ONE_THREAD
@@ -236,7 +236,7 @@ fn random_network_matches_both_branches_and_bad_inputs_are_typed() {
 #[test]
 fn a_server_computing_fewer_eigenpairs_than_the_network_needs_refuses_to_start() {
     let m: std::sync::Arc<dyn Matcher> =
-        std::sync::Arc::from(matcher_for(Method::Learned, None, &ONE_THREAD).expect("embedded"));
+        std::sync::Arc::from(matcher_for(Method::Learned, &[], &ONE_THREAD).expect("embedded"));
     assert_eq!(m.min_eigenpairs(), 128);
     let small = pdcmatch::server::ServerConfig {
         k: 80,
@@ -252,4 +252,85 @@ fn a_server_computing_fewer_eigenpairs_than_the_network_needs_refuses_to_start()
         ..pdcmatch::server::ServerConfig::default()
     };
     assert!(pdcmatch::server::AppState::new(enough, m).is_ok());
+}
+
+#[test]
+fn an_ensemble_averages_its_members_and_refuses_mismatched_ones() {
+    let a = random_weights(128, "ens-a.safetensors");
+    let b = random_weights(128, "ens-b.safetensors");
+    let one = MatcherOptions {
+        refine: Some(false),
+        ..ONE_THREAD
+    };
+    assert_ne!(
+        std::fs::read(&a).expect("a"),
+        std::fs::read(&b).expect("b"),
+        "two random initializations are equal"
+    );
+    // Not a shape and itself: that pair's map is the identity whatever the features.
+    let s = sphere(140, true);
+    let mut p = PrepareParams::default();
+    p.eigen.k = 140;
+    let t = prepare_mesh(
+        shapes::bend(&shapes::icosphere(3, 1.0), 0.4),
+        &ReadInfo::default(),
+        &p,
+        &CancelFlag::new(),
+    )
+    .expect("prepare");
+    let run = |files: &[PathBuf]| {
+        matcher_for(Method::Learned, files, &one)
+            .expect("weights")
+            .match_shapes(&s, &t, &CancelFlag::new())
+            .expect("match")
+    };
+    let single = run(std::slice::from_ref(&a));
+    // A member twice: the concatenated rows, each half scaled by 1/sqrt(2), have the same
+    // inner products as the member's own, so the map is the single model's.
+    let twice = run(&[a.clone(), a.clone()]);
+    let same = single
+        .target_from_source
+        .iter()
+        .zip(&twice.target_from_source)
+        .filter(|(x, y)| x == y)
+        .count();
+    assert!(
+        same * 100 >= 99 * s.n_vertices(),
+        "{same} of {} equal",
+        s.n_vertices()
+    );
+    let pair = run(&[a.clone(), b.clone()]);
+    let model = pair.model.expect("model id");
+    let ids: Vec<&str> = model.split('+').collect();
+    assert_eq!(ids.len(), 2, "{model}");
+    assert!(ids[0].starts_with("ens-a-") && ids[1].starts_with("ens-b-"));
+    let differs = single
+        .target_from_source
+        .iter()
+        .zip(&pair.target_from_source)
+        .filter(|(x, y)| x != y)
+        .count();
+    assert!(differs > 0, "a second random member changed nothing");
+
+    let xyz = random_weights(3, "ens-xyz.safetensors");
+    let e = LearnedMatcher::from_safetensors_files(&[a.clone(), xyz], LearnedParams::default());
+    assert!(
+        matches!(
+            e,
+            Err(LearnedError::EnsembleMismatch {
+                in_channels: 3,
+                first_in: 128,
+                ..
+            })
+        ),
+        "{e:?}"
+    );
+    assert!(matches!(
+        pdcmatch::pipeline::adapted_matcher_for(
+            &[a, b],
+            &ONE_THREAD,
+            pdcmatch::learned::AdaptParams::default()
+        ),
+        Err(MatcherError::NotApplicable { .. })
+    ));
 }

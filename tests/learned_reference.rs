@@ -205,7 +205,7 @@ fn faust_r_subset_matches_reference_run() {
     let set = BenchmarkSet::open(&shared.join("data/FAUST_r"), None).expect("open FAUST_r");
     let matcher = pdcmatch::pipeline::matcher_for(
         pdcmatch::pipeline::Method::Learned,
-        Some(&weights(&shared)),
+        &[weights(&shared)],
         &pdcmatch::pipeline::MatcherOptions {
             refine: Some(false),
             zoomout: Some(false),

@@ -51,7 +51,7 @@ pub fn run(
     // The same construction as `match`, `eval` and the server (EM threads included).
     let matcher = matcher_for(
         Method::Axiomatic,
-        None,
+        &[],
         &MatcherOptions {
             threads,
             ..Default::default()

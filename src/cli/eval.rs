@@ -32,17 +32,20 @@ pub struct EvalArgs {
     split: SplitArg,
     #[arg(long, value_enum, default_value_t = Method::default())]
     method: Method,
-    /// Weights (`.safetensors`) of the `learned` method (default: the embedded model).
-    #[arg(long)]
-    weights: Option<PathBuf>,
+    /// Weights (`.safetensors` model files or `pdcmatch train` checkpoints) of the `learned`
+    /// method; several, comma-separated, form an ensemble (default: the embedded model).
+    #[arg(long, value_delimiter = ',')]
+    weights: Vec<PathBuf>,
     /// Evaluate only the first N pairs of the (X outer, Y inner) ordered pair list.
     #[arg(long)]
     limit: Option<usize>,
     #[command(flatten)]
     pipeline: super::PipelineFlags,
     /// Test-time adaptation (`learned` only): N Adam steps of the unsupervised losses on each
-    /// pair before matching it, from the shipped weights every time (the paper's FAUST_a and
-    /// SCAPE_a setting: 12). About 2 s per step for two 5k-vertex shapes on 2 cores.
+    /// pair before matching it, from the same weights every time (the paper's FAUST_a and
+    /// SCAPE_a setting: 12). It adapts one network: the one `--weights` file, or without it
+    /// the embedded model (several --weights are refused). About 2 s per step for two
+    /// 5k-vertex shapes on 2 cores.
     #[arg(long, default_value_t = 0)]
     adapt: usize,
     #[arg(long, default_value_t = 200)]
@@ -106,7 +109,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     params.eigen.threads = args.threads;
     let matcher = super::build_matcher(
         args.method,
-        args.weights.as_deref(),
+        &args.weights,
         &args.pipeline.options(args.threads),
         args.adapt,
     )?;

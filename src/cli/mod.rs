@@ -61,7 +61,7 @@ impl PipelineFlags {
 /// learned method with that many test-time adaptation steps per pair.
 pub fn build_matcher(
     method: Method,
-    weights: Option<&std::path::Path>,
+    weights: &[std::path::PathBuf],
     options: &MatcherOptions,
     adapt: usize,
 ) -> anyhow::Result<Box<dyn Matcher>> {

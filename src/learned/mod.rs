@@ -3,6 +3,10 @@
 //! branch; `LearnedParams::zoomout_from`, off for the reference's exact path) -> optional PDC
 //! refinement -> confidences from the PDC EM.
 //!
+//! An *ensemble* of networks (`--weights a,b`; the embedded default is one model) concatenates the
+//! members' L2-normalized features, each weighted `1 / sqrt(members)`, so the feature inner
+//! products the point maps use are the members' averaged.
+//!
 //! Directions: `source` = the reference's Y, `target` = X, so the point map is the reference's
 //! `p2p` (Y -> X) and, in the evaluation harness (source = Y, target = X), the errors are the
 //! reference's. The network (f32, eval mode) runs once per shape content: its features are kept
@@ -98,6 +102,18 @@ pub enum LearnedError {
     Io { path: String, message: String },
     #[error(transparent)]
     Weights(#[from] FeatureError),
+    #[error(
+        "ensemble members must share input and output widths: {path} has {in_channels} -> {out_channels}, the first member {first_in} -> {first_out}"
+    )]
+    EnsembleMismatch {
+        path: String,
+        in_channels: usize,
+        out_channels: usize,
+        first_in: usize,
+        first_out: usize,
+    },
+    #[error("an ensemble needs at least one network")]
+    EmptyEnsemble,
     #[error("weights {path} take {in_channels} input channels, which does not fit {input:?} input")]
     InputMismatch {
         path: String,
@@ -121,13 +137,16 @@ pub fn read_weights(path: &Path) -> Result<(Vec<u8>, String), LearnedError> {
     Ok((bytes, model))
 }
 
-/// L2-normalized features of a pair's source and target (`[n_source, 256]`, `[n_target, 256]`).
+/// L2-normalized features of a pair's source and target (`[n_source, d]`, `[n_target, d]`,
+/// d = 256 per ensemble member).
 type PairFeatures = [Arc<Mat<f64>>; 2];
 
-/// DiffusionNet + the reference inference path (+ PDC refinement).
+/// DiffusionNet (one network or an ensemble) + the reference inference path (+ PDC
+/// refinement).
 #[derive(Debug)]
 pub struct LearnedMatcher {
-    net: DiffusionNet,
+    /// At least one; all take the same input and give features of the same width.
+    nets: Vec<DiffusionNet>,
     input: InputKind,
     branch: Branch,
     model: String,
@@ -148,6 +167,27 @@ impl LearnedMatcher {
         Self::from_net(net, model, path, params)
     }
 
+    /// An ensemble of weights files (each as in [`Self::from_safetensors`]); its model id is
+    /// the members' ids joined by `+`.
+    pub fn from_safetensors_files(
+        paths: &[std::path::PathBuf],
+        params: LearnedParams,
+    ) -> Result<Self, LearnedError> {
+        let mut nets = Vec::with_capacity(paths.len());
+        let mut ids = Vec::with_capacity(paths.len());
+        for path in paths {
+            let (bytes, model) = read_weights(path)?;
+            nets.push(DiffusionNet::from_safetensors_bytes(
+                &bytes,
+                &path.display().to_string(),
+                &Device::Cpu,
+            )?);
+            ids.push(model);
+        }
+        let origins: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
+        Self::from_nets(nets, ids.join("+"), &origins, params)
+    }
+
     /// From an already built network (tests, training). `origin` only labels errors.
     pub fn from_net(
         net: DiffusionNet,
@@ -155,7 +195,38 @@ impl LearnedMatcher {
         origin: &Path,
         params: LearnedParams,
     ) -> Result<Self, LearnedError> {
-        let in_channels = net.config().in_channels;
+        Self::from_nets(vec![net], model, &[origin.display().to_string()], params)
+    }
+
+    /// From built networks, an ensemble when more than one (`origins[i]` labels member i in
+    /// errors).
+    pub fn from_nets(
+        nets: Vec<DiffusionNet>,
+        model: String,
+        origins: &[String],
+        params: LearnedParams,
+    ) -> Result<Self, LearnedError> {
+        let first = nets.first().ok_or(LearnedError::EmptyEnsemble)?.config();
+        let (first_in, first_out) = (first.in_channels, first.out_channels);
+        let origin = |i: usize| {
+            origins
+                .get(i)
+                .cloned()
+                .unwrap_or_else(|| format!("member {i}"))
+        };
+        for (i, net) in nets.iter().enumerate().skip(1) {
+            let c = net.config();
+            if (c.in_channels, c.out_channels) != (first_in, first_out) {
+                return Err(LearnedError::EnsembleMismatch {
+                    path: origin(i),
+                    in_channels: c.in_channels,
+                    out_channels: c.out_channels,
+                    first_in,
+                    first_out,
+                });
+            }
+        }
+        let in_channels = first_in;
         let auto = if in_channels == 3 {
             InputKind::Xyz
         } else {
@@ -164,7 +235,7 @@ impl LearnedMatcher {
         let input = params.input.unwrap_or(auto);
         if input != auto {
             return Err(LearnedError::InputMismatch {
-                path: origin.display().to_string(),
+                path: origin(0),
                 in_channels,
                 input,
             });
@@ -174,7 +245,7 @@ impl LearnedMatcher {
             InputKind::Wks => Branch::Isometric,
         });
         Ok(Self {
-            net,
+            nets,
             input,
             branch,
             model,
@@ -195,7 +266,11 @@ impl LearnedMatcher {
         self.input
     }
 
-    /// L2-normalized DiffusionNet features `[n, 256]` of one shape.
+    /// Networks whose features are concatenated (1: a single model).
+    pub fn n_members(&self) -> usize {
+        self.nets.len()
+    }
+
     /// [`Self::features`] through the per-shape cache.
     fn cached_features(&self, shape: &PreparedShape) -> Result<Arc<Mat<f64>>, MatchError> {
         let key = feature_key(shape, self.params.k_eig);
@@ -203,34 +278,50 @@ impl LearnedMatcher {
             .get_or_compute(key, || self.features(shape))
     }
 
+    /// L2-normalized DiffusionNet features `[n, 256 * members]` of one shape: the members'
+    /// L2-normalized features side by side, each row then normalized again (so each member
+    /// contributes `1 / sqrt(members)` of it).
     pub fn features(&self, shape: &PreparedShape) -> Result<Mat<f64>, MatchError> {
         let invalid = |e: FeatureError| MatchError::InvalidInput(format!("features: {e}"));
         let k_eig = self.params.k_eig.min(shape.basis.k());
         let inputs =
             ShapeInputs::from_prepared(shape, k_eig, self.input, &Device::Cpu).map_err(invalid)?;
         let in_channels = inputs.features.dims().get(1).copied().unwrap_or(0);
-        if in_channels != self.net.config().in_channels {
+        let expected = self.nets[0].config().in_channels;
+        if in_channels != expected {
             return Err(MatchError::InvalidInput(format!(
-                "the shape's {:?} input has {in_channels} channels, the network takes {}",
-                self.input,
-                self.net.config().in_channels
+                "the shape's {:?} input has {in_channels} channels, the network takes {expected}",
+                self.input
             )));
         }
-        let f = self.net.forward(&inputs, false).map_err(invalid)?;
-        let (n, d) = f
-            .dims2()
-            .map_err(|e| MatchError::InvalidInput(format!("features: {e}")))?;
-        let values = f
-            .flatten_all()
-            .and_then(|t| t.to_vec1::<f32>())
-            .map_err(|e| MatchError::InvalidInput(format!("features: {e}")))?;
-        if values.iter().any(|v| !v.is_finite()) {
-            return Err(MatchError::Numerical {
-                stage: "features",
-                message: "non-finite network output".into(),
-            });
+        let failed = |e: candle_core::Error| MatchError::InvalidInput(format!("features: {e}"));
+        let mut members = Vec::with_capacity(self.nets.len());
+        for net in &self.nets {
+            let f = net.forward(&inputs, false).map_err(invalid)?;
+            let (n, d) = f.dims2().map_err(failed)?;
+            let values = f
+                .flatten_all()
+                .and_then(|t| t.to_vec1::<f32>())
+                .map_err(failed)?;
+            if values.iter().any(|v| !v.is_finite()) {
+                return Err(MatchError::Numerical {
+                    stage: "features",
+                    message: "non-finite network output".into(),
+                });
+            }
+            members.push(
+                normalized_rows(&values, n, d)
+                    .map_err(|e| MatchError::InvalidInput(e.to_string()))?,
+            );
         }
-        normalized_rows(&values, n, d).map_err(|e| MatchError::InvalidInput(e.to_string()))
+        if members.len() == 1 {
+            return Ok(members.swap_remove(0));
+        }
+        let (n, d) = (members[0].nrows(), members[0].ncols());
+        let scale = 1.0 / (members.len() as f64).sqrt();
+        Ok(Mat::from_fn(n, d * members.len(), |i, j| {
+            members[j / d][(i, j % d)] * scale
+        }))
     }
 
     /// The reference path on two prepared shapes without refinement (exposed for parity

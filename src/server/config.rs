@@ -60,9 +60,10 @@ pub struct ServeArgs {
     /// `axiomatic`: weight-free WKS, oriented functional map, ZoomOut, PDC refinement).
     #[arg(long, default_value = "learned", env = "PDCMATCH_METHOD")]
     pub method: String,
-    /// Weights (`.safetensors`) of the `learned` method (default: the embedded model).
-    #[arg(long, env = "PDCMATCH_WEIGHTS")]
-    pub weights: Option<PathBuf>,
+    /// Weights (`.safetensors` model files or `pdcmatch train` checkpoints) of the `learned`
+    /// method; several, comma-separated, form an ensemble (default: the embedded model).
+    #[arg(long, env = "PDCMATCH_WEIGHTS", value_delimiter = ',')]
+    pub weights: Vec<PathBuf>,
     /// Log format: `json` (one object a line) or `text`.
     #[arg(long, default_value = "json", env = "PDCMATCH_LOG_FORMAT")]
     pub log_format: String,

@@ -105,13 +105,13 @@ pub fn app(state: AppState) -> Router {
 
 /// The weight-free matcher named on the command line.
 pub fn matcher_by_name(name: &str) -> anyhow::Result<Arc<dyn Matcher>> {
-    matcher_by_name_with_weights(name, None)
+    matcher_by_name_with_weights(name, &[])
 }
 
 /// The matcher named on the command line, with the weights of a learned method.
 pub fn matcher_by_name_with_weights(
     name: &str,
-    weights: Option<&std::path::Path>,
+    weights: &[std::path::PathBuf],
 ) -> anyhow::Result<Arc<dyn Matcher>> {
     use clap::ValueEnum;
     let method = crate::pipeline::Method::from_str(name, true)
@@ -149,7 +149,7 @@ async fn shutdown_signal() {
 pub async fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     telemetry::init_logging(&args.log_format);
     let config = args.to_config();
-    let matcher = matcher_by_name_with_weights(&args.method, args.weights.as_deref())?;
+    let matcher = matcher_by_name_with_weights(&args.method, &args.weights)?;
     let state = AppState::new(config.clone(), matcher)?;
     let listener = tokio::net::TcpListener::bind(args.bind).await?;
     let addr = listener.local_addr()?;
