@@ -91,7 +91,7 @@ fn missing_and_malformed_weights_are_typed_errors() {
     assert!(matches!(
         matcher_for(
             Method::Learned,
-            &[missing.clone()],
+            std::slice::from_ref(&missing),
             &MatcherOptions {
                 refine: Some(false),
                 ..ONE_THREAD
