@@ -10,7 +10,13 @@ use anyhow::Context;
 use clap::{Args, ValueEnum};
 use pdcmatch::CancelFlag;
 use pdcmatch::train::data::{DataSpec, load};
-use pdcmatch::train::{DeformMode, RunOptions, TrainConfig, run_training};
+use pdcmatch::train::{DeformMode, RunOptions, SampleBy, TrainConfig, run_training};
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum SampleByArg {
+    Uniform,
+    Area,
+}
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum DeformArg {
@@ -62,6 +68,11 @@ pub struct TrainArgs {
     /// Vertices per shape for the soft maps and the EM (0 = all, as the reference).
     #[arg(long, default_value_t = 0)]
     sample: usize,
+    /// How those vertices are drawn: `uniform` (each vertex equally likely, weighted by its
+    /// mass) or `area` (drawn about in proportion to their mass, equal weights), which evens
+    /// out meshes of uneven density.
+    #[arg(long, value_enum, default_value_t = SampleByArg::Uniform)]
+    sample_by: SampleByArg,
     #[arg(long, default_value_t = 1234)]
     seed: u64,
     /// Held-out shapes per set (the last ones of its train split) for model selection.
@@ -110,6 +121,10 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     cfg.loss.deform_weight = args.deform_weight;
     cfg.loss.em_max_iter = args.em_max_iter;
     cfg.loss.sample = args.sample;
+    cfg.loss.sample_by = match args.sample_by {
+        SampleByArg::Uniform => SampleBy::Uniform,
+        SampleByArg::Area => SampleBy::Area,
+    };
     let progress = std::io::stderr().is_terminal();
     let spec = DataSpec {
         data_dir: args.data.clone(),

@@ -29,11 +29,13 @@ pub mod validate;
 mod test_util;
 
 pub use pair_loss::{
-    DeformMode, LossValues, PairLoss, PairLossConfig, TrainShape, bijectivity_orthogonality,
-    deform_loss_tensor, pair_loss,
+    DeformMode, LossValues, PairLoss, PairLossConfig, SampleBy, TrainShape,
+    bijectivity_orthogonality, deform_loss_tensor, pair_loss, projector_on,
 };
 pub use run::{RunOptions, run_training};
-pub use trainer::{StepRecord, TrainConfig, Trainer};
+pub use trainer::{
+    StepRecord, TrainConfig, Trainer, inclusion_probabilities, sample_vertices_weighted,
+};
 
 use thiserror::Error;
 

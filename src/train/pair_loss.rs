@@ -152,6 +152,26 @@ impl DeformMode {
     }
 }
 
+/// How the soft maps' vertices are drawn when [`PairLossConfig::sample`] is set.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SampleBy {
+    /// Every vertex equally likely; the projector weighs each by its mass.
+    #[default]
+    Uniform,
+    /// Vertices drawn with probability proportional to their mass (area; capped at 1), each
+    /// then weighing its mass over that probability in the projector (`total mass / m` for
+    /// most). On a mesh with uneven density the soft maps see the surface evenly instead of
+    /// the dense parts more.
+    Area,
+}
+
+impl SampleBy {
+    fn is_uniform(&self) -> bool {
+        *self == SampleBy::Uniform
+    }
+}
+
 /// Loss hyper-parameters; [`Default`] is the reference FAUST/SCAPE training config.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PairLossConfig {
@@ -172,6 +192,10 @@ pub struct PairLossConfig {
     pub em_max_iter: usize,
     /// Vertices per shape for the soft maps and the EM; 0 = all.
     pub sample: usize,
+    /// How those vertices are drawn. Left out of the serialized config when uniform, so the
+    /// configs (and checkpoints) of runs from before the option still resume.
+    #[serde(default, skip_serializing_if = "SampleBy::is_uniform")]
+    pub sample_by: SampleBy,
 }
 
 impl Default for PairLossConfig {
@@ -188,6 +212,7 @@ impl Default for PairLossConfig {
             deform_weight: 2.0,
             em_max_iter: 20,
             sample: 0,
+            sample_by: SampleBy::Uniform,
         }
     }
 }
@@ -271,15 +296,41 @@ fn index(idx: &[u32], dev: &candle_core::Device) -> candle_core::Result<Tensor> 
 
 /// `Phi^+` restricted to the vertices `idx` (`[k, m]`), its mass weights rescaled so they sum
 /// to the whole shape's area: a quadrature of the same integral on fewer points.
-fn projector_on(shape: &TrainShape, k: usize, idx: &[u32]) -> candle_core::Result<Tensor> {
+/// `Phi^T M` restricted to the sampled vertices `idx` as a quadrature of the integral over the
+/// whole surface: `[k, idx.len()]`. Uniform samples keep their masses, rescaled to the total;
+/// samples drawn by area (`m` requested) weigh their mass over their inclusion probability.
+pub fn projector_on(
+    shape: &TrainShape,
+    k: usize,
+    idx: &[u32],
+    by: SampleBy,
+    m: usize,
+) -> candle_core::Result<Tensor> {
     let dev = shape.evecs.device();
     let full = shape.evecs_t_mass.narrow(0, 0, k)?.contiguous()?;
     if idx.len() == shape.n_vertices() {
         return Ok(full);
     }
     let total: f64 = shape.mass.iter().sum();
-    let part: f64 = idx.iter().map(|&i| shape.mass[i as usize]).sum();
-    full.index_select(&index(idx, dev)?, 1)? * (total / part)
+    let ix = index(idx, dev)?;
+    match by {
+        SampleBy::Uniform => {
+            let part: f64 = idx.iter().map(|&i| shape.mass[i as usize]).sum();
+            full.index_select(&ix, 1)? * (total / part)
+        }
+        SampleBy::Area => {
+            // Horvitz-Thompson: each sample weighs its mass over its inclusion probability,
+            // `total / m` except for vertices heavy enough to be drawn for sure.
+            let pi = crate::train::trainer::inclusion_probabilities(&shape.mass, m);
+            let w: Vec<f64> = idx
+                .iter()
+                .map(|&i| shape.mass[i as usize] / pi[i as usize].max(f64::MIN_POSITIVE))
+                .collect();
+            let phi = shape.evecs.narrow(1, 0, k)?.contiguous()?;
+            let w = Tensor::from_vec(w, (1, idx.len()), dev)?.to_dtype(phi.dtype())?;
+            phi.index_select(&ix, 0)?.t()?.broadcast_mul(&w)
+        }
+    }
 }
 
 /// The pair loss of `(x, y)` from their features `feat_x: [n_x, C]`, `feat_y: [n_y, C]`.
@@ -346,8 +397,14 @@ pub fn pair_loss(
     };
     // Pxy v_y: [m_x, k (+ 3)] and Pyx Phi_x: [m_y, k].
     let (pxy_v, pyx_phi_x) = soft_maps_of_pair(&fx, &fy, &v_y, &phi_x_s, inv_tau)?;
-    let c_xy_est = matmul(&projector_on(y, k, sample_y)?, &pyx_phi_x)?;
-    let c_yx_est = matmul(&projector_on(x, k, sample_x)?, &pxy_v.narrow(1, 0, k)?)?;
+    let c_xy_est = matmul(
+        &projector_on(y, k, sample_y, cfg.sample_by, cfg.sample)?,
+        &pyx_phi_x,
+    )?;
+    let c_yx_est = matmul(
+        &projector_on(x, k, sample_x, cfg.sample_by, cfg.sample)?,
+        &pxy_v.narrow(1, 0, k)?,
+    )?;
     let l_align = (sq_frobenius(&(&c_xy - c_xy_est)?)? + sq_frobenius(&(&c_yx - c_yx_est)?)?)?;
 
     let l_bij = (l_bij * cfg.w_bij)?;

@@ -18,7 +18,7 @@ use super::TrainError;
 use super::adam::{Adam, AdamParams, cosine_lr};
 use super::checkpoint::{LoopState, load_checkpoint, save_checkpoint, save_model};
 use super::data::TrainData;
-use super::pair_loss::{LossValues, PairLossConfig, pair_loss};
+use super::pair_loss::{LossValues, PairLossConfig, SampleBy, TrainShape, pair_loss};
 use crate::features::dropout::SplitMix64;
 use crate::features::{DiffusionNet, DiffusionNetConfig, Dropout, MIN_DIFFUSION_TIME};
 
@@ -102,6 +102,76 @@ pub fn sample_vertices(n: usize, m: usize, seed: u64) -> Vec<u32> {
     idx.truncate(m);
     idx.sort_unstable();
     idx
+}
+
+/// Inclusion probabilities `[n]` proportional to `weights` with `m` expected draws, capped at
+/// 1 (a vertex heavier than `total / m` is always drawn and the rest share the remainder).
+pub fn inclusion_probabilities(weights: &[f64], m: usize) -> Vec<f64> {
+    let n = weights.len();
+    let mut pi = vec![0.0; n];
+    if m >= n {
+        return vec![1.0; n];
+    }
+    let mut certain = vec![false; n];
+    loop {
+        let left = m as f64 - certain.iter().filter(|&&c| c).count() as f64;
+        let free: f64 = (0..n)
+            .filter(|&i| !certain[i])
+            .map(|i| weights[i].max(0.0))
+            .sum();
+        let mut capped = false;
+        for i in 0..n {
+            pi[i] = if certain[i] {
+                1.0
+            } else if free > 0.0 {
+                left * weights[i].max(0.0) / free
+            } else {
+                0.0
+            };
+            if pi[i] > 1.0 {
+                certain[i] = true;
+                capped = true;
+            }
+        }
+        if !capped {
+            return pi;
+        }
+    }
+}
+
+/// About `m` distinct sorted vertices, vertex `i` drawn with probability
+/// [`inclusion_probabilities`]`(weights, m)[i]` exactly: systematic sampling (one uniform
+/// offset, unit steps along the cumulative probabilities) over a seeded random order. All
+/// vertices when `m == 0` or `m >= n`.
+pub fn sample_vertices_weighted(weights: &[f64], m: usize, seed: u64) -> Vec<u32> {
+    let n = weights.len();
+    if m == 0 || m >= n {
+        return (0..n as u32).collect();
+    }
+    let pi = inclusion_probabilities(weights, m);
+    let order = permutation(n, seed);
+    let mut rng = SplitMix64::new(mix(seed, 1));
+    let mut next = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+    let mut cumulative = 0.0;
+    let mut idx = Vec::with_capacity(m + 1);
+    for &i in &order {
+        cumulative += pi[i];
+        // Each interval [C - pi_i, C) holds at most one of the points next, next + 1, ...
+        if cumulative > next {
+            idx.push(i as u32);
+            next += 1.0;
+        }
+    }
+    idx.sort_unstable();
+    idx
+}
+
+/// The soft-map vertices of `shape`: `m` of them, drawn as `by` says.
+fn sample_for(shape: &TrainShape, m: usize, by: SampleBy, seed: u64) -> Vec<u32> {
+    match by {
+        SampleBy::Uniform => sample_vertices(shape.n_vertices(), m, seed),
+        SampleBy::Area => sample_vertices_weighted(&shape.mass, m, seed),
+    }
 }
 
 /// The network being trained with its optimizer and loop position.
@@ -188,8 +258,9 @@ impl Trainer {
         let fy = self.net.forward_dropout(&sy.inputs, dropout(2))?;
         let t_forward = t0.elapsed().as_secs_f64();
         let m = self.cfg.loss.sample;
-        let samp_x = sample_vertices(sx.n_vertices(), m, mix(seed, 3));
-        let samp_y = sample_vertices(sy.n_vertices(), m, mix(seed, 4));
+        let by = self.cfg.loss.sample_by;
+        let samp_x = sample_for(sx, m, by, mix(seed, 3));
+        let samp_y = sample_for(sy, m, by, mix(seed, 4));
         let deform_active = step > self.cfg.middle_iters;
         let loss = pair_loss(
             &fx,
@@ -266,8 +337,9 @@ impl Trainer {
         let fy = self
             .net
             .forward_dropout(&sy.inputs, Dropout::Seeded(mix(dropout_seed, 2)))?;
-        let samp_x = sample_vertices(sx.n_vertices(), sample, mix(sample_seed, 3));
-        let samp_y = sample_vertices(sy.n_vertices(), sample, mix(sample_seed, 4));
+        let by = self.cfg.loss.sample_by;
+        let samp_x = sample_for(sx, sample, by, mix(sample_seed, 3));
+        let samp_y = sample_for(sy, sample, by, mix(sample_seed, 4));
         let mut cfg = self.cfg.loss.clone();
         cfg.sample = sample;
         let loss = pair_loss(&fx, &fy, sx, sy, &samp_x, &samp_y, &cfg, deform_active)?;
