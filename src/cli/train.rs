@@ -69,8 +69,8 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 0)]
     sample: usize,
     /// How those vertices are drawn: `uniform` (each vertex equally likely, weighted by its
-    /// mass) or `area` (drawn about in proportion to their mass, equal weights), which evens
-    /// out meshes of uneven density.
+    /// mass) or `area` (drawn in proportion to their mass, weighted by mass over inclusion
+    /// probability), which evens out meshes of uneven density.
     #[arg(long, value_enum, default_value_t = SampleByArg::Uniform)]
     sample_by: SampleByArg,
     #[arg(long, default_value_t = 1234)]

@@ -279,8 +279,8 @@ impl LearnedMatcher {
     }
 
     /// L2-normalized DiffusionNet features `[n, 256 * members]` of one shape: the members'
-    /// L2-normalized features side by side, each row then normalized again (so each member
-    /// contributes `1 / sqrt(members)` of it).
+    /// L2-normalized features side by side, each scaled by `1 / sqrt(members)` so that every
+    /// row keeps unit norm and inner products are the members' averaged.
     pub fn features(&self, shape: &PreparedShape) -> Result<Mat<f64>, MatchError> {
         let invalid = |e: FeatureError| MatchError::InvalidInput(format!("features: {e}"));
         let k_eig = self.params.k_eig.min(shape.basis.k());

@@ -162,7 +162,8 @@ pub enum SampleBy {
     /// Vertices drawn with probability proportional to their mass (area; capped at 1), each
     /// then weighing its mass over that probability in the projector (`total mass / m` for
     /// most). On a mesh with uneven density the soft maps see the surface evenly instead of
-    /// the dense parts more.
+    /// the dense parts more. The deformation loss's EM still scales its terms as for uniform
+    /// samples (only the spectral losses were run with this).
     Area,
 }
 
