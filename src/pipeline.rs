@@ -166,7 +166,6 @@ pub fn matcher_for(
             let params = learned_params(options);
             let matcher = match weights {
                 [] => crate::learned::LearnedMatcher::embedded(params)?,
-                [w] => crate::learned::LearnedMatcher::from_safetensors(w, params)?,
                 files => crate::learned::LearnedMatcher::from_safetensors_files(files, params)?,
             };
             Ok(Box::new(matcher))

@@ -158,17 +158,11 @@ impl LearnedMatcher {
     /// Loads converted reference weights (`pdcmatch_<name>.safetensors`). The model id is the
     /// file stem and the first 12 hex digits of the blake3 hash of the file's bytes.
     pub fn from_safetensors(path: &Path, params: LearnedParams) -> Result<Self, LearnedError> {
-        let (bytes, model) = read_weights(path)?;
-        let net = DiffusionNet::from_safetensors_bytes(
-            &bytes,
-            &path.display().to_string(),
-            &Device::Cpu,
-        )?;
-        Self::from_net(net, model, path, params)
+        Self::from_safetensors_files(&[path.to_path_buf()], params)
     }
 
-    /// An ensemble of weights files (each as in [`Self::from_safetensors`]); its model id is
-    /// the members' ids joined by `+`.
+    /// Weights files, an ensemble when more than one (each as in [`Self::from_safetensors`]);
+    /// the model id is the members' ids joined by `+`.
     pub fn from_safetensors_files(
         paths: &[std::path::PathBuf],
         params: LearnedParams,
