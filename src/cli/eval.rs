@@ -9,6 +9,7 @@ use pdcmatch::CancelFlag;
 use pdcmatch::eval::dataset::{BenchmarkSet, Split};
 use pdcmatch::eval::geodesic_error::DistanceCache;
 use pdcmatch::eval::plot::write_pck_plot;
+use pdcmatch::eval::protocol::Protocol;
 use pdcmatch::eval::report::run_evaluation;
 use pdcmatch::pipeline::Method;
 use pdcmatch::prepare::PrepareParams;
@@ -45,9 +46,15 @@ pub struct EvalArgs {
     /// pair before matching it, from the same weights every time (the paper's FAUST_a and
     /// SCAPE_a setting: 12). It adapts one network: the one `--weights` file, or without it
     /// the embedded model (several --weights are refused). About 2 s per step for two
-    /// 5k-vertex shapes on 2 cores.
-    #[arg(long, default_value_t = 0)]
-    adapt: usize,
+    /// 5k-vertex shapes on 2 cores. Default: none (`--protocol plain`) or the protocol's.
+    #[arg(long)]
+    adapt: Option<usize>,
+    /// `plain`: every pair matched as the service matches it. `reference`: the reference's test
+    /// configuration for the set (SPEC section 8): 12 adaptation steps per pair on FAUST_a and
+    /// SCAPE_a (the paper's protocol for its numbers there), none on FAUST_r and SCAPE;
+    /// settings it cannot reproduce (SMAL_r's Dirichlet loss) and unknown sets are refused.
+    #[arg(long, value_enum, default_value_t = Protocol::Plain)]
+    protocol: Protocol,
     #[arg(long, default_value_t = 200)]
     k: usize,
     #[arg(long, default_value_t = 0, env = "PDCMATCH_THREADS")]
@@ -69,6 +76,16 @@ pub struct EvalArgs {
     /// drawn next to ours and its mean error printed.
     #[arg(long)]
     reference: Option<PathBuf>,
+}
+
+/// The JSON report: the harness's [`pdcmatch::eval::EvalReport`] and how the set was run.
+#[derive(serde::Serialize)]
+struct ProtocolReport<'a> {
+    protocol: Protocol,
+    /// Test-time adaptation steps per pair (0: none).
+    adapt_steps: usize,
+    #[serde(flatten)]
+    report: &'a pdcmatch::eval::EvalReport,
 }
 
 /// `(mean error x100, pck thresholds, pck)` of a reference run.
@@ -96,6 +113,14 @@ fn reference_curve(path: &std::path::Path, set: &str) -> anyhow::Result<Option<R
 }
 
 pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
+    // Before the set is read: a protocol that cannot run fails fast.
+    let adapt_steps = args.protocol.adapt_steps(&args.set, args.adapt)?;
+    if args.protocol == Protocol::Reference {
+        eprintln!(
+            "protocol reference for {}: {adapt_steps} test-time adaptation steps per pair",
+            args.set
+        );
+    }
     let dir = args.data.join(&args.set);
     let set = BenchmarkSet::open(&dir, Some(&args.set))
         .with_context(|| format!("opening {}", dir.display()))?;
@@ -111,7 +136,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         args.method,
         &args.weights,
         &args.pipeline.options(args.threads),
-        args.adapt,
+        adapt_steps,
     )?;
     let cache = DistanceCache::new(Some(args.cache_dir.clone()));
     let progress = std::io::stderr().is_terminal();
@@ -126,7 +151,12 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         &CancelFlag::new(),
     )?;
     if let Some(path) = &args.report {
-        std::fs::write(path, serde_json::to_string_pretty(&report)?)
+        let with_protocol = ProtocolReport {
+            protocol: args.protocol,
+            adapt_steps,
+            report: &report,
+        };
+        std::fs::write(path, serde_json::to_string_pretty(&with_protocol)?)
             .with_context(|| format!("writing {}", path.display()))?;
     }
     let reference = match &args.reference {

@@ -28,6 +28,7 @@ pub mod dataset;
 pub mod geodesic_error;
 pub mod metrics;
 pub mod plot;
+pub mod protocol;
 pub mod report;
 
 use std::path::{Path, PathBuf};
@@ -43,6 +44,7 @@ pub use dataset::{BenchmarkSet, Correspondence, ShapeEntry, Split};
 pub use geodesic_error::{DistanceCache, DistanceRows, pair_errors};
 pub use metrics::{DecileStat, auc, auroc, error_by_confidence_decile, mean, pck, pck_thresholds};
 pub use plot::{Axes, write_line_plot, write_pck_plot};
+pub use protocol::{Protocol, ProtocolError, reference_adapt_steps};
 pub use report::{EvalReport, PairReport, StageMs, run_evaluation};
 
 /// Everything that can go wrong while evaluating. File-derived problems name the file (and the

@@ -1,0 +1,108 @@
+//! Evaluation protocols: how a benchmark set is run, beyond the matcher's own defaults.
+//!
+//! [`Protocol::Plain`] matches every pair as the service does (no per-pair training).
+//! [`Protocol::Reference`] follows the reference's test configuration for the set (SPEC section 8,
+//! the "PDC test yaml" table): FAUST_a and SCAPE_a run 12 steps of test-time adaptation per pair
+//! with the unsupervised spectral losses before matching it (the deformation loss is inactive
+//! there in the reference as well), FAUST_r and SCAPE none. The paper's FAUST_a and SCAPE_a
+//! numbers were measured this way (SPEC discrepancy 7). Settings whose reference protocol needs
+//! what pdcmatch's adaptation does not have (SMAL_r, TOPKIDS and DT4D inter-class add a
+//! Dirichlet loss and switch to the non-isometric branch) are refused rather than approximated.
+
+use serde::Serialize;
+
+/// How `pdcmatch eval` runs a set.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Protocol {
+    /// The matcher as configured: what a client of the service gets.
+    #[default]
+    Plain,
+    /// The reference's per-set test configuration (test-time adaptation where it adapts).
+    Reference,
+}
+
+/// Why a protocol cannot run a set.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ProtocolError {
+    #[error(
+        "the reference protocol for {set} ({what}) is not implemented; use --protocol plain or --adapt N"
+    )]
+    Unsupported { set: String, what: &'static str },
+    #[error(
+        "no reference protocol is known for set {set:?} (known: FAUST_r, FAUST, SCAPE_r, SCAPE, FAUST_a, SCAPE_a, SHREC19); use --protocol plain or --adapt N"
+    )]
+    UnknownSet { set: String },
+}
+
+/// Test-time adaptation steps per pair the reference's test configuration uses for `set`
+/// (matched case-insensitively on the set's name).
+pub fn reference_adapt_steps(set: &str) -> Result<usize, ProtocolError> {
+    let unsupported = |what| {
+        Err(ProtocolError::Unsupported {
+            set: set.to_string(),
+            what,
+        })
+    };
+    match set.to_ascii_lowercase().as_str() {
+        "faust" | "faust_r" | "scape" | "scape_r" => Ok(0),
+        "faust_a" | "scape_a" | "shrec19" | "shrec19_r" => Ok(12),
+        "smal" | "smal_r" => unsupported("15 steps with a Dirichlet loss, non-isometric branch"),
+        "topkids" => unsupported("16 steps with a Dirichlet loss"),
+        "dt4d" | "dt4d_r" => unsupported("15 inter-class steps with a Dirichlet loss"),
+        _ => Err(ProtocolError::UnknownSet {
+            set: set.to_string(),
+        }),
+    }
+}
+
+impl Protocol {
+    /// Adaptation steps per pair for `set` under this protocol, given the `--adapt` the user
+    /// asked for (`requested`; only [`Protocol::Plain`] honours it, the reference protocol fixes
+    /// the steps itself and refuses a different explicit request).
+    pub fn adapt_steps(self, set: &str, requested: Option<usize>) -> Result<usize, ProtocolError> {
+        match self {
+            Protocol::Plain => Ok(requested.unwrap_or(0)),
+            Protocol::Reference => {
+                let steps = reference_adapt_steps(set)?;
+                match requested {
+                    Some(r) if r != steps => Err(ProtocolError::Unsupported {
+                        set: set.to_string(),
+                        what: "it fixes the adaptation steps; --adapt differs",
+                    }),
+                    _ => Ok(steps),
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reference_steps_follow_the_reference_test_configs() {
+        assert_eq!(reference_adapt_steps("FAUST_a"), Ok(12));
+        assert_eq!(reference_adapt_steps("scape_a"), Ok(12));
+        assert_eq!(reference_adapt_steps("FAUST_r"), Ok(0));
+        assert_eq!(reference_adapt_steps("SCAPE"), Ok(0));
+        assert!(matches!(
+            reference_adapt_steps("SMAL_r"),
+            Err(ProtocolError::Unsupported { .. })
+        ));
+        let unknown = reference_adapt_steps("my_scans").unwrap_err();
+        assert!(unknown.to_string().contains("my_scans"), "{unknown}");
+    }
+
+    #[test]
+    fn plain_honours_adapt_and_reference_refuses_a_different_one() {
+        assert_eq!(Protocol::Plain.adapt_steps("FAUST_a", None), Ok(0));
+        assert_eq!(Protocol::Plain.adapt_steps("FAUST_a", Some(6)), Ok(6));
+        assert_eq!(Protocol::Plain.adapt_steps("SMAL_r", Some(3)), Ok(3));
+        assert_eq!(Protocol::Reference.adapt_steps("FAUST_a", None), Ok(12));
+        assert_eq!(Protocol::Reference.adapt_steps("FAUST_a", Some(12)), Ok(12));
+        assert!(Protocol::Reference.adapt_steps("FAUST_a", Some(6)).is_err());
+        assert_eq!(Protocol::Reference.adapt_steps("FAUST_r", None), Ok(0));
+    }
+}
