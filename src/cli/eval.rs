@@ -45,7 +45,7 @@ pub struct EvalArgs {
     /// Test-time adaptation (`learned` only): N Adam steps of the unsupervised losses on each
     /// pair before matching it, from the same weights every time (the paper's FAUST_a and
     /// SCAPE_a setting: 12). It adapts one network: the one `--weights` file, or without it
-    /// the embedded model (several --weights are refused). About 2 s per step for two
+    /// the embedded model (several --weights are refused). About 0.9 s per step for two
     /// 5k-vertex shapes on 2 cores. Default: none (`--protocol plain`) or the protocol's.
     #[arg(long)]
     adapt: Option<usize>,
