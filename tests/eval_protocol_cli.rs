@@ -35,13 +35,19 @@ fn layout(root: &Path, sets: &[&str]) {
     }
 }
 
-/// `pdcmatch eval` of the embedded model on the first two pairs of `set`.
+/// `pdcmatch eval` on the first two pairs of `set` (the embedded model unless `extra` names a
+/// `--method`).
 fn eval(root: &Path, set: &str, extra: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_pdcmatch"))
         .arg("eval")
         .arg("--data")
         .arg(root)
-        .args(["--set", set, "--method", "learned", "--k", "130"])
+        .args(["--set", set, "--k", "130"])
+        .args(if extra.contains(&"--method") {
+            &[][..]
+        } else {
+            &["--method", "learned"][..]
+        })
         .args(["--threads", "1", "--limit", "2"])
         .arg("--cache-dir")
         .arg(root.join("geodesics"))
@@ -113,6 +119,13 @@ fn reference_protocol_adapts_where_the_reference_does_and_says_so() {
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(needle), "{set}: {err}");
     }
+    let out = eval(
+        &root,
+        "FAUST_a",
+        &["--protocol", "reference", "--method", "axiomatic"],
+    );
+    assert!(!out.status.success(), "axiomatic was adapted");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("needs --method learned"));
     let out = eval(&root, "my_scans", &["--protocol", "reference"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("no reference protocol"));

@@ -116,6 +116,12 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     // Before the set is read: a protocol that cannot run fails fast.
     let adapt_steps = args.protocol.adapt_steps(&args.set, args.adapt)?;
     if args.protocol == Protocol::Reference {
+        if adapt_steps > 0 && args.method != Method::Learned {
+            anyhow::bail!(
+                "--protocol reference adapts the network on {} ({adapt_steps} steps per pair), which needs --method learned",
+                args.set
+            );
+        }
         eprintln!(
             "protocol reference for {}: {adapt_steps} test-time adaptation steps per pair",
             args.set

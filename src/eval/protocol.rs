@@ -7,7 +7,8 @@
 //! there in the reference as well), FAUST_r and SCAPE none. The paper's FAUST_a and SCAPE_a
 //! numbers were measured this way (SPEC discrepancy 7). Settings whose reference protocol needs
 //! what pdcmatch's adaptation does not have (SMAL_r, TOPKIDS and DT4D inter-class add a
-//! Dirichlet loss and switch to the non-isometric branch) are refused rather than approximated.
+//! Dirichlet loss; SMAL_r and DT4D also take the non-isometric branch) are refused rather than
+//! approximated.
 
 use serde::Serialize;
 
