@@ -34,6 +34,14 @@ pub enum ProtocolError {
         "no reference protocol is known for set {set:?} (known: FAUST_r, FAUST, SCAPE_r, SCAPE, FAUST_a, SCAPE_a, SHREC19); use --protocol plain or --adapt N"
     )]
     UnknownSet { set: String },
+    #[error(
+        "the reference protocol for {set} runs {steps} adaptation steps per pair and --adapt differs ({requested}); drop --adapt or use --protocol plain"
+    )]
+    AdaptConflict {
+        set: String,
+        steps: usize,
+        requested: usize,
+    },
 }
 
 /// Test-time adaptation steps per pair the reference's test configuration uses for `set`
@@ -67,9 +75,10 @@ impl Protocol {
             Protocol::Reference => {
                 let steps = reference_adapt_steps(set)?;
                 match requested {
-                    Some(r) if r != steps => Err(ProtocolError::Unsupported {
+                    Some(requested) if requested != steps => Err(ProtocolError::AdaptConflict {
                         set: set.to_string(),
-                        what: "it fixes the adaptation steps; --adapt differs",
+                        steps,
+                        requested,
                     }),
                     _ => Ok(steps),
                 }
@@ -103,7 +112,14 @@ mod tests {
         assert_eq!(Protocol::Plain.adapt_steps("SMAL_r", Some(3)), Ok(3));
         assert_eq!(Protocol::Reference.adapt_steps("FAUST_a", None), Ok(12));
         assert_eq!(Protocol::Reference.adapt_steps("FAUST_a", Some(12)), Ok(12));
-        assert!(Protocol::Reference.adapt_steps("FAUST_a", Some(6)).is_err());
+        assert_eq!(
+            Protocol::Reference.adapt_steps("FAUST_a", Some(6)),
+            Err(ProtocolError::AdaptConflict {
+                set: "FAUST_a".into(),
+                steps: 12,
+                requested: 6
+            })
+        );
         assert_eq!(Protocol::Reference.adapt_steps("FAUST_r", None), Ok(0));
     }
 }
