@@ -295,11 +295,10 @@ fn index(idx: &[u32], dev: &candle_core::Device) -> candle_core::Result<Tensor> 
     Tensor::from_vec(idx.to_vec(), idx.len(), dev)
 }
 
-/// `Phi^+` restricted to the vertices `idx` (`[k, m]`), its mass weights rescaled so they sum
-/// to the whole shape's area: a quadrature of the same integral on fewer points.
 /// `Phi^T M` restricted to the sampled vertices `idx` as a quadrature of the integral over the
 /// whole surface: `[k, idx.len()]`. Uniform samples keep their masses, rescaled to the total;
 /// samples drawn by area (`m` requested) weigh their mass over their inclusion probability.
+/// All vertices (`idx` of every vertex, e.g. `--sample 0`) give the exact `Phi^T M` either way.
 pub fn projector_on(
     shape: &TrainShape,
     k: usize,
