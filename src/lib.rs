@@ -5,6 +5,7 @@
 //! -> descriptors -> per-pair functional maps ([`fmap`]) -> point map -> PDC EM ([`pdc`])
 //! -> [`pipeline::MatchResult`].
 
+pub mod assemble;
 pub mod axiomatic;
 pub mod cancel;
 pub mod eval;
@@ -17,6 +18,7 @@ pub mod mesh;
 pub mod pdc;
 pub mod pipeline;
 pub mod prepare;
+pub mod quality;
 pub mod server;
 pub mod shapes;
 pub mod spectral;

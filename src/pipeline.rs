@@ -66,6 +66,12 @@ pub struct MatchResult {
     /// when the method computes one.
     pub deformed_source: Option<Vec<[f64; 3]>>,
     pub timings: Timings,
+    /// The pair-level verdict, filled in by [`crate::assemble::match_inputs`] (a method's own
+    /// result has `None`).
+    pub quality: Option<crate::quality::PairQuality>,
+    /// What was done with each side's connected components, filled in by
+    /// [`crate::assemble::match_inputs`].
+    pub components: Option<crate::assemble::ComponentsMatched>,
     /// Method name (`axiomatic`, `learned`, ...) and the model identifier if weights are used.
     pub method: String,
     pub model: Option<String>,
@@ -280,6 +286,8 @@ pub fn finish_match(
         fmap_source_from_target: fmap,
         deformed_source: Some(refined.deformed_source),
         timings,
+        quality: None,
+        components: None,
         method: method.into(),
         model,
     })

@@ -9,9 +9,11 @@ use thiserror::Error;
 
 use crate::axiomatic::fmap_energy::ReducedOperators;
 use crate::cancel::CancelFlag;
+use crate::mesh::components::{Components, UNREFERENCED, main_part};
+use crate::mesh::normalize::try_normalization;
 use crate::mesh::{
     MeshError, MeshReport, Normalization, ReadInfo, ReadLimits, TriMesh, read_mesh, try_normalize,
-    validate,
+    validate_components,
 };
 use crate::spectral::SpectralError;
 use crate::spectral::descriptors::{WksParams, wks};
@@ -27,6 +29,17 @@ pub enum PrepareError {
     Mesh(#[from] MeshError),
     #[error(transparent)]
     Spectral(#[from] SpectralError),
+    #[error(
+        "the largest connected component has {main_vertices} vertices ({area_percent:.1} % of \
+         the area, {components} components in all), too few for {requested} eigenpairs: send a \
+         mesh whose main surface has at least {requested} vertices, or ask for a smaller k"
+    )]
+    MainPartTooSmall {
+        main_vertices: usize,
+        area_percent: f64,
+        components: usize,
+        requested: usize,
+    },
 }
 
 /// What to compute for a shape. Defaults follow the reference: k = 200 eigenpairs for maps and
@@ -54,12 +67,19 @@ impl Default for PrepareParams {
     }
 }
 
-/// Everything per-shape that matching needs. All geometry is in the normalized frame
-/// (centred at the vertex mean, unit total area); `normalization` maps back to caller units.
+/// Everything per-shape that matching needs. All geometry is in the normalized frame of the
+/// main part (centred at its vertex mean, unit area); `normalization` maps back to caller units.
+///
+/// A mesh of one surface is its own main part. For a mesh of several connected components (or
+/// with vertices to weld, see [`crate::mesh::components`]), `mesh` and every operator hold the
+/// main part only, and `parts` the whole input and the vertex maps between the two;
+/// [`crate::assemble`] matches the main parts and carries the other components along.
 #[derive(Clone, Debug)]
 pub struct PreparedShape {
-    /// Normalized mesh, the caller's vertex order and count.
+    /// Normalized main part; for a one-surface input, the caller's vertex order and count.
     pub mesh: TriMesh,
+    /// The whole input when it is more than its main part; `None` when `mesh` is the input.
+    pub parts: Option<Arc<InputParts>>,
     pub normalization: Normalization,
     pub report: MeshReport,
     /// Lumped mass `[n]`.
@@ -78,9 +98,56 @@ pub struct PreparedShape {
     pub axiomatic_operators: OnceLock<Arc<ReducedOperators>>,
 }
 
+/// The whole input of a shape whose main part is not all of it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct InputParts {
+    /// The input mesh in the main part's normalized frame: the caller's vertex order and count,
+    /// every component, faces as validated.
+    pub mesh: TriMesh,
+    /// `[n_main]`: the input vertex of each main-part vertex.
+    pub input_from_main: Vec<u32>,
+    /// `[n_input]`: the main-part vertex of each input vertex ([`UNREFERENCED`] off the main
+    /// part).
+    pub main_from_input: Vec<u32>,
+    /// `[n_input]`: the component of each input vertex (0: main, by decreasing area;
+    /// [`UNREFERENCED`] for a vertex no face uses).
+    pub component_of: Vec<u32>,
+}
+
 impl PreparedShape {
+    /// Vertices of the main part (the rows of every operator).
     pub fn n_vertices(&self) -> usize {
         self.mesh.n_vertices()
+    }
+
+    /// Vertices of the caller's input (the length of every per-vertex result).
+    pub fn n_input_vertices(&self) -> usize {
+        self.input_mesh().n_vertices()
+    }
+
+    /// The caller's input mesh in the normalized frame (all components).
+    pub fn input_mesh(&self) -> &TriMesh {
+        self.parts.as_ref().map_or(&self.mesh, |p| &p.mesh)
+    }
+
+    /// The main-part vertex of input vertex `i`, if it is on the main part.
+    pub fn main_from_input(&self, i: usize) -> Option<usize> {
+        match &self.parts {
+            None => (i < self.mesh.n_vertices()).then_some(i),
+            Some(p) => p
+                .main_from_input
+                .get(i)
+                .filter(|&&m| m != UNREFERENCED)
+                .map(|&m| m as usize),
+        }
+    }
+
+    /// The input vertex of main-part vertex `m`.
+    pub fn input_from_main(&self, m: usize) -> usize {
+        match &self.parts {
+            None => m,
+            Some(p) => p.input_from_main.get(m).map_or(m, |&i| i as usize),
+        }
     }
 }
 
@@ -121,8 +188,18 @@ pub fn prepare_mesh_with_basis(
     basis: impl FnOnce(&SparseColMat<usize, f64>, &[f64]) -> Result<Eigenbasis, SpectralError>,
 ) -> Result<PreparedShape, PrepareError> {
     let mut timings = Timings::new();
-    let (mesh, report) = timings.time("validate", || validate(mesh, info))?;
-    let (mesh, normalization) = timings.time("normalize", || try_normalize(&mesh))?;
+    let (mesh, report, components) =
+        timings.time("validate", || validate_components(mesh, info))?;
+    let (mesh, normalization, parts) =
+        timings.time("normalize", || split_and_normalize(mesh, &components))?;
+    if parts.is_some() && mesh.n_vertices() < params.eigen.k {
+        return Err(PrepareError::MainPartTooSmall {
+            main_vertices: mesh.n_vertices(),
+            area_percent: 100.0 * components.summaries.first().map_or(0.0, |c| c.area_share),
+            components: components.summaries.len(),
+            requested: params.eigen.k,
+        });
+    }
     let (laplacian, mass) = timings.time("operators", || {
         cotan_laplacian(&mesh).map(|l| (l, lumped_mass(&mesh)))
     })?;
@@ -157,5 +234,31 @@ pub fn prepare_mesh_with_basis(
         wks,
         timings,
         axiomatic_operators: OnceLock::new(),
+        parts,
     })
+}
+
+/// The normalized main part, its normalization and, for an input that is more than its main
+/// part, the whole input in the same frame. `O(n)` beyond [`crate::mesh::components`].
+fn split_and_normalize(
+    mesh: TriMesh,
+    components: &Components,
+) -> Result<(TriMesh, Normalization, Option<Arc<InputParts>>), MeshError> {
+    if components.is_trivial() {
+        let (mesh, normalization) = try_normalize(&mesh)?;
+        return Ok((mesh, normalization, None));
+    }
+    let main = main_part(&mesh, components);
+    let normalization = try_normalization(&main.mesh)?;
+    let parts = InputParts {
+        mesh: normalization.apply(&mesh),
+        input_from_main: main.input_from_main,
+        main_from_input: main.main_from_input,
+        component_of: components.component_of.clone(),
+    };
+    Ok((
+        normalization.apply(&main.mesh),
+        normalization,
+        Some(Arc::new(parts)),
+    ))
 }

@@ -55,6 +55,8 @@ impl Matcher for IndexMatcher {
             fmap_source_from_target: faer::Mat::zeros(0, 0),
             deformed_source: None,
             timings,
+            quality: None,
+            components: None,
             method: "index".into(),
             model: None,
         })
@@ -80,6 +82,8 @@ impl Matcher for ConstantMatcher {
             fmap_source_from_target: faer::Mat::zeros(0, 0),
             deformed_source: None,
             timings: Timings::new(),
+            quality: None,
+            components: None,
             method: "constant".into(),
             model: None,
         })

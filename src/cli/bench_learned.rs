@@ -13,7 +13,6 @@ use candle_core::Device;
 use pdcmatch::CancelFlag;
 use pdcmatch::features::{DiffusionNet, InputKind, ShapeInputs};
 use pdcmatch::learned::{LearnedMatcher, LearnedParams};
-use pdcmatch::pipeline::Matcher;
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_bytes};
 
 use super::bench::median;
@@ -92,7 +91,7 @@ pub fn run(
         let t = Instant::now();
         let target = prepare(&x_path, params)?;
         let source = prepare(&y_path, params)?;
-        let r = matcher.match_shapes(&source, &target, &CancelFlag::new())?;
+        let r = pdcmatch::assemble::match_inputs(&matcher, &source, &target, &CancelFlag::new())?;
         total.push(t.elapsed().as_secs_f64() * 1e3);
         for (s, ms) in &r.timings.0 {
             match stages.iter_mut().find(|(n, _)| n == s) {

@@ -71,7 +71,12 @@ pub fn run(
         let mut totals = Vec::with_capacity(runs);
         for _ in 0..runs {
             let t = Instant::now();
-            let result = matcher.match_shapes(&source, &target, &CancelFlag::new())?;
+            let result = pdcmatch::assemble::match_inputs(
+                matcher.as_ref(),
+                &source,
+                &target,
+                &CancelFlag::new(),
+            )?;
             totals.push(t.elapsed().as_secs_f64() * 1e3);
             for (stage, ms) in &result.timings.0 {
                 match stages.iter_mut().find(|(s, _)| s == stage) {

@@ -74,9 +74,9 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
         &args.pipeline.options(args.threads),
         args.adapt,
     )?;
-    let result = matcher
-        .match_shapes(&source, &target, &CancelFlag::new())
-        .context("matching")?;
+    let result =
+        pdcmatch::assemble::match_inputs(matcher.as_ref(), &source, &target, &CancelFlag::new())
+            .context("matching")?;
     let json = result_json(&source, &target, &result, args.full);
     let text = serde_json::to_string(&json)?;
     match &args.out {
@@ -110,8 +110,10 @@ pub fn result_json(
     let mut v = serde_json::json!({
         "method": result.method,
         "model": result.model,
-        "n_source": source.n_vertices(),
-        "n_target": target.n_vertices(),
+        "n_source": source.n_input_vertices(),
+        "n_target": target.n_input_vertices(),
+        "quality": result.quality,
+        "components": result.components,
         "target_from_source": result.target_from_source,
         "confidence": result.confidence.iter().map(|&c| c as f32).collect::<Vec<f32>>(),
         "timings_ms": timings,
@@ -165,8 +167,8 @@ pub fn export_colors(
     result: &MatchResult,
 ) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let src = source_colours(&source.mesh);
-    let n_t = target.n_vertices();
+    let src = source_colours(source.input_mesh());
+    let n_t = target.n_input_vertices();
     let mut sum = vec![[0.0; 3]; n_t];
     let mut count = vec![0usize; n_t];
     for (i, &j) in result.target_from_source.iter().enumerate() {
@@ -179,7 +181,9 @@ pub fn export_colors(
     // orthogonal fmap).
     let c = &result.fmap_source_from_target;
     let (ks, kt) = (c.nrows(), c.ncols());
-    let f_s = Mat::<f64>::from_fn(source.n_vertices(), 3, |r, a| src[r][a]);
+    let f_s = Mat::<f64>::from_fn(source.n_vertices(), 3, |r, a| {
+        src[source.input_from_main(r)][a]
+    });
     let coef_s = source.basis.evecs_t_mass.as_ref().subrows(0, ks) * f_s.as_ref();
     let coef_t = c.transpose() * coef_s.as_ref();
     let f_t = target.basis.evecs.as_ref().subcols(0, kt) * coef_t.as_ref();
@@ -187,21 +191,24 @@ pub fn export_colors(
         .map(|j| {
             if count[j] > 0 {
                 to_u8(sum[j].map(|s| s / count[j] as f64))
+            } else if let Some(m) = target.main_from_input(j) {
+                to_u8([f_t[(m, 0)], f_t[(m, 1)], f_t[(m, 2)]])
             } else {
-                to_u8([f_t[(j, 0)], f_t[(j, 1)], f_t[(j, 2)]])
+                // Off the target's main part and matched by no carried vertex.
+                [128; 3]
             }
         })
         .collect();
     let src_u8: Vec<[u8; 3]> = src.into_iter().map(to_u8).collect();
     let write = |name: &str, shape: &PreparedShape, colours: &[[u8; 3]]| -> anyhow::Result<()> {
+        let input = shape.input_mesh();
         let caller = TriMesh::new(
-            shape
-                .mesh
+            input
                 .positions
                 .iter()
                 .map(|&p| shape.normalization.to_caller(p))
                 .collect(),
-            shape.mesh.faces.clone(),
+            input.faces.clone(),
         );
         let bytes = write_ply(&caller, PlyEncoding::BinaryLe, Some(colours))?;
         let path = dir.join(name);

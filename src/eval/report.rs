@@ -272,19 +272,18 @@ pub fn run_evaluation(
         let (src_shape, tgt_shape) = (&prepared[source], &prepared[target]);
 
         let t = Instant::now();
-        let result =
-            matcher
-                .match_shapes(src_shape, tgt_shape, cancel)
-                .map_err(|error| match error {
-                    MatchError::Cancelled => EvalError::Cancelled,
-                    error => EvalError::Match {
-                        source_shape: source.to_string(),
-                        target_shape: target.to_string(),
-                        error,
-                    },
-                })?;
+        let result = crate::assemble::match_inputs(matcher, src_shape, tgt_shape, cancel).map_err(
+            |error| match error {
+                MatchError::Cancelled => EvalError::Cancelled,
+                error => EvalError::Match {
+                    source_shape: source.to_string(),
+                    target_shape: target.to_string(),
+                    error,
+                },
+            },
+        )?;
         work_ms += t.elapsed().as_secs_f64() * 1e3;
-        let n_src = src_shape.n_vertices();
+        let n_src = src_shape.n_input_vertices();
         if result.target_from_source.len() != n_src {
             return Err(EvalError::InvalidInput(format!(
                 "{source} -> {target}: the map has {} entries, the source has {n_src} vertices",

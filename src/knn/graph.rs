@@ -31,7 +31,8 @@ impl<'a> VertexGraph<'a> {
         self.pattern.ncols()
     }
 
-    fn neighbors(&self, v: usize) -> impl Iterator<Item = usize> + '_ {
+    /// The neighbours of `v` (not `v` itself).
+    pub fn neighbors(&self, v: usize) -> impl Iterator<Item = usize> + '_ {
         self.pattern
             .row_idx_of_col_raw(v)
             .iter()

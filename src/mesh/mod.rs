@@ -4,6 +4,7 @@
 //! Vertex order is identity: every reader keeps the file's vertex order and count, because
 //! correspondences are indices into the caller's own vertex list.
 
+pub mod components;
 pub mod decimate;
 mod error;
 pub mod flip;
@@ -15,6 +16,7 @@ pub mod off;
 pub mod ply;
 pub mod relax;
 pub mod stl;
+mod union_find;
 pub mod validate;
 mod vec3;
 pub mod write;
@@ -22,7 +24,7 @@ pub mod write;
 pub use error::MeshError;
 pub use format::{MeshFormat, ReadLimits, detect_format, read_mesh, read_mesh_file};
 pub use normalize::{Normalization, normalize, try_normalize};
-pub use validate::{MeshReport, validate};
+pub use validate::{MeshReport, validate, validate_components};
 pub use write::{PlyEncoding, write_mesh};
 
 /// A triangle mesh: f64 positions and 0-based u32 triangles.

@@ -1,5 +1,7 @@
 //! Mesh validation: hard errors for unusable input, degenerate faces dropped, and a topology
 //! report. Vertices are never removed or reordered (their indices are the caller's identity).
+use super::components::{Components, LISTED_COMPONENTS, components};
+use super::union_find::UnionFind;
 use super::{MeshError, MeshFormat, ReadInfo, TriMesh};
 
 /// How many unreferenced vertex indices the report lists.
@@ -34,8 +36,17 @@ pub struct MeshReport {
     pub non_manifold_edges: usize,
     /// Vertices whose incident faces form more than one edge-connected fan (e.g. a bow-tie).
     pub non_manifold_vertices: usize,
-    /// Connected components over faces (unreferenced vertices are not counted here).
+    /// Connected components over faces (unreferenced vertices are not counted here), after
+    /// welding bitwise-equal vertices ([`super::components`]).
     pub connected_components: usize,
+    /// The largest components (at most [`super::components::LISTED_COMPONENTS`]), by decreasing
+    /// area; the first is the main part, matched intrinsically.
+    pub components: Vec<super::components::ComponentSummary>,
+    /// Components beyond those listed.
+    pub components_not_listed: usize,
+    /// Vertices at the bitwise-same position as an earlier vertex, welded to it for matching
+    /// (they keep their own index in every result).
+    pub vertices_welded: usize,
     /// Faces with the same vertex set as an earlier face (kept).
     pub duplicate_faces: usize,
     /// No boundary, no non-manifold edge or vertex.
@@ -60,14 +71,22 @@ pub(crate) fn triangle_area(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> f64 {
     0.5 * (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt()
 }
 
-/// Validates a mesh read by a reader and reports its topology.
+/// Validates a mesh read by a reader and reports its topology; see [`validate_components`].
+pub fn validate(mesh: TriMesh, info: &ReadInfo) -> Result<(TriMesh, MeshReport), MeshError> {
+    validate_components(mesh, info).map(|(m, r, _)| (m, r))
+}
+
+/// Validates a mesh read by a reader, reports its topology, and returns its components.
 ///
 /// Errors: [`MeshError::Empty`] (no vertices), [`MeshError::NonFinite`] (first vertex with a NaN
 /// or infinite coordinate), [`MeshError::IndexOutOfRange`] (first bad face), and
 /// [`MeshError::NoFaces`] when no face survives. Degenerate faces (repeated index, or area
 /// `<= DEGENERATE_AREA_REL * bbox_diagonal^2`) are dropped; all other faces keep their order, and
-/// positions are returned untouched. Runs in O(F log F).
-pub fn validate(mesh: TriMesh, info: &ReadInfo) -> Result<(TriMesh, MeshReport), MeshError> {
+/// positions are returned untouched. Runs in O(F log F + n log n).
+pub fn validate_components(
+    mesh: TriMesh,
+    info: &ReadInfo,
+) -> Result<(TriMesh, MeshReport, Components), MeshError> {
     let TriMesh { positions, faces } = mesh;
     let n = positions.len();
     if n == 0 {
@@ -123,9 +142,12 @@ pub fn validate(mesh: TriMesh, info: &ReadInfo) -> Result<(TriMesh, MeshReport),
         });
     }
     let topo = topology(n, &faces);
+    let mesh = TriMesh::new(positions, faces);
+    let components = components(&mesh);
+    let listed = components.summaries.len().min(LISTED_COMPONENTS);
     let report = MeshReport {
         n_vertices: n,
-        n_faces: faces.len(),
+        n_faces: mesh.n_faces(),
         format: info.format,
         degenerate_faces_dropped: dropped,
         polygons_triangulated: info.polygons_triangulated,
@@ -136,7 +158,10 @@ pub fn validate(mesh: TriMesh, info: &ReadInfo) -> Result<(TriMesh, MeshReport),
         boundary_loops: topo.boundary_loops,
         non_manifold_edges: topo.non_manifold_edges,
         non_manifold_vertices: topo.non_manifold_vertices,
-        connected_components: topo.components,
+        connected_components: components.summaries.len(),
+        components: components.summaries[..listed].to_vec(),
+        components_not_listed: components.summaries.len() - listed,
+        vertices_welded: components.welded,
         duplicate_faces: topo.duplicate_faces,
         is_closed_manifold: topo.boundary_edges == 0
             && topo.non_manifold_edges == 0
@@ -145,7 +170,7 @@ pub fn validate(mesh: TriMesh, info: &ReadInfo) -> Result<(TriMesh, MeshReport),
         bbox_min,
         bbox_max,
     };
-    Ok((TriMesh::new(positions, faces), report))
+    Ok((mesh, report, components))
 }
 
 struct Topology {
@@ -155,59 +180,12 @@ struct Topology {
     boundary_loops: usize,
     non_manifold_edges: usize,
     non_manifold_vertices: usize,
-    components: usize,
     duplicate_faces: usize,
-}
-
-/// Disjoint sets with path halving and union by size.
-struct UnionFind {
-    parent: Vec<u32>,
-    size: Vec<u32>,
-}
-
-impl UnionFind {
-    fn new(n: usize) -> Self {
-        Self {
-            parent: (0..n as u32).collect(),
-            size: vec![1; n],
-        }
-    }
-
-    fn find(&mut self, mut x: u32) -> u32 {
-        loop {
-            let p = self.parent.get(x as usize).copied().unwrap_or(x);
-            if p == x {
-                return x;
-            }
-            let gp = self.parent.get(p as usize).copied().unwrap_or(p);
-            if let Some(slot) = self.parent.get_mut(x as usize) {
-                *slot = gp;
-            }
-            x = gp;
-        }
-    }
-
-    fn union(&mut self, a: u32, b: u32) {
-        let (ra, rb) = (self.find(a), self.find(b));
-        if ra == rb {
-            return;
-        }
-        let sa = self.size.get(ra as usize).copied().unwrap_or(1);
-        let sb = self.size.get(rb as usize).copied().unwrap_or(1);
-        let (big, small) = if sa >= sb { (ra, rb) } else { (rb, ra) };
-        if let Some(p) = self.parent.get_mut(small as usize) {
-            *p = big;
-        }
-        if let Some(s) = self.size.get_mut(big as usize) {
-            *s = sa + sb;
-        }
-    }
 }
 
 /// Topology of a mesh whose indices are all `< n` (checked by the caller).
 fn topology(n: usize, faces: &[[u32; 3]]) -> Topology {
     let mut referenced = vec![false; n];
-    let mut vertex_sets = UnionFind::new(n);
     // (low, high, corner of `low` = 3 f + k, corner of `high`), one per face edge.
     let mut edges: Vec<(u32, u32, u32, u32)> = Vec::with_capacity(faces.len() * 3);
     for (f, tri) in faces.iter().enumerate() {
@@ -217,7 +195,6 @@ fn topology(n: usize, faces: &[[u32; 3]]) -> Topology {
             if let Some(r) = referenced.get_mut(a as usize) {
                 *r = true;
             }
-            vertex_sets.union(a, b);
             edges.push(if a < b {
                 (a, b, ca, cb)
             } else {
@@ -266,14 +243,11 @@ fn topology(n: usize, faces: &[[u32; 3]]) -> Topology {
         .filter(|g| g.len() > 1)
         .count();
 
-    let mut roots: Vec<u32> = Vec::new();
     let mut loop_roots: Vec<u32> = Vec::new();
     let mut unreferenced_examples = Vec::new();
     let mut unreferenced = 0;
     for v in 0..n {
-        if referenced.get(v).copied().unwrap_or(false) {
-            roots.push(vertex_sets.find(v as u32));
-        } else {
+        if !referenced.get(v).copied().unwrap_or(false) {
             unreferenced += 1;
             if unreferenced_examples.len() < EXAMPLES {
                 unreferenced_examples.push(v);
@@ -283,10 +257,8 @@ fn topology(n: usize, faces: &[[u32; 3]]) -> Topology {
             loop_roots.push(boundary_sets.find(v as u32));
         }
     }
-    for r in [&mut roots, &mut loop_roots] {
-        r.sort_unstable();
-        r.dedup();
-    }
+    loop_roots.sort_unstable();
+    loop_roots.dedup();
     let mut sorted: Vec<[u32; 3]> = faces
         .iter()
         .map(|f| {
@@ -304,7 +276,6 @@ fn topology(n: usize, faces: &[[u32; 3]]) -> Topology {
         boundary_loops: loop_roots.len(),
         non_manifold_edges,
         non_manifold_vertices,
-        components: roots.len(),
         duplicate_faces,
     }
 }

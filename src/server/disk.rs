@@ -143,7 +143,8 @@ fn decode(
     }
     let shape = evecs.shape().to_vec();
     let (n, k) = match shape[..] {
-        [n, k] if n == mesh.mesh.n_vertices() && k == evals.shape()[0] => (n, k),
+        // Rows are checked against the (main part's) mass when the shape is rebuilt.
+        [n, k] if k == evals.shape()[0] => (n, k),
         _ => return Err("shape does not fit the mesh".into()),
     };
     let ev = f64s(&evecs);

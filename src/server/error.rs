@@ -228,6 +228,11 @@ impl From<PrepareError> for AppError {
         match e {
             PrepareError::Mesh(m) => m.into(),
             PrepareError::Spectral(s) => s.into(),
+            e @ PrepareError::MainPartTooSmall { .. } => Self::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "invalid_mesh",
+                e.to_string(),
+            ),
         }
     }
 }

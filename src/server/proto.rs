@@ -64,6 +64,15 @@ pub fn to_message(r: &MatchResponse) -> pb::MatchResponse {
         target_report_json: serde_json::to_string(&r.target_report).unwrap_or_default(),
         cache_source: r.cache.source.to_string(),
         cache_target: r.cache.target.to_string(),
+        quality: r.quality.map_or(0.0, |q| q.score),
+        quality_mean_confidence: r.quality.map_or(0.0, |q| q.mean_confidence),
+        quality_coverage: r.quality.map_or(0.0, |q| q.coverage),
+        quality_orthogonality_residual: r.quality.map_or(0.0, |q| q.orthogonality_residual),
+        components_json: r
+            .components
+            .as_ref()
+            .and_then(|c| serde_json::to_string(c).ok())
+            .unwrap_or_default(),
     }
 }
 

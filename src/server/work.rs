@@ -59,6 +59,14 @@ pub struct MatchResponse {
     pub k: usize,
     pub n_source: usize,
     pub n_target: usize,
+    /// The pair-level verdict: `score` in `[0, 1]` (reject matches below a threshold of your
+    /// choice) and the signals it is made of.
+    #[schema(required = true)]
+    pub quality: Option<crate::quality::PairQuality>,
+    /// What was done with each side's connected components: main parts matched intrinsically,
+    /// other source components carried into place (see `source_report.components`).
+    #[schema(required = true)]
+    pub components: Option<crate::assemble::ComponentsMatched>,
     pub source_report: MeshReport,
     pub target_report: MeshReport,
     /// Where each prepared shape came from: `memory`, `disk` or `computed`.
@@ -173,8 +181,8 @@ pub fn run_match(
     let (tgt, tgt_from) = shape_of(state, &work.target, &params, cancel)?;
     timings.add("prepare_target", t.elapsed().as_secs_f64() * 1e3);
     stage("match", 2.0 / 3.0);
-    let result = state.matcher.match_shapes(&src, &tgt, cancel)?;
-    check_result(&result, src.n_vertices(), tgt.n_vertices())?;
+    let result = crate::assemble::match_inputs(state.matcher.as_ref(), &src, &tgt, cancel)?;
+    check_result(&result, src.n_input_vertices(), tgt.n_input_vertices())?;
     for (name, ms) in &result.timings.0 {
         metrics::histogram!("pdcmatch_stage_duration_seconds", "stage" => name.clone())
             .record(ms / 1e3);
@@ -210,8 +218,10 @@ pub fn run_match(
         method: result.method,
         model: result.model,
         k: work.k,
-        n_source: src.n_vertices(),
-        n_target: tgt.n_vertices(),
+        n_source: src.n_input_vertices(),
+        n_target: tgt.n_input_vertices(),
+        quality: result.quality,
+        components: result.components,
         source_report: src.report.clone(),
         target_report: tgt.report.clone(),
         cache: CacheReport {

@@ -76,6 +76,17 @@ pub fn prepare_cached(
         what: path.display().to_string(),
         message: e.to_string(),
     })?;
+    if shape.parts.is_some() {
+        // Training losses index the prepared vertices; a split input would misalign its truth.
+        return Err(TrainError::Data {
+            what: path.display().to_string(),
+            message: format!(
+                "the mesh has {} connected components (or vertices to weld); training needs \
+                 one-surface meshes: keep the largest component before training on it",
+                shape.report.connected_components
+            ),
+        });
+    }
     if let Some(c) = cache {
         c.store(&key, &shape);
     }

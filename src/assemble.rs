@@ -1,0 +1,390 @@
+//! Matching whole inputs: the method matches the main parts, every other source component is
+//! carried into place, and the result indexes the caller's vertices and carries its verdict.
+//!
+//! Every front end (CLI, evaluation, service) calls [`match_inputs`], never
+//! [`Matcher::match_shapes`] directly.
+//!
+//! **Carrying an island** (a source component other than the main part: an eyeball, a hat, a
+//! stray triangle). Each of its vertices is anchored to the nearest source main-part vertex in
+//! space; the anchors (grown along the main part's edges to at least [`MIN_ANCHORS`]) and where
+//! the match sends them (the PDC deformation of the source, `deformed_source`, or the matched
+//! target vertices when a method has none) give one weighted rigid motion (Kabsch, weights = the
+//! anchors' confidences). The island moves with it and each of its vertices takes the nearest
+//! target vertex of any component. Main-part vertices only ever match the target's main part,
+//! so small target islands cannot capture them.
+//!
+//! **Confidence of a carried vertex** = (mean confidence of its island's anchors) x
+//! `exp(-d^2 / (2 sigma^2))`, with `d` the distance from the carried position to the matched
+//! target vertex and `sigma` twice the target's mean edge length: a carried vertex is never
+//! more trusted than the surface it hangs on, and less the farther it lands from any target
+//! surface. A vertex that no face uses gets its nearest main vertex's match and confidence 0.
+//!
+//! Cost beyond the method: one kd-tree over the source main part and one over the target input
+//! (`O(n log n)`), queries for the non-main vertices only, `O(n)` bookkeeping.
+
+use faer::{Mat, Par};
+
+use crate::cancel::CancelFlag;
+use crate::knn::VertexGraph;
+use crate::knn::nearest_neighbors_spatial;
+use crate::mesh::TriMesh;
+use crate::mesh::components::UNREFERENCED;
+use crate::pipeline::{MatchError, MatchResult, Matcher};
+use crate::prepare::PreparedShape;
+use crate::quality::{QualityWeights, pair_quality};
+
+/// Fewest anchors of one island's rigid motion (3 would determine it; more average out noise).
+pub const MIN_ANCHORS: usize = 16;
+
+/// What was done with each side's components (vertex counts of the caller's input).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, utoipa::ToSchema)]
+pub struct ComponentsMatched {
+    /// Source vertices on its main part, matched intrinsically by the method.
+    pub source_main_vertices: usize,
+    /// Source vertices of other components, carried into place and matched in space.
+    pub source_carried_vertices: usize,
+    /// Source vertices of other components (islands) carried.
+    pub source_carried_components: usize,
+    /// Source vertices that no face uses (confidence 0).
+    pub source_unreferenced_vertices: usize,
+    /// Target vertices on its main part (the only ones main-part matches can land on).
+    pub target_main_vertices: usize,
+    /// Target vertices off its main part (reachable by carried vertices only).
+    pub target_other_vertices: usize,
+}
+
+/// Matches `source` to `target` with `matcher` and returns a result over the caller's input
+/// vertices (`[source.n_input_vertices()]`, values `< target.n_input_vertices()`), with the
+/// pair-level quality and the components report filled in.
+pub fn match_inputs(
+    matcher: &dyn Matcher,
+    source: &PreparedShape,
+    target: &PreparedShape,
+    cancel: &CancelFlag,
+) -> Result<MatchResult, MatchError> {
+    let mut result = matcher.match_shapes(source, target, cancel)?;
+    let quality = pair_quality(
+        source,
+        target,
+        &result.target_from_source,
+        &result.confidence,
+        result.fmap_source_from_target.as_ref(),
+        &QualityWeights::default(),
+    );
+    let mut report = ComponentsMatched {
+        source_main_vertices: source.n_vertices(),
+        target_main_vertices: target.n_vertices(),
+        ..Default::default()
+    };
+    if source.parts.is_some() || target.parts.is_some() {
+        let mut timings = std::mem::take(&mut result.timings);
+        let expanded = timings.time("components", || expand(source, target, &result));
+        result.timings = timings;
+        let (map, confidence, deformed, counts) = expanded?;
+        result.target_from_source = map;
+        result.confidence = confidence;
+        result.deformed_source = deformed;
+        report = counts;
+    }
+    result.quality = Some(quality);
+    result.components = Some(report);
+    Ok(result)
+}
+
+type Expanded = (Vec<u32>, Vec<f64>, Option<Vec<[f64; 3]>>, ComponentsMatched);
+
+/// The main-part result `main` over the caller's input vertices of both sides.
+fn expand(
+    source: &PreparedShape,
+    target: &PreparedShape,
+    main: &MatchResult,
+) -> Result<Expanded, MatchError> {
+    let n_in = source.n_input_vertices();
+    let n_main = source.n_vertices();
+    let bad = |what: &str| MatchError::Numerical {
+        stage: "components",
+        message: format!("the method's result does not fit the main part: {what}"),
+    };
+    if main.target_from_source.len() != n_main || main.confidence.len() != n_main {
+        return Err(bad("length"));
+    }
+    // Where the match sends each source main vertex, in the target's normalized frame.
+    let sent: Vec<[f64; 3]> = match &main.deformed_source {
+        Some(d) if d.len() == n_main => d.clone(),
+        _ => main
+            .target_from_source
+            .iter()
+            .map(|&j| {
+                target
+                    .mesh
+                    .positions
+                    .get(j as usize)
+                    .copied()
+                    .unwrap_or_default()
+            })
+            .collect(),
+    };
+    let mut map = vec![0u32; n_in];
+    let mut confidence = vec![0.0; n_in];
+    let mut deformed = vec![[0.0; 3]; n_in];
+    let mut off_main = Vec::new();
+    for i in 0..n_in {
+        match source.main_from_input(i) {
+            Some(m) => {
+                let j = *main.target_from_source.get(m).ok_or_else(|| bad("index"))? as usize;
+                map[i] = target.input_from_main(j) as u32;
+                confidence[i] = main.confidence[m];
+                deformed[i] = sent[m];
+            }
+            None => off_main.push(i),
+        }
+    }
+    let component_of = |i: usize| {
+        source
+            .parts
+            .as_ref()
+            .and_then(|p| p.component_of.get(i).copied())
+            .unwrap_or(UNREFERENCED)
+    };
+    let mut counts = ComponentsMatched {
+        source_main_vertices: n_in - off_main.len(),
+        target_main_vertices: target.n_vertices(),
+        target_other_vertices: target.n_input_vertices() - target.n_vertices(),
+        ..Default::default()
+    };
+    if !off_main.is_empty() {
+        let input = source.input_mesh();
+        let anchor = nearest(&source.mesh.positions, &off_main, input)?;
+        // Islands: off-main vertices grouped by component, in component order.
+        let mut islands: std::collections::BTreeMap<u32, Vec<(usize, usize)>> =
+            std::collections::BTreeMap::new();
+        for (q, &i) in off_main.iter().enumerate() {
+            islands
+                .entry(component_of(i))
+                .or_default()
+                .push((i, anchor[q] as usize));
+        }
+        let target_input = target.input_mesh();
+        let sigma = 2.0 * mean_edge_length(target_input).max(f64::MIN_POSITIVE);
+        let graph = VertexGraph::new(source.laplacian.symbolic());
+        let mut carried: Vec<(usize, [f64; 3], f64)> = Vec::with_capacity(off_main.len());
+        for (&component, members) in &islands {
+            if component == UNREFERENCED {
+                counts.source_unreferenced_vertices += members.len();
+                for &(i, a) in members {
+                    map[i] = target.input_from_main(main.target_from_source[a] as usize) as u32;
+                    deformed[i] = sent[a];
+                }
+                continue;
+            }
+            counts.source_carried_components += 1;
+            counts.source_carried_vertices += members.len();
+            let anchors = grow_anchors(&graph, members.iter().map(|&(_, a)| a));
+            let pairs: Vec<([f64; 3], [f64; 3], f64)> = anchors
+                .iter()
+                .map(|&a| (source.mesh.positions[a], sent[a], main.confidence[a]))
+                .collect();
+            let motion = RigidMotion::fit(&pairs);
+            let trust = pairs.iter().map(|p| p.2).sum::<f64>() / pairs.len().max(1) as f64;
+            for &(i, _) in members {
+                carried.push((i, motion.apply(input.positions[i]), trust));
+            }
+        }
+        let queries: Vec<usize> = (0..carried.len()).collect();
+        let positions: Vec<[f64; 3]> = carried.iter().map(|c| c.1).collect();
+        let to = nearest(
+            &target_input.positions,
+            &queries,
+            &TriMesh::new(positions, vec![]),
+        )?;
+        for (&(i, p, trust), &j) in carried.iter().zip(&to) {
+            let q = target_input.positions[j as usize];
+            let d2 = (0..3).map(|a| (p[a] - q[a]).powi(2)).sum::<f64>();
+            map[i] = j;
+            deformed[i] = p;
+            confidence[i] = (trust * (-d2 / (2.0 * sigma * sigma)).exp()).clamp(0.0, 1.0);
+        }
+    }
+    let deformed = main.deformed_source.is_some().then_some(deformed);
+    Ok((map, confidence, deformed, counts))
+}
+
+/// For each `queries[q]` (an index into `from.positions`), the nearest of `points`.
+fn nearest(points: &[[f64; 3]], queries: &[usize], from: &TriMesh) -> Result<Vec<u32>, MatchError> {
+    let p = Mat::<f64>::from_fn(points.len(), 3, |r, c| points[r][c]);
+    let q = Mat::<f64>::from_fn(queries.len(), 3, |r, c| from.positions[queries[r]][c]);
+    nearest_neighbors_spatial(q.as_ref(), p.as_ref(), None, Par::Seq).map_err(|e| {
+        MatchError::Numerical {
+            stage: "components",
+            message: e.to_string(),
+        }
+    })
+}
+
+/// The distinct `seeds`, grown breadth-first along `graph` until there are [`MIN_ANCHORS`] (or
+/// the seeds' component is exhausted). Sorted, deterministic.
+fn grow_anchors(graph: &VertexGraph<'_>, seeds: impl Iterator<Item = usize>) -> Vec<usize> {
+    let mut set: Vec<usize> = seeds.collect();
+    set.sort_unstable();
+    set.dedup();
+    let mut seen: std::collections::HashSet<usize> = set.iter().copied().collect();
+    let mut frontier = set.clone();
+    while set.len() < MIN_ANCHORS && !frontier.is_empty() {
+        let mut next = Vec::new();
+        for &v in &frontier {
+            for u in graph.neighbors(v) {
+                if seen.insert(u) {
+                    next.push(u);
+                }
+            }
+        }
+        next.sort_unstable();
+        set.extend(&next);
+        frontier = next;
+    }
+    set.sort_unstable();
+    set
+}
+
+/// Mean length of the faces' edges (each interior edge counted twice); 0 without faces.
+fn mean_edge_length(mesh: &TriMesh) -> f64 {
+    let (mut sum, mut count) = (0.0, 0usize);
+    for f in &mesh.faces {
+        for k in 0..3 {
+            let (a, b) = (f[k] as usize, f[(k + 1) % 3] as usize);
+            if let (Some(p), Some(q)) = (mesh.positions.get(a), mesh.positions.get(b)) {
+                sum += (0..3).map(|c| (p[c] - q[c]).powi(2)).sum::<f64>().sqrt();
+                count += 1;
+            }
+        }
+    }
+    if count > 0 { sum / count as f64 } else { 0.0 }
+}
+
+/// `x -> R x + t`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RigidMotion {
+    pub rotation: [[f64; 3]; 3],
+    pub translation: [f64; 3],
+}
+
+impl RigidMotion {
+    pub const IDENTITY: Self = Self {
+        rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        translation: [0.0; 3],
+    };
+
+    pub fn apply(&self, x: [f64; 3]) -> [f64; 3] {
+        let r = &self.rotation;
+        [0, 1, 2].map(|i| r[i][0] * x[0] + r[i][1] * x[1] + r[i][2] * x[2] + self.translation[i])
+    }
+
+    /// The weighted least-squares rigid motion taking each `p` to its `q` (Kabsch: `H =
+    /// sum w (p - p0)(q - q0)^T = U S V^T`, `R = V diag(1, 1, det(V U^T)) U^T`, `t = q0 - R p0`).
+    /// Weights are floored at 1e-6 so that all-zero confidences still give the unweighted fit;
+    /// a translation only when the SVD fails or there are fewer than three pairs.
+    pub fn fit(pairs: &[([f64; 3], [f64; 3], f64)]) -> Self {
+        let w = |c: f64| if c.is_finite() { c.max(1e-6) } else { 1e-6 };
+        let total: f64 = pairs.iter().map(|p| w(p.2)).sum();
+        if pairs.is_empty() || total <= 0.0 {
+            return Self::IDENTITY;
+        }
+        let mean = |f: &dyn Fn(&([f64; 3], [f64; 3], f64)) -> [f64; 3]| {
+            let mut m = [0.0; 3];
+            for p in pairs {
+                let v = f(p);
+                for a in 0..3 {
+                    m[a] += w(p.2) * v[a] / total;
+                }
+            }
+            m
+        };
+        let (p0, q0) = (mean(&|p| p.0), mean(&|p| p.1));
+        let translation_only = Self {
+            rotation: Self::IDENTITY.rotation,
+            translation: [0, 1, 2].map(|a| q0[a] - p0[a]),
+        };
+        if pairs.len() < 3 {
+            return translation_only;
+        }
+        let mut h = Mat::<f64>::zeros(3, 3);
+        for (p, q, c) in pairs {
+            for i in 0..3 {
+                for j in 0..3 {
+                    h[(i, j)] += w(*c) * (p[i] - p0[i]) * (q[j] - q0[j]);
+                }
+            }
+        }
+        let Ok(svd) = h.svd() else {
+            return translation_only;
+        };
+        let (u, v) = (svd.U(), svd.V());
+        let vut = v * u.transpose();
+        let det = vut[(0, 0)] * (vut[(1, 1)] * vut[(2, 2)] - vut[(1, 2)] * vut[(2, 1)])
+            - vut[(0, 1)] * (vut[(1, 0)] * vut[(2, 2)] - vut[(1, 2)] * vut[(2, 0)])
+            + vut[(0, 2)] * (vut[(1, 0)] * vut[(2, 1)] - vut[(1, 1)] * vut[(2, 0)]);
+        let d = [1.0, 1.0, if det < 0.0 { -1.0 } else { 1.0 }];
+        let mut rotation = [[0.0; 3]; 3];
+        for (i, row) in rotation.iter_mut().enumerate() {
+            for (j, r) in row.iter_mut().enumerate() {
+                *r = (0..3).map(|k| v[(i, k)] * d[k] * u[(j, k)]).sum();
+            }
+        }
+        if !rotation.iter().flatten().all(|r| r.is_finite()) {
+            return translation_only;
+        }
+        let rp0 = Self {
+            rotation,
+            translation: [0.0; 3],
+        }
+        .apply(p0);
+        Self {
+            rotation,
+            translation: [0, 1, 2].map(|a| q0[a] - rp0[a]),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kabsch_recovers_a_rigid_motion() {
+        let (s, c) = (0.6f64.sin(), 0.6f64.cos());
+        let truth = RigidMotion {
+            rotation: [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]],
+            translation: [0.3, -1.0, 2.0],
+        };
+        let pts = [
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.2],
+            [0.0, 1.0, -0.1],
+            [0.3, 0.2, 1.0],
+            [-0.5, 0.4, 0.3],
+        ];
+        let pairs: Vec<_> = pts.iter().map(|&p| (p, truth.apply(p), 0.7)).collect();
+        let fit = RigidMotion::fit(&pairs);
+        for p in pts {
+            let (a, b) = (fit.apply(p), truth.apply(p));
+            assert!((0..3).all(|k| (a[k] - b[k]).abs() < 1e-10), "{a:?} {b:?}");
+        }
+        // A reflection is never returned: mirrored targets give a proper rotation.
+        let mirrored: Vec<_> = pts.iter().map(|&p| (p, [-p[0], p[1], p[2]], 1.0)).collect();
+        let r = RigidMotion::fit(&mirrored).rotation;
+        let det = r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
+            - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+            + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]);
+        assert!((det - 1.0).abs() < 1e-9, "{det}");
+    }
+
+    #[test]
+    fn degenerate_fits_do_not_produce_nan() {
+        assert_eq!(RigidMotion::fit(&[]), RigidMotion::IDENTITY);
+        let one = RigidMotion::fit(&[([1.0, 2.0, 3.0], [2.0, 2.0, 3.0], 0.0)]);
+        assert_eq!(one.apply([0.0; 3]), [1.0, 0.0, 0.0]);
+        let same = [([1.0, 1.0, 1.0], [0.0, 0.0, 0.0], 1.0); 5];
+        let fit = RigidMotion::fit(&same);
+        assert!(fit.apply([1.0, 1.0, 1.0]).iter().all(|c| c.abs() < 1e-12));
+    }
+}
