@@ -71,8 +71,10 @@ pub fn match_inputs(
         result.fmap_source_from_target.as_ref(),
         &QualityWeights::default(),
     );
+    let unreferenced = source.report.unreferenced_vertices.min(source.n_vertices());
     let mut report = ComponentsMatched {
-        source_main_vertices: source.n_vertices(),
+        source_main_vertices: source.n_vertices() - unreferenced,
+        source_unreferenced_vertices: unreferenced,
         target_main_vertices: target.n_vertices(),
         ..Default::default()
     };

@@ -7,9 +7,10 @@
 //! one part intrinsically, the **main part** (the component with the largest area), and places
 //! the others in space afterwards ([`crate::assemble`]).
 //!
-//! Before components are counted, vertices with bitwise-equal positions are **welded** (an
-//! unwelded export is one surface, not a triangle soup). Welding is exact, never by distance: two
-//! vertices that merely lie close (a hand touching a thigh) stay apart.
+//! Vertices with bitwise-equal positions are **welded** when that joins components (an unwelded
+//! export is one surface, not a triangle soup); a duplicate vertex inside one connected surface
+//! (a seam) is left as the caller made it. Welding is exact, never by distance: two vertices that
+//! merely lie close (a hand touching a thigh) stay apart.
 //!
 //! Cost: `O(n log n + F)` time (one sort of the positions, one union-find pass), `O(n + F)`
 //! memory.
@@ -58,13 +59,32 @@ impl Components {
     }
 }
 
-/// Welds bitwise-equal vertices and splits the faces into connected components.
+/// Splits the faces into connected components, welding bitwise-equal vertices first when that
+/// joins components (an unwelded export), and not otherwise (a seam inside one surface is kept
+/// as the caller made it, so a one-surface mesh is prepared exactly as given).
 ///
 /// Precondition: `mesh` is validated (indices in range, no degenerate face). Deterministic: ties
 /// in area are broken by the smallest vertex index of the component.
 pub fn components(mesh: &TriMesh) -> Components {
     let n = mesh.n_vertices();
+    let identity: Vec<u32> = (0..n as u32).collect();
+    let raw = split(mesh, &identity);
     let weld_to = weld(&mesh.positions);
+    if weld_to == identity {
+        return raw;
+    }
+    let welded = split(mesh, &weld_to);
+    if welded.summaries.len() < raw.summaries.len() {
+        welded
+    } else {
+        raw
+    }
+}
+
+/// The components of `mesh` with every vertex `v` replaced by `weld_to[v]`.
+fn split(mesh: &TriMesh, weld_to: &[u32]) -> Components {
+    let n = mesh.n_vertices();
+    let weld_to = weld_to.to_vec();
     let welded = weld_to
         .iter()
         .enumerate()
@@ -300,6 +320,20 @@ mod tests {
         for (v, &m) in main.main_from_input.iter().enumerate() {
             assert_eq!(main.mesh.positions[m as usize], soup.positions[v]);
         }
+    }
+
+    #[test]
+    fn a_seam_inside_one_surface_is_not_welded() {
+        let mut s = icosphere(2, 1.0);
+        let twin = s.positions.len() as u32;
+        s.positions.push(s.positions[0]);
+        let f = s.faces.iter().position(|f| f.contains(&0)).unwrap();
+        for i in s.faces[f].iter_mut().filter(|i| **i == 0) {
+            *i = twin;
+        }
+        let c = components(&s);
+        assert!(c.is_trivial(), "{:?}", c.summaries);
+        assert_eq!(c.welded, 0);
     }
 
     #[test]
