@@ -1,4 +1,8 @@
 //! `pdcmatch eval --data DIR --set NAME`: the benchmark harness (see `pdcmatch::eval`).
+//!
+//! Landmarks whose match lies on another connected component of the target are scored as the
+//! largest finite geodesic distance from their truth vertex and counted (see
+//! `pdcmatch::eval::landmark_errors`); the `after_help` below says so in `--help`.
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -8,9 +12,10 @@ use clap::{Args, ValueEnum};
 use pdcmatch::CancelFlag;
 use pdcmatch::eval::dataset::{BenchmarkSet, Split};
 use pdcmatch::eval::geodesic_error::DistanceCache;
+use pdcmatch::eval::pairs::PairList;
 use pdcmatch::eval::plot::write_pck_plot;
 use pdcmatch::eval::protocol::Protocol;
-use pdcmatch::eval::report::run_evaluation;
+use pdcmatch::eval::report::run_pair_list;
 use pdcmatch::pipeline::Method;
 use pdcmatch::prepare::PrepareParams;
 
@@ -21,7 +26,17 @@ pub enum SplitArg {
     All,
 }
 
+/// Shown after the options in `pdcmatch eval --help`.
+const AFTER_HELP: &str = "\
+Errors are geodesic distances on the target scaled to unit area (reported x100). A landmark whose \
+matched vertex cannot be reached from its truth vertex on the target's edge graph (the target has \
+several connected components) is scored as the largest finite geodesic distance from that truth \
+vertex, as if the match were as far as possible on the truth's own component; such landmarks \
+count in every mean and are counted in `unreachable_landmarks` (per pair and in total) and in \
+the summary line. No error is ever infinite.";
+
 #[derive(Args)]
+#[command(after_help = AFTER_HELP)]
 pub struct EvalArgs {
     /// Folder holding the sets (e.g. ../shared/data).
     #[arg(long, env = "PDCMATCH_DATA")]
@@ -29,15 +44,23 @@ pub struct EvalArgs {
     /// Set name: a folder under --data with `off/` and `corres/` (FAUST_r, FAUST_a, SCAPE_a, ...).
     #[arg(long)]
     set: String,
+    /// Which split's shapes form the ordered pairs (ignored with --pairs).
     #[arg(long, value_enum, default_value_t = SplitArg::Test)]
     split: SplitArg,
+    /// Evaluate the pairs listed in this file, in file order, instead of every ordered pair of
+    /// --split: one pair a line, `X Y` or `X,Y` (shape names of the set, i.e. mesh file stems
+    /// under off/, any split), blank lines and `#` comments ignored. A line `X Y` is the
+    /// benchmark pair (X, Y): Y is matched onto X and the error is measured on X.
+    #[arg(long, conflicts_with = "split")]
+    pairs: Option<PathBuf>,
     #[arg(long, value_enum, default_value_t = Method::default())]
     method: Method,
     /// Weights (`.safetensors` model files or `pdcmatch train` checkpoints) of the `learned`
     /// method; several, comma-separated, form an ensemble (default: the embedded model).
     #[arg(long, value_delimiter = ',')]
     weights: Vec<PathBuf>,
-    /// Evaluate only the first N pairs of the (X outer, Y inner) ordered pair list.
+    /// Evaluate only the first N pairs: of the (X outer, Y inner) ordered pair list, or of the
+    /// --pairs file.
     #[arg(long)]
     limit: Option<usize>,
     #[command(flatten)]
@@ -146,10 +169,14 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     )?;
     let cache = DistanceCache::new(Some(args.cache_dir.clone()));
     let progress = std::io::stderr().is_terminal();
-    let report = run_evaluation(
+    let pairs = match &args.pairs {
+        Some(path) => PairList::from_file(path, &set)?,
+        None => PairList::split(&set, split),
+    }
+    .limited(args.limit);
+    let report = run_pair_list(
         &set,
-        split,
-        args.limit,
+        &pairs,
         matcher.as_ref(),
         &params,
         &cache,
@@ -185,9 +212,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         write_pck_plot(path, &curves)?;
     }
     println!(
-        "{} {:?}: {} pairs, mean geodesic error x100 {:.3} (non-self {}), AUC {:.4}, confidence AUROC {}, {:.3} s/pair",
+        "{} ({}): {} pairs, mean geodesic error x100 {:.3} (non-self {}), AUC {:.4}, confidence AUROC {}, {} unreachable landmarks of {}, {:.3} s/pair",
         args.set,
-        split,
+        report.pairs_from,
         report.n_pairs,
         report.mean_geodesic_error,
         report
@@ -197,6 +224,8 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         report
             .confidence_auroc
             .map_or("-".into(), |v| format!("{v:.3}")),
+        report.unreachable_landmarks,
+        report.n_landmark_errors,
         report.seconds_per_pair
     );
     Ok(())

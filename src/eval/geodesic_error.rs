@@ -1,4 +1,5 @@
-//! Geodesic distance rows with an on-disk cache, and the per-landmark geodesic error.
+//! Geodesic distance rows with an on-disk cache. The per-landmark error computed from them is in
+//! [`super::landmark_errors`] (re-exported here as [`pair_errors`]).
 //!
 //! Distances are the reference's: Dijkstra on the undirected mesh edge graph of the
 //! **normalized** target mesh with f64 Euclidean edge lengths ([`EdgeGraph`]), stored as f32
@@ -25,6 +26,8 @@ use super::EvalError;
 use crate::cancel::CancelFlag;
 use crate::mesh::TriMesh;
 use crate::spectral::geodesic::EdgeGraph;
+
+pub use super::landmark_errors::pair_errors;
 
 const MAGIC: &[u8; 8] = b"PDCDIST\0";
 /// Bump when the distance definition or the file layout changes.
@@ -440,48 +443,4 @@ fn write_cache(
         return Err(EvalError::io(path, format!("writing distance cache: {e}")));
     }
     Ok(())
-}
-
-/// Per-landmark geodesic error of one pair, `[n_landmarks]`, in the target's normalized units:
-/// `err_l = d_target(corr_target[l], target_from_source[corr_source[l]])` (the reference's
-/// `dist_X[corr_x[l], p2p[corr_y[l]]]` with target = X, source = Y). `target_rows` must hold the
-/// rows of every `corr_target[l]`; `target_from_source` is `[n_source]`.
-pub fn pair_errors(
-    target_rows: &DistanceRows,
-    corr_target: &[u32],
-    corr_source: &[u32],
-    target_from_source: &[u32],
-) -> Result<Vec<f64>, EvalError> {
-    if corr_target.len() != corr_source.len() {
-        return Err(EvalError::InvalidInput(format!(
-            "{} target landmarks but {} source landmarks",
-            corr_target.len(),
-            corr_source.len()
-        )));
-    }
-    let shape = &target_rows.shape;
-    corr_target
-        .iter()
-        .zip(corr_source)
-        .enumerate()
-        .map(|(l, (&t, &s))| {
-            let mapped = *target_from_source.get(s as usize).ok_or_else(|| {
-                EvalError::InvalidInput(format!(
-                    "landmark {l}: source vertex {s} out of range for a map of {} vertices",
-                    target_from_source.len()
-                ))
-            })?;
-            let row = target_rows.row(t).ok_or_else(|| {
-                EvalError::InvalidInput(format!(
-                    "{shape}: no distance row for landmark {l} (vertex {t})"
-                ))
-            })?;
-            row.get(mapped as usize).map(|&d| f64::from(d)).ok_or_else(|| {
-                EvalError::InvalidInput(format!(
-                    "landmark {l}: mapped vertex {mapped} out of range for {shape} ({} vertices)",
-                    row.len()
-                ))
-            })
-        })
-        .collect()
 }

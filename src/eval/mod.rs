@@ -18,6 +18,19 @@
 //! `mean_geodesic_error*` fields are multiplied by 100 (the papers' unit), PCK thresholds are
 //! not.
 //!
+//! # Unreachable landmarks
+//! When the target has several connected components, the matched vertex can be unreachable
+//! from the truth vertex on the edge graph (`d_X` infinite). Such a landmark is scored as the
+//! **largest finite geodesic distance from its truth vertex** (as if the match were as far as
+//! possible on the truth vertex's own component), in the same unit-area units as every other
+//! error, and counted: [`report::PairReport::unreachable_landmarks`] per pair,
+//! [`report::EvalReport::unreachable_landmarks`] in total (details in [`landmark_errors`]). No
+//! error, mean, PCK or AUC is ever infinite.
+//!
+//! # Which pairs
+//! All ordered pairs of a split (below), or the pairs of a pair file in file order
+//! ([`pairs`]); either may be cut to the first `limit`. The report's `pairs_from` says which.
+//!
 //! # Parity with the reference
 //! Pair order, split membership, PCK thresholds `linspace(0, 0.20, 40)`, `AUC =
 //! trapz(pck, linspace(0, 1, 40))` and the mean over the concatenation of all landmarks of all
@@ -26,7 +39,9 @@
 
 pub mod dataset;
 pub mod geodesic_error;
+pub mod landmark_errors;
 pub mod metrics;
+pub mod pairs;
 pub mod plot;
 pub mod protocol;
 pub mod report;
@@ -41,11 +56,15 @@ use crate::prepare::PrepareError;
 use crate::spectral::SpectralError;
 
 pub use dataset::{BenchmarkSet, Correspondence, ShapeEntry, Split};
-pub use geodesic_error::{DistanceCache, DistanceRows, pair_errors};
+pub use geodesic_error::{DistanceCache, DistanceRows};
+pub use landmark_errors::{LandmarkErrors, landmark_errors, pair_errors};
 pub use metrics::{DecileStat, auc, auroc, error_by_confidence_decile, mean, pck, pck_thresholds};
+pub use pairs::{PairFileError, PairList, PairOrigin, parse_pair_file};
 pub use plot::{Axes, write_line_plot, write_pck_plot};
 pub use protocol::{Protocol, ProtocolError, reference_adapt_steps};
-pub use report::{EvalReport, PairReport, StageMs, run_evaluation};
+pub use report::{
+    EvalReport, MatcherScores, PairReport, StageMs, UNREACHABLE_RULE, run_evaluation, run_pair_list,
+};
 
 /// Everything that can go wrong while evaluating. File-derived problems name the file (and the
 /// line where there is one).
@@ -76,6 +95,8 @@ pub enum EvalError {
         shape: String,
         source: SpectralError,
     },
+    #[error(transparent)]
+    Pairs(#[from] PairFileError),
     #[error("invalid input: {0}")]
     InvalidInput(String),
     #[error("cancelled")]

@@ -8,11 +8,13 @@ use serde::{Deserialize, Serialize};
 
 use super::EvalError;
 use super::dataset::{BenchmarkSet, Split};
-use super::geodesic_error::{DistanceCache, DistanceRows, pair_errors};
+use super::geodesic_error::{DistanceCache, DistanceRows};
+use super::landmark_errors::landmark_errors;
 use super::metrics::{self, DecileStat};
+use super::pairs::{PairList, PairOrigin};
 use crate::cancel::CancelFlag;
 use crate::mesh::{normalize, read_mesh_file};
-use crate::pipeline::{MatchError, Matcher};
+use crate::pipeline::{MatchError, MatchResult, Matcher};
 use crate::prepare::{PrepareError, PrepareParams, PreparedShape, prepare_bytes};
 use crate::spectral::SpectralError;
 use crate::timing::Timings;
@@ -20,6 +22,12 @@ use crate::timing::Timings;
 /// A landmark counts as correct for [`EvalReport::confidence_auroc`] when its error is below this
 /// (normalized units, i.e. 5 in the papers' x100 unit).
 pub const CONFIDENCE_POSITIVE_ERROR: f64 = 0.05;
+
+/// [`EvalReport::unreachable_rule`]: how a landmark whose match lies on another connected
+/// component of the target is scored (see [`super::landmark_errors`]).
+pub const UNREACHABLE_RULE: &str = "a landmark whose matched vertex cannot be reached from its \
+     truth vertex on the target's edge graph (another connected component) is scored as the \
+     largest finite geodesic distance from that truth vertex on the unit-area target";
 
 /// Ordered `stage -> milliseconds`, serialized as a JSON object in stage order (unlike a map
 /// type, it keeps the pipeline's stage order when read back).
@@ -94,24 +102,69 @@ pub struct PairReport {
     /// X: the shape mapped onto, on which the error is measured.
     pub target: String,
     pub n_landmarks: usize,
+    /// Landmarks of this pair scored by the unreachable rule ([`UNREACHABLE_RULE`]); they are
+    /// included in `n_landmarks` and in the means.
+    #[serde(default)]
+    pub unreachable_landmarks: usize,
     /// Mean over this pair's landmarks, x100 (papers' unit).
     pub mean_geodesic_error: f64,
     pub auc: f64,
+    /// Pair-level scores the matcher reports, next to each other (see [`MatcherScores`]).
+    #[serde(flatten)]
+    pub scores: MatcherScores,
     /// The matcher's per-stage timings for this pair.
     pub timings_ms: StageMs,
+}
+
+/// What the matcher itself says about one pair, from its [`MatchResult`], ground truth unused.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct MatcherScores {
+    /// Mean per-vertex confidence over the **scored source landmark vertices** (`Y.vts[l]`,
+    /// one term per landmark, the same population as the errors and
+    /// [`EvalReport::confidence_auroc`]); `None` when the matcher gives no confidences (or a
+    /// non-finite mean).
+    #[serde(default)]
+    pub mean_confidence: Option<f64>,
+}
+
+impl MatcherScores {
+    /// The scores of `result` with `corr_source` the source landmark vertices (range-checked by
+    /// the caller: `confidence` is empty or `[n_source]`).
+    fn of(result: &MatchResult, corr_source: &[u32]) -> Self {
+        let conf: Vec<f64> = corr_source
+            .iter()
+            .filter_map(|&s| result.confidence.get(s as usize).copied())
+            .collect();
+        MatcherScores {
+            mean_confidence: (!conf.is_empty() && conf.len() == corr_source.len())
+                .then(|| metrics::mean(&conf))
+                .filter(|m| m.is_finite()),
+        }
+    }
 }
 
 /// The result of evaluating one method on one split of one set.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EvalReport {
     pub set: String,
+    /// The split whose pairs ran; `all` when they came from a pair file (any shape of the set
+    /// may be named there).
     pub split: Split,
+    /// Where the pairs came from: `all ordered pairs of <split>` or `file: <path>`.
+    #[serde(default)]
+    pub pairs_from: String,
     pub method: String,
     pub model: Option<String>,
     /// How pairs map: documents the direction for readers of the JSON.
     pub convention: String,
     pub n_pairs: usize,
     pub n_landmark_errors: usize,
+    /// Landmarks (of all pairs) scored by the unreachable rule, included in every mean.
+    #[serde(default)]
+    pub unreachable_landmarks: usize,
+    /// [`UNREACHABLE_RULE`].
+    #[serde(default)]
+    pub unreachable_rule: String,
     /// Mean over all landmarks of all pairs (self-pairs included, as the reference), **x100**.
     pub mean_geodesic_error: f64,
     /// The same over pairs with source != target, x100; `None` when every pair is a self-pair.
@@ -199,15 +252,8 @@ fn target_rows(
     Ok((rows, landmarks))
 }
 
-/// Evaluates `matcher` on the ordered pairs of `split` ([`BenchmarkSet::pairs`], first `limit`).
-///
-/// For each benchmark pair `(X, Y)`: source = Y, target = X, `err_l = d_X(X.vts[l],
-/// target_from_source[Y.vts[l]])`. Each shape is prepared once and kept in memory for the whole
-/// run (about 10-20 MB per 5k-vertex shape with 200 eigenpairs and gradient operators, so a
-/// 20-shape split holds a few hundred MB). Pairs arrive target-major, so only the current
-/// target's distance rows are in memory (100 MB for a 5k-vertex shape). With `progress`, an
-/// indicatif bar (rate, ETA) is drawn on stderr; it hides itself when stderr is not a terminal.
-/// `cancel` is checked before every pair and inside preparation, distances and matching.
+/// Evaluates `matcher` on the ordered pairs of `split` ([`BenchmarkSet::pairs`], first `limit`):
+/// [`run_pair_list`] with [`PairList::split`].
 #[allow(clippy::too_many_arguments)]
 pub fn run_evaluation(
     set: &BenchmarkSet,
@@ -219,12 +265,48 @@ pub fn run_evaluation(
     progress: bool,
     cancel: &CancelFlag,
 ) -> Result<EvalReport, EvalError> {
-    let pairs = set.pairs(split, limit);
+    let pairs = PairList::split(set, split).limited(limit);
+    run_pair_list(
+        set,
+        &pairs,
+        matcher,
+        prepare_params,
+        cache,
+        progress,
+        cancel,
+    )
+}
+
+/// Evaluates `matcher` on `pairs` (benchmark pairs `(X, Y)` of `set`, in list order).
+///
+/// For each benchmark pair `(X, Y)`: source = Y, target = X, `err_l = d_X(X.vts[l],
+/// target_from_source[Y.vts[l]])`. Each shape is prepared once and kept in memory for the whole
+/// run (about 10-20 MB per 5k-vertex shape with 200 eigenpairs and gradient operators, so a
+/// 20-shape split holds a few hundred MB). Only the current target's distance rows are in memory
+/// (100 MB for a 5k-vertex shape); split pairs arrive target-major, a pair file that changes
+/// target between consecutive lines reloads the rows (from the disk cache) at every change.
+/// Landmarks matched into another connected component than their truth vertex are scored by the
+/// unreachable rule ([`UNREACHABLE_RULE`]) and counted. With `progress`, an indicatif bar (rate,
+/// ETA) is drawn on stderr; it hides itself when stderr is not a terminal.
+/// `cancel` is checked before every pair and inside preparation, distances and matching.
+pub fn run_pair_list(
+    set: &BenchmarkSet,
+    pair_list: &PairList,
+    matcher: &dyn Matcher,
+    prepare_params: &PrepareParams,
+    cache: &DistanceCache,
+    progress: bool,
+    cancel: &CancelFlag,
+) -> Result<EvalReport, EvalError> {
+    let pairs = &pair_list.pairs;
+    let split = match &pair_list.origin {
+        PairOrigin::Split(s) => *s,
+        PairOrigin::File(_) => Split::All,
+    };
     if pairs.is_empty() {
         return Err(EvalError::InvalidInput(format!(
-            "{}: split {} has no pairs",
-            set.name,
-            split.name()
+            "{}: {} gives no pairs (empty split or --limit 0)",
+            set.name, pair_list.origin
         )));
     }
     let bar = if progress {
@@ -243,6 +325,7 @@ pub fn run_evaluation(
     let (mut all_err, mut all_conf) = (Vec::new(), Vec::new());
     let mut has_conf = true;
     let (mut non_self_sum, mut non_self_n) = (0.0, 0usize);
+    let mut unreachable_total = 0;
     let mut match_stage_sum = StageMs::default();
     let mut work_ms = 0.0;
     let mut geodesic_s = 0.0;
@@ -250,7 +333,7 @@ pub fn run_evaluation(
     let mut method = matcher.name().to_string();
     let mut model = None;
 
-    for (x, y) in &pairs {
+    for (x, y) in pairs {
         if cancel.is_cancelled() {
             return Err(EvalError::Cancelled);
         }
@@ -298,7 +381,9 @@ pub fn run_evaluation(
             .shape(source)
             .ok_or_else(|| EvalError::InvalidInput(format!("no shape {source}")))?;
         let corr_source = entry.correspondence.landmarks(n_src, source)?;
-        let errors = pair_errors(rows, corr_target, &corr_source, &result.target_from_source)?;
+        let scored = landmark_errors(rows, corr_target, &corr_source, &result.target_from_source)?;
+        let errors = scored.errors;
+        unreachable_total += scored.unreachable;
         match result.confidence.len() {
             0 => has_conf = false,
             n if n == n_src => {
@@ -323,8 +408,10 @@ pub fn run_evaluation(
             source: source.to_string(),
             target: target.to_string(),
             n_landmarks: errors.len(),
+            unreachable_landmarks: scored.unreachable,
             mean_geodesic_error: 100.0 * pair_mean,
             auc: metrics::auc(&metrics::pck(&errors, &metrics::pck_thresholds())),
+            scores: MatcherScores::of(&result, &corr_source),
             timings_ms: stages,
         });
         all_err.extend(errors);
@@ -364,6 +451,7 @@ pub fn run_evaluation(
     Ok(EvalReport {
         set: set.name.clone(),
         split,
+        pairs_from: pair_list.origin.to_string(),
         method,
         model,
         convention: "benchmark pair (X, Y): source = Y is matched onto target = X; \
@@ -372,6 +460,8 @@ pub fn run_evaluation(
             .into(),
         n_pairs,
         n_landmark_errors: all_err.len(),
+        unreachable_landmarks: unreachable_total,
+        unreachable_rule: UNREACHABLE_RULE.into(),
         mean_geodesic_error: 100.0 * metrics::mean(&all_err),
         mean_geodesic_error_non_self: (non_self_n > 0)
             .then(|| 100.0 * non_self_sum / non_self_n as f64),
