@@ -29,7 +29,7 @@ use crate::prepare::PreparedShape;
 pub const ORTHOGONALITY_K: usize = 30;
 
 /// The pair-level quality of a match and the signals it is made of.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, utoipa::ToSchema)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
 pub struct PairQuality {
     /// In `[0, 1]`: the estimated probability that the match is good (mean geodesic error
     /// below 0.1 of the target's sqrt(area)).

@@ -212,7 +212,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         write_pck_plot(path, &curves)?;
     }
     println!(
-        "{} ({}): {} pairs, mean geodesic error x100 {:.3} (non-self {}), AUC {:.4}, confidence AUROC {}, {} unreachable landmarks of {}, {:.3} s/pair",
+        "{} ({}): {} pairs, mean geodesic error x100 {:.3} (non-self {}), AUC {:.4}, confidence AUROC {}, mean quality {}, {} unreachable landmarks of {}, {:.3} s/pair",
         args.set,
         report.pairs_from,
         report.n_pairs,
@@ -224,9 +224,20 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         report
             .confidence_auroc
             .map_or("-".into(), |v| format!("{v:.3}")),
+        mean_quality(&report).map_or("-".into(), |v| format!("{v:.3}")),
         report.unreachable_landmarks,
         report.n_landmark_errors,
         report.seconds_per_pair
     );
     Ok(())
+}
+
+/// The mean pair-level quality score of the pairs that have one.
+fn mean_quality(report: &pdcmatch::eval::EvalReport) -> Option<f64> {
+    let q: Vec<f64> = report
+        .pairs
+        .iter()
+        .filter_map(|p| p.scores.quality.map(|q| q.score))
+        .collect();
+    (!q.is_empty()).then(|| q.iter().sum::<f64>() / q.len() as f64)
 }

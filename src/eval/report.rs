@@ -19,6 +19,10 @@ use crate::prepare::{PrepareError, PrepareParams, PreparedShape, prepare_bytes};
 use crate::spectral::SpectralError;
 use crate::timing::Timings;
 
+/// A pair counts as bad for [`EvalReport::quality_auroc_bad_pairs`] when its mean geodesic
+/// error (x100) is above this.
+pub const BAD_PAIR_ERROR: f64 = 10.0;
+
 /// A landmark counts as correct for [`EvalReport::confidence_auroc`] when its error is below this
 /// (normalized units, i.e. 5 in the papers' x100 unit).
 pub const CONFIDENCE_POSITIVE_ERROR: f64 = 0.05;
@@ -125,6 +129,10 @@ pub struct MatcherScores {
     /// non-finite mean).
     #[serde(default)]
     pub mean_confidence: Option<f64>,
+    /// The pair-level verdict of the match ([`crate::quality`]); `None` when the score is not
+    /// finite.
+    #[serde(default)]
+    pub quality: Option<crate::quality::PairQuality>,
 }
 
 impl MatcherScores {
@@ -139,6 +147,16 @@ impl MatcherScores {
             mean_confidence: (!conf.is_empty() && conf.len() == corr_source.len())
                 .then(|| metrics::mean(&conf))
                 .filter(|m| m.is_finite()),
+            quality: result.quality.filter(|q| {
+                [
+                    q.score,
+                    q.mean_confidence,
+                    q.coverage,
+                    q.orthogonality_residual,
+                ]
+                .iter()
+                .all(|v| v.is_finite())
+            }),
         }
     }
 }
@@ -178,6 +196,10 @@ pub struct EvalReport {
     /// [`CONFIDENCE_POSITIVE_ERROR`]"; `None` when the matcher gives no confidences or every
     /// landmark falls in one class.
     pub confidence_auroc: Option<f64>,
+    /// AUROC of the pair quality (low score = bad) for pairs whose mean error is above
+    /// [`BAD_PAIR_ERROR`] (x100); `None` unless there are pairs on both sides.
+    #[serde(default)]
+    pub quality_auroc_bad_pairs: Option<f64>,
     pub confidence_positive_error: f64,
     /// Errors in normalized units (not x100) by confidence decile; empty without confidences.
     pub confidence_deciles: Vec<DecileStat>,
@@ -447,6 +469,18 @@ pub fn run_pair_list(
     } else {
         (None, Vec::new())
     };
+    let quality_auroc_bad_pairs = {
+        let scored: Vec<(f64, bool)> = pair_reports
+            .iter()
+            .filter_map(|p| {
+                let q = p.scores.quality?;
+                Some((-q.score, p.mean_geodesic_error > BAD_PAIR_ERROR))
+            })
+            .collect();
+        let (scores, bad): (Vec<f64>, Vec<bool>) = scored.into_iter().unzip();
+        let a = metrics::auroc(&scores, &bad);
+        a.is_finite().then_some(a)
+    };
     Ok(EvalReport {
         set: set.name.clone(),
         split,
@@ -468,6 +502,7 @@ pub fn run_pair_list(
         pck_thresholds: thresholds,
         pck,
         confidence_auroc,
+        quality_auroc_bad_pairs,
         confidence_positive_error: CONFIDENCE_POSITIVE_ERROR,
         confidence_deciles,
         timings_ms,
