@@ -9,12 +9,14 @@ use std::path::Path;
 
 use candle_core::{DType, Tensor, Var};
 use pdcmatch::CancelFlag;
-use pdcmatch::features::Dropout;
+use pdcmatch::features::{Dropout, InputKind};
 use pdcmatch::mesh::ReadInfo;
 use pdcmatch::prepare::{PrepareParams, prepare_mesh};
 use pdcmatch::shapes;
 use pdcmatch::train::data::{LoadedShape, TrainData};
-use pdcmatch::train::{PairLossConfig, RunOptions, TrainConfig, TrainShape, Trainer, pair_loss};
+use pdcmatch::train::{
+    PairLossConfig, RunOptions, TrainConfig, TrainShape, Trainer, XyzAugment, pair_loss,
+};
 
 fn prepared(mesh: pdcmatch::TriMesh) -> pdcmatch::prepare::PreparedShape {
     prepare_mesh(
@@ -35,7 +37,21 @@ fn pair_shapes(dtype: DType) -> (TrainShape, TrainShape) {
 }
 
 fn data() -> TrainData {
-    let (x, y) = pair_shapes(DType::F32);
+    data_of(pair_shapes(DType::F32))
+}
+
+/// The same pair with xyz network inputs `[n, 3]`.
+fn data_xyz() -> TrainData {
+    let a = shapes::icosphere(3, 1.0);
+    let b = shapes::bend(&a, 0.6);
+    let shape = |name, m| {
+        TrainShape::from_prepared_input(name, &prepared(m), 200, 128, InputKind::Xyz, DType::F32)
+            .unwrap()
+    };
+    data_of((shape("sphere", a), shape("bent", b)))
+}
+
+fn data_of((x, y): (TrainShape, TrainShape)) -> TrainData {
     TrainData {
         shapes: vec![
             LoadedShape {
@@ -149,6 +165,11 @@ fn a_few_steps_lower_the_loss() {
 }
 
 fn run(out: &Path, steps: u64, resume: bool) {
+    run_with(out, steps, resume, None)
+}
+
+/// `xyz`: xyz inputs, with augmentation when `Some(true)`.
+fn run_with(out: &Path, steps: u64, resume: bool, xyz: Option<bool>) {
     let opts = RunOptions {
         out_dir: out.to_path_buf(),
         resume,
@@ -170,9 +191,15 @@ fn run(out: &Path, steps: u64, resume: bool) {
             sample: 300,
             ..PairLossConfig::default()
         },
+        in_channels: if xyz.is_some() { 3 } else { 128 },
+        augment: (xyz == Some(true)).then(XyzAugment::default),
         ..TrainConfig::default()
     };
-    pdcmatch::train::run_training(cfg, &data(), &opts, &CancelFlag::new()).unwrap();
+    let data = match xyz {
+        Some(_) => data_xyz(),
+        None => data(),
+    };
+    pdcmatch::train::run_training(cfg, &data, &opts, &CancelFlag::new()).unwrap();
 }
 
 /// Log lines without their timings.
@@ -215,6 +242,37 @@ fn resume_continues_bit_for_bit() {
         assert!(a == b, "{name} differs after resume");
     }
     assert!(a[5]["loss"]["deform"].as_f64().unwrap() > 0.0);
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn augmented_xyz_training_resumes_bit_for_bit() {
+    let root = std::env::temp_dir().join(format!("pdcmatch-xyz-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let (straight, split, plain) = (
+        root.join("straight"),
+        root.join("split"),
+        root.join("plain"),
+    );
+    run_with(&straight, 4, false, Some(true));
+    run_with(&split, 2, false, Some(true));
+    run_with(&split, 4, true, Some(true));
+    run_with(&plain, 1, false, Some(false));
+    let (a, b, c) = (
+        steps_logged(&straight),
+        steps_logged(&split),
+        steps_logged(&plain),
+    );
+    assert_eq!(a.len(), 4);
+    assert_eq!(a, b, "logs differ");
+    // Same weights, pair and dropout masks at step 1: only the augmentation differs.
+    assert_eq!(a[0]["x"], c[0]["x"]);
+    assert_ne!(a[0]["loss"]["total"], c[0]["loss"]["total"]);
+    let cfg = std::fs::read_to_string(straight.join("config.json")).unwrap();
+    assert!(
+        cfg.contains("\"in_channels\":3") && cfg.contains("\"augment\""),
+        "{cfg}"
+    );
     let _ = std::fs::remove_dir_all(&root);
 }
 

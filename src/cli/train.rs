@@ -9,13 +9,22 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use pdcmatch::CancelFlag;
+use pdcmatch::features::InputKind;
 use pdcmatch::train::data::{DataSpec, load};
-use pdcmatch::train::{DeformMode, RunOptions, SampleBy, TrainConfig, run_training};
+use pdcmatch::train::{DeformMode, RunOptions, SampleBy, TrainConfig, XyzAugment, run_training};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum SampleByArg {
     Uniform,
     Area,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum InputArg {
+    /// Wave kernel signature, 128 channels (FAUST, SCAPE).
+    Wks,
+    /// Normalized vertex positions, 3 channels, augmented while training (SMAL).
+    Xyz,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -48,6 +57,14 @@ pub struct TrainArgs {
     /// initialization (fresh optimizer state and schedule).
     #[arg(long)]
     init: Option<PathBuf>,
+    /// Network input of a fresh model: `xyz` (3 channels, the reference's SMAL model) trains
+    /// with the reference's augmentation (rotation about y by U(-90, 90) degrees, noise std
+    /// 0.01 clipped to 0.05, per-axis scale U(0.9, 1.1)).
+    #[arg(long, value_enum, default_value_t = InputArg::Wks)]
+    input: InputArg,
+    /// Train xyz inputs without that augmentation.
+    #[arg(long)]
+    no_augment: bool,
     #[arg(long, default_value_t = 10)]
     epochs: usize,
     /// Cosine period in epochs (default: --epochs).
@@ -78,6 +95,10 @@ pub struct TrainArgs {
     /// Held-out shapes per set (the last ones of its train split) for model selection.
     #[arg(long, default_value_t = 5)]
     val_shapes: usize,
+    /// Held-out shapes by name instead (comma-separated; each from a set's train split, e.g.
+    /// one per species of SMAL_r); replaces --val-shapes.
+    #[arg(long, value_delimiter = ',')]
+    val_names: Vec<String>,
     /// Validation pairs used (spread over the held-out ordered pairs).
     #[arg(long, default_value_t = 20)]
     val_pairs: usize,
@@ -111,6 +132,16 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         seed: args.seed,
         ..TrainConfig::default()
     };
+    let input = match args.input {
+        InputArg::Wks => InputKind::Wks,
+        InputArg::Xyz => InputKind::Xyz,
+    };
+    if input == InputKind::Xyz {
+        cfg.in_channels = 3;
+        cfg.augment = (!args.no_augment).then(XyzAugment::default);
+    } else if args.no_augment {
+        anyhow::bail!("--no-augment applies to --input xyz only");
+    }
     cfg.adam.lr = args.lr;
     cfg.loss.deform = match args.deform {
         DeformArg::Full => DeformMode::Full,
@@ -130,6 +161,8 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         data_dir: args.data.clone(),
         sets: args.sets.clone(),
         val_shapes: args.val_shapes,
+        val_names: args.val_names.clone(),
+        input,
         limit_shapes: args.limit_shapes,
         cache_dir: Some(args.cache_dir.clone()),
         k: cfg.loss.k,

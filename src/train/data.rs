@@ -4,8 +4,9 @@
 //!
 //! As the reference: every ordered pair `(i, j)` of one set's training shapes, self-pairs
 //! included, sets concatenated without cross-set pairs. Unlike the reference, model selection
-//! uses held-out *training* shapes (the last `val_shapes` of each set's training split, never
-//! paired with the rest), not the test split.
+//! uses held-out *training* shapes, never paired with the rest, not the test split: the shapes
+//! named in [`DataSpec::val_names`] (e.g. one per species of SMAL_r), or else the last
+//! `val_shapes` of each set's training split.
 
 use std::path::{Path, PathBuf};
 
@@ -15,6 +16,7 @@ use super::TrainError;
 use super::pair_loss::TrainShape;
 use crate::cancel::CancelFlag;
 use crate::eval::dataset::{BenchmarkSet, Split};
+use crate::features::InputKind;
 use crate::mesh::read_mesh_file;
 use crate::prepare::{PrepareParams, PreparedShape, prepare_mesh_with_basis};
 use crate::server::cache::{CanonicalMesh, shape_key};
@@ -45,8 +47,14 @@ pub struct TrainData {
 pub struct DataSpec {
     pub data_dir: PathBuf,
     pub sets: Vec<String>,
-    /// Held-out shapes per set (the last ones of its training split).
+    /// Held-out shapes per set (the last ones of its training split); ignored when
+    /// `val_names` is not empty.
     pub val_shapes: usize,
+    /// Held-out shapes by name: each must be in the training split of one of `sets` (a
+    /// test-split shape is refused). Sets none of them belongs to hold out nothing.
+    pub val_names: Vec<String>,
+    /// The network's input signal (WKS, or xyz for SMAL).
+    pub input: InputKind,
     /// Use only the first `limit_shapes` training shapes of each set (tests, quick runs).
     pub limit_shapes: Option<usize>,
     pub cache_dir: Option<PathBuf>,
@@ -107,21 +115,23 @@ pub fn load(spec: &DataSpec, progress: bool) -> Result<TrainData, TrainError> {
         if let Some(l) = spec.limit_shapes {
             names.truncate(l);
         }
-        if names.len() <= spec.val_shapes {
-            return Err(TrainError::Data {
-                what: name.clone(),
-                message: format!(
-                    "{} training shapes cannot hold out {} for validation",
-                    names.len(),
-                    spec.val_shapes
-                ),
-            });
-        }
-        let n_train = names.len() - spec.val_shapes;
-        for (i, shape) in names.into_iter().enumerate() {
-            plan.push((sets.len(), shape, i >= n_train));
+        let held = held_out(name, &names, &spec.val_names, spec.val_shapes)?;
+        for (shape, val) in names.into_iter().zip(held) {
+            plan.push((sets.len(), shape, val));
         }
         sets.push(set);
+    }
+    for v in &spec.val_names {
+        if !plan.iter().any(|(_, n, _)| n == v) {
+            let in_test = sets.iter().any(|s| s.split(Split::Test).contains(v));
+            return Err(TrainError::Data {
+                what: v.clone(),
+                message: match in_test {
+                    true => "a test-split shape cannot be a validation shape".into(),
+                    false => format!("not in the training split of {}", spec.sets.join(", ")),
+                },
+            });
+        }
     }
 
     let bar = if progress {
@@ -144,12 +154,18 @@ pub fn load(spec: &DataSpec, progress: bool) -> Result<TrainData, TrainError> {
             message: "listed in the split but missing".into(),
         })?;
         let prepared = prepare_cached(&entry.mesh_path, &params, cache.as_ref())?;
-        let train =
-            TrainShape::from_prepared(name, &prepared, spec.k, spec.k_eig, candle_core::DType::F32)
-                .map_err(|e| TrainError::Data {
-                    what: name.clone(),
-                    message: e.to_string(),
-                })?;
+        let train = TrainShape::from_prepared_input(
+            name,
+            &prepared,
+            spec.k,
+            spec.k_eig,
+            spec.input,
+            candle_core::DType::F32,
+        )
+        .map_err(|e| TrainError::Data {
+            what: name.clone(),
+            message: e.to_string(),
+        })?;
         shapes.push(LoadedShape {
             set: set.name.clone(),
             train,
@@ -160,12 +176,60 @@ pub fn load(spec: &DataSpec, progress: bool) -> Result<TrainData, TrainError> {
     }
     bar.finish_and_clear();
 
+    let roles: Vec<(usize, bool)> = plan.iter().map(|(s, _, v)| (*s, *v)).collect();
+    let (pairs, val_pairs) = ordered_pairs(&roles, sets.len());
+    Ok(TrainData {
+        shapes,
+        pairs,
+        val_pairs,
+        sets,
+    })
+}
+
+/// Which of set `set`'s training shapes `names` are held out: those in `val_names` when it is
+/// not empty, else the last `val_shapes`. At least one shape must be left for training.
+pub fn held_out(
+    set: &str,
+    names: &[String],
+    val_names: &[String],
+    val_shapes: usize,
+) -> Result<Vec<bool>, TrainError> {
+    let held: Vec<bool> = match val_names.is_empty() {
+        true => {
+            let n_train = names.len().saturating_sub(val_shapes);
+            (0..names.len()).map(|i| i >= n_train).collect()
+        }
+        false => names.iter().map(|n| val_names.contains(n)).collect(),
+    };
+    let n_val = held.iter().filter(|&&h| h).count();
+    if n_val >= names.len() {
+        return Err(TrainError::Data {
+            what: set.to_string(),
+            message: format!(
+                "{} training shapes cannot hold out {} for validation",
+                names.len(),
+                n_val
+            ),
+        });
+    }
+    Ok(held)
+}
+
+/// An ordered pair `(x, y)` of indices into [`TrainData::shapes`].
+pub type ShapePair = (usize, usize);
+
+/// Training and validation pairs of shapes with `roles[i] = (set index, held out)`: every
+/// ordered pair of one set's training shapes (self-pairs included, in shape order), and
+/// every ordered pair of distinct held-out shapes of one set. Held-out shapes never appear in
+/// a training pair.
+pub fn ordered_pairs(roles: &[(usize, bool)], n_sets: usize) -> (Vec<ShapePair>, Vec<ShapePair>) {
     let (mut pairs, mut val_pairs) = (Vec::new(), Vec::new());
-    for set_idx in 0..sets.len() {
+    for set_idx in 0..n_sets {
         let members = |want_val: bool| -> Vec<usize> {
-            plan.iter()
+            roles
+                .iter()
                 .enumerate()
-                .filter(|(_, (s, _, v))| *s == set_idx && *v == want_val)
+                .filter(|(_, (s, v))| *s == set_idx && *v == want_val)
                 .map(|(i, _)| i)
                 .collect()
         };
@@ -183,10 +247,60 @@ pub fn load(spec: &DataSpec, progress: bool) -> Result<TrainData, TrainError> {
             }
         }
     }
-    Ok(TrainData {
-        shapes,
-        pairs,
-        val_pairs,
-        sets,
-    })
+    (pairs, val_pairs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn names(v: &[&str]) -> Vec<String> {
+        v.iter().map(|s| s.to_string()).collect()
+    }
+
+    #[test]
+    fn named_shapes_are_held_out_and_never_trained_on() {
+        let set = names(&["cow", "dog", "lion", "hippo", "horse", "dog2"]);
+        let held = held_out("SMAL_r", &set, &names(&["dog", "hippo"]), 5).unwrap();
+        assert_eq!(held, [false, true, false, true, false, false]);
+        let roles: Vec<(usize, bool)> = held.iter().map(|&h| (0, h)).collect();
+        let (pairs, val) = ordered_pairs(&roles, 1);
+        // 4 training shapes: 16 ordered pairs, self-pairs included, none with 1 or 3.
+        assert_eq!(pairs.len(), 16);
+        assert!(
+            pairs
+                .iter()
+                .all(|&(x, y)| ![x, y].contains(&1) && ![x, y].contains(&3))
+        );
+        assert!(pairs.contains(&(0, 0)) && pairs.contains(&(5, 2)));
+        assert_eq!(val, [(1, 3), (3, 1)]);
+    }
+
+    #[test]
+    fn without_names_the_last_shapes_are_held_out() {
+        let set = names(&["a", "b", "c", "d"]);
+        assert_eq!(
+            held_out("S", &set, &[], 1).unwrap(),
+            [false, false, false, true]
+        );
+        // A name list that misses this set holds nothing of it out.
+        assert_eq!(held_out("S", &set, &names(&["z"]), 1).unwrap(), [false; 4]);
+        assert!(held_out("S", &set, &[], 4).is_err());
+        assert!(held_out("S", &set, &names(&["a", "b", "c", "d"]), 0).is_err());
+    }
+
+    #[test]
+    fn sets_do_not_pair_across() {
+        let roles = [
+            (0, false),
+            (0, true),
+            (1, false),
+            (1, false),
+            (1, true),
+            (1, true),
+        ];
+        let (pairs, val) = ordered_pairs(&roles, 2);
+        assert_eq!(pairs, [(0, 0), (2, 2), (2, 3), (3, 2), (3, 3)]);
+        assert_eq!(val, [(4, 5), (5, 4)]);
+    }
 }

@@ -8,10 +8,12 @@
 //! - [`matmul_op`]: a matmul without cotangents for constant operands.
 //! - [`pair_loss`]: bijectivity, orthogonality, coupling and deformation losses of a pair.
 //! - [`adam`]: Adam, clipping and the cosine schedule, with savable state.
+//! - [`augment`]: the reference's train-time augmentation of xyz inputs.
 //! - [`data`], [`validate`]: training shapes and pairs; held-out validation.
 //! - [`trainer`], [`checkpoint`], [`run`]: the loop, checkpoints and resume, logging.
 
 pub mod adam;
+pub mod augment;
 pub mod checkpoint;
 pub mod data;
 pub mod em_tensor;
@@ -28,6 +30,7 @@ pub mod validate;
 #[cfg(test)]
 mod test_util;
 
+pub use augment::XyzAugment;
 pub use pair_loss::{
     DeformMode, LossValues, PairLoss, PairLossConfig, SampleBy, TrainShape,
     bijectivity_orthogonality, deform_loss_tensor, pair_loss, projector_on,
@@ -44,6 +47,8 @@ use thiserror::Error;
 pub enum TrainError {
     #[error("training data {what}: {message}")]
     Data { what: String, message: String },
+    #[error("training configuration: {0}")]
+    Config(String),
     #[error("checkpoint {path}: {message}")]
     Checkpoint { path: String, message: String },
     #[error("non-finite value at step {step}: {what}")]

@@ -91,6 +91,19 @@ impl TrainShape {
         k_eig: usize,
         dtype: candle_core::DType,
     ) -> Result<Self, FeatureError> {
+        Self::from_prepared_input(name, shape, k, k_eig, InputKind::Wks, dtype)
+    }
+
+    /// [`Self::from_prepared`] with network inputs of kind `input` (WKS `[n, 128]` or the
+    /// normalized positions `[n, 3]`).
+    pub fn from_prepared_input(
+        name: &str,
+        shape: &PreparedShape,
+        k: usize,
+        k_eig: usize,
+        input: InputKind,
+        dtype: candle_core::DType,
+    ) -> Result<Self, FeatureError> {
         let n = shape.n_vertices();
         let b = &shape.basis;
         if b.k() < k.max(k_eig) {
@@ -103,7 +116,7 @@ impl TrainShape {
         let inputs = ShapeInputs::from_prepared_with_dtype(
             shape,
             k_eig,
-            InputKind::Wks,
+            input,
             &candle_core::Device::Cpu,
             dtype,
         )?;

@@ -13,7 +13,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use super::TrainError;
 use super::data::TrainData;
 use super::trainer::{JsonlLog, StepRecord, TrainConfig, Trainer};
-use super::validate::Validator;
+use super::validate::{Validator, validation_branch};
 use crate::cancel::CancelFlag;
 use crate::eval::geodesic_error::DistanceCache;
 use crate::eval::{Axes, write_line_plot};
@@ -101,6 +101,7 @@ pub fn run_training(
         opts.val_pairs,
         opts.val_landmarks,
         &DistanceCache::new(opts.geodesic_cache.clone()),
+        validation_branch(trainer.cfg.in_channels),
     )?;
 
     let n_pairs = data.pairs.len();

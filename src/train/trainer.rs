@@ -16,6 +16,7 @@ use candle_nn::{VarBuilder, VarMap};
 
 use super::TrainError;
 use super::adam::{Adam, AdamParams, cosine_lr};
+use super::augment::{XyzAugment, augmented_inputs};
 use super::checkpoint::{LoopState, load_checkpoint, save_checkpoint, save_model};
 use super::data::TrainData;
 use super::pair_loss::{LossValues, PairLossConfig, SampleBy, TrainShape, pair_loss};
@@ -37,8 +38,12 @@ pub struct TrainConfig {
     /// Gradient-norm clip (1.0).
     pub grad_clip: f64,
     pub seed: u64,
-    /// Input channels of the network (128: WKS).
+    /// Input channels of the network (128: WKS; 3: xyz, as the reference's SMAL model).
     pub in_channels: usize,
+    /// Train-time augmentation of xyz inputs (the reference's SMAL setting); `None`: off.
+    /// Left out of the JSON when off, so configurations of earlier runs read as before.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub augment: Option<XyzAugment>,
 }
 
 impl Default for TrainConfig {
@@ -53,6 +58,7 @@ impl Default for TrainConfig {
             grad_clip: 1.0,
             seed: 1234,
             in_channels: 128,
+            augment: None,
         }
     }
 }
@@ -190,6 +196,12 @@ pub struct Trainer {
 impl Trainer {
     /// A fresh network with PyTorch's default init drawn from `cfg.seed`.
     pub fn new(cfg: TrainConfig) -> Result<Self, TrainError> {
+        if cfg.augment.is_some() && cfg.in_channels != 3 {
+            return Err(TrainError::Config(format!(
+                "xyz augmentation needs 3 input channels, not {}",
+                cfg.in_channels
+            )));
+        }
         let net_cfg = DiffusionNetConfig::pdcmatch(cfg.in_channels);
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
@@ -254,8 +266,11 @@ impl Trainer {
             true => Dropout::Seeded(mix(seed, stream)),
             false => Dropout::Off,
         };
-        let fx = self.net.forward_dropout(&sx.inputs, dropout(1))?;
-        let fy = self.net.forward_dropout(&sy.inputs, dropout(2))?;
+        let aug = self.cfg.augment.as_ref();
+        let ix = augmented_inputs(aug, &sx.inputs, mix(seed, 5))?;
+        let iy = augmented_inputs(aug, &sy.inputs, mix(seed, 6))?;
+        let fx = self.net.forward_dropout(&ix, dropout(1))?;
+        let fy = self.net.forward_dropout(&iy, dropout(2))?;
         let t_forward = t0.elapsed().as_secs_f64();
         let m = self.cfg.loss.sample;
         let by = self.cfg.loss.sample_by;

@@ -1,5 +1,6 @@
-//! Validation during training: the reference's test-time path (isometric branch, no
-//! refinement) on held-out training shapes, scored by mean geodesic error x 100.
+//! Validation during training: the reference's test-time path (no refinement; the isometric
+//! branch for WKS models, the non-isometric one for xyz models, as the reference tests SMAL)
+//! on held-out training shapes, scored by mean geodesic error x 100.
 
 use std::collections::HashMap;
 
@@ -23,16 +24,29 @@ struct Truth {
 pub struct Validator {
     truth: HashMap<usize, Truth>,
     pairs: Vec<(usize, usize)>,
+    branch: Branch,
+}
+
+/// The test-time branch validation uses for a network with `in_channels` inputs: the
+/// non-isometric one (nearest neighbours of the features) for xyz (3), as the reference's SMAL
+/// and DT4D tests, else the isometric one (as `pdcmatch match` picks by default).
+pub fn validation_branch(in_channels: usize) -> Branch {
+    match in_channels {
+        3 => Branch::NonIsometric,
+        _ => Branch::Isometric,
+    }
 }
 
 impl Validator {
     /// Up to `max_pairs` of `data.val_pairs` (spread evenly); landmarks of identity-matched
-    /// sets (SCAPE: every vertex) thinned to at most `max_landmarks` per shape.
+    /// sets (SCAPE: every vertex) thinned to at most `max_landmarks` per shape; pairs are
+    /// matched with `branch`.
     pub fn new(
         data: &TrainData,
         max_pairs: usize,
         max_landmarks: usize,
         cache: &DistanceCache,
+        branch: Branch,
     ) -> Result<Self, TrainError> {
         let all = &data.val_pairs;
         let take = max_pairs.min(all.len());
@@ -79,7 +93,11 @@ impl Validator {
                 truth.insert(s, Truth { landmarks, rows });
             }
         }
-        Ok(Self { truth, pairs })
+        Ok(Self {
+            truth,
+            pairs,
+            branch,
+        })
     }
 
     pub fn n_pairs(&self) -> usize {
@@ -128,7 +146,7 @@ impl Validator {
                     evecs_t_mass: px.basis.evecs_t_mass.as_ref(),
                 },
                 k,
-                Branch::Isometric,
+                self.branch,
                 Par::rayon(0),
                 &mut Timings::new(),
             )
@@ -148,5 +166,16 @@ impl Validator {
             return Err(net_err("no validation landmarks".into()));
         }
         Ok(100.0 * sum / count as f64)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn xyz_models_validate_on_the_non_isometric_branch() {
+        assert_eq!(validation_branch(3), Branch::NonIsometric);
+        assert_eq!(validation_branch(128), Branch::Isometric);
     }
 }
