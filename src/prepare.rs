@@ -190,8 +190,10 @@ pub fn prepare_mesh_with_basis(
     let mut timings = Timings::new();
     let (mesh, report, components) =
         timings.time("validate", || validate_components(mesh, info))?;
-    let (mesh, normalization, parts) =
+    let (mut mesh, normalization, parts) =
         timings.time("normalize", || split_and_normalize(mesh, &components))?;
+    let mut report = report;
+    report.faces_reoriented = crate::mesh::orient::orient_consistently(&mut mesh);
     if parts.is_some() && mesh.n_vertices() < params.eigen.k {
         return Err(PrepareError::MainPartTooSmall {
             main_vertices: mesh.n_vertices(),

@@ -13,6 +13,7 @@ pub mod gltf;
 pub mod normalize;
 pub mod obj;
 pub mod off;
+pub mod orient;
 pub mod ply;
 pub mod relax;
 pub mod stl;

@@ -47,6 +47,9 @@ pub struct MeshReport {
     /// Vertices at the bitwise-same position as an earlier vertex, welded to it for matching
     /// (they keep their own index in every result).
     pub vertices_welded: usize,
+    /// Faces whose winding was reversed for matching so that orientation is consistent
+    /// ([`super::orient`]); 0 for a consistently oriented mesh.
+    pub faces_reoriented: usize,
     /// Faces with the same vertex set as an earlier face (kept).
     pub duplicate_faces: usize,
     /// No boundary, no non-manifold edge or vertex.
@@ -162,6 +165,7 @@ pub fn validate_components(
         components: components.summaries[..listed].to_vec(),
         components_not_listed: components.summaries.len() - listed,
         vertices_welded: components.welded,
+        faces_reoriented: 0,
         duplicate_faces: topo.duplicate_faces,
         is_closed_manifold: topo.boundary_edges == 0
             && topo.non_manifold_edges == 0
