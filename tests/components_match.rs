@@ -252,3 +252,45 @@ fn quality_falls_as_the_map_is_scrambled() {
         previous = q.score;
     }
 }
+
+#[test]
+fn half_the_faces_flipped_matches_like_the_clean_mesh() {
+    let (src_body, tgt_body) = (body(0.3), body(0.6));
+    let mut flipped = src_body.clone();
+    for (f, t) in flipped.faces.iter_mut().enumerate() {
+        if f % 2 == 0 {
+            t.swap(1, 2);
+        }
+    }
+    let src = prepare(&flipped).unwrap();
+    assert_eq!(src.report.faces_reoriented, src_body.n_faces() / 2);
+    let tgt = prepare(&tgt_body).unwrap();
+    let clean = run(&prepare(&src_body).unwrap(), &tgt);
+    assert_eq!(run(&src, &tgt).target_from_source, clean.target_from_source);
+}
+
+#[test]
+fn rigid_motion_and_scale_of_either_input_leave_the_map_unchanged() {
+    let (src_body, tgt_body) = (body(0.3), body(0.6));
+    let tgt = prepare(&tgt_body).unwrap();
+    let clean = run(&prepare(&src_body).unwrap(), &tgt);
+    for scale in [0.01, 1.0, 100.0] {
+        let moved = shapes::scaled(
+            &shapes::rigid(&src_body, [0.3, -0.5, 0.8], 2.1, [5.0, -3.0, 40.0]),
+            scale,
+        );
+        let r = run(&prepare(&moved).unwrap(), &tgt);
+        let same = r
+            .target_from_source
+            .iter()
+            .zip(&clean.target_from_source)
+            .filter(|(a, b)| a == b)
+            .count();
+        // Intrinsic up to the eigensolver's rounding on other coordinates.
+        assert!(
+            same as f64 >= 0.95 * src_body.n_vertices() as f64,
+            "scale {scale}: {same} of {} agree",
+            src_body.n_vertices()
+        );
+    }
+}
