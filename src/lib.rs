@@ -15,6 +15,7 @@ pub mod learned;
 pub mod linalg;
 pub mod mesh;
 pub mod pdc;
+pub mod perturb;
 pub mod pipeline;
 pub mod prepare;
 pub mod server;

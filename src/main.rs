@@ -1,4 +1,5 @@
-//! The `pdcmatch` command line: `spectrum`, `match`, `eval`, `bench`, `serve`, `train`.
+//! The `pdcmatch` command line: `spectrum`, `match`, `eval`, `bench`, `serve`, `train`,
+//! `remesh`, `perturb`.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -34,6 +35,8 @@ enum Command {
     Train(cli::train::TrainArgs),
     /// Anisotropically remeshed copies of a set's shapes, with their ground truth.
     Remesh(cli::remesh::RemeshArgs),
+    /// Perturbed copies of a set's shapes (holes, noise, clutter, ...), with their ground truth.
+    Perturb(cli::perturb::PerturbArgs),
 }
 
 #[derive(Args)]
@@ -61,6 +64,7 @@ fn main() -> ExitCode {
         Command::Serve(a) => cli::serve::run(&a),
         Command::Train(a) => cli::train::run(&a),
         Command::Remesh(a) => cli::remesh::run(&a),
+        Command::Perturb(a) => cli::perturb::run(&a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -3,7 +3,7 @@ mod common;
 
 use std::path::PathBuf;
 
-use pdcmatch::eval::dataset::{read_vts, sort_names};
+use pdcmatch::eval::dataset::{NO_COUNTERPART, paired_landmarks, read_vts, sort_names, vts_text};
 use pdcmatch::eval::{BenchmarkSet, Correspondence, EvalError, Split};
 use pdcmatch::mesh::write::write_off;
 use pdcmatch::shapes::icosphere;
@@ -177,11 +177,28 @@ fn synthetic_layouts_and_errors() {
         .expect_err("bad vts")
         .to_string();
     assert!(e.contains("b2.vts:2"), "{e}");
-    std::fs::write(dir.join("corres/b2.vts"), "0\n").expect("write");
+    std::fs::write(dir.join("corres/b2.vts"), "3\n-1\n").expect("write");
     let e = read_vts(&dir.join("corres/b2.vts"))
-        .expect_err("0 is not 1-based")
+        .expect_err("negative ids are invalid")
         .to_string();
-    assert!(e.contains(":1:"), "{e}");
+    assert!(e.contains(":2:"), "{e}");
+    // 0: no counterpart on this shape; it round-trips through vts_text, and a pair keeps only
+    // the landmarks present on both sides.
+    std::fs::write(dir.join("corres/b2.vts"), "3\n0\n1\n").expect("write");
+    let lm = read_vts(&dir.join("corres/b2.vts")).expect("0 is accepted");
+    assert_eq!(lm, vec![2, NO_COUNTERPART, 0]);
+    assert_eq!(vts_text(&lm), "3\n0\n1\n");
+    assert_eq!(
+        Correspondence::Landmarks(lm.clone())
+            .landmarks(3, "b2")
+            .expect("in range"),
+        lm
+    );
+    assert_eq!(
+        paired_landmarks(&[5, 6, NO_COUNTERPART], &lm).expect("same length"),
+        (vec![5], vec![2])
+    );
+    assert!(paired_landmarks(&[1], &lm).is_err());
 
     // Empty off/ and missing off/.
     let empty = temp_dir("eval-layout-empty");

@@ -21,6 +21,16 @@ pub enum SplitArg {
     All,
 }
 
+impl SplitArg {
+    pub fn split(self) -> Split {
+        match self {
+            SplitArg::Train => Split::Train,
+            SplitArg::Test => Split::Test,
+            SplitArg::All => Split::All,
+        }
+    }
+}
+
 #[derive(Args)]
 pub struct EvalArgs {
     /// Folder holding the sets (e.g. ../shared/data).
@@ -130,11 +140,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let dir = args.data.join(&args.set);
     let set = BenchmarkSet::open(&dir, Some(&args.set))
         .with_context(|| format!("opening {}", dir.display()))?;
-    let split = match args.split {
-        SplitArg::Train => Split::Train,
-        SplitArg::Test => Split::Test,
-        SplitArg::All => Split::All,
-    };
+    let split = args.split.split();
     let mut params = PrepareParams::default();
     params.eigen.k = args.k;
     params.eigen.threads = args.threads;

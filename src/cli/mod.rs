@@ -8,6 +8,7 @@ pub mod bench_train;
 pub mod eval;
 pub mod heap;
 pub mod matching;
+pub mod perturb;
 pub mod remesh;
 pub mod serve;
 pub mod spectrum;

@@ -15,10 +15,11 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
-use faer::{Mat, Par};
-use pdcmatch::eval::dataset::{BenchmarkSet, Correspondence};
-use pdcmatch::knn::nearest_neighbors_spatial;
-use pdcmatch::mesh::decimate::{DecimateParams, decimate_to_edge_length};
+use pdcmatch::eval::dataset::{BenchmarkSet, Correspondence, vts_text};
+use pdcmatch::knn::nearest_vertices;
+use pdcmatch::mesh::decimate::{
+    DecimateParams, MEDIAN_OVER_BOUND, decimate_to_edge_length, median_edge, median_edge_where,
+};
 use pdcmatch::mesh::flip::{FlipParams, flip_to_delaunay};
 use pdcmatch::mesh::format::{ReadLimits, read_mesh_file};
 use pdcmatch::mesh::relax::relax_onto;
@@ -73,13 +74,6 @@ pub struct RemeshArgs {
 /// Most midpoint subdivisions (a 5k-vertex body becomes 320k vertices at 3).
 const MAX_SUBDIVIDE: u32 = 3;
 
-/// Median edge length after decimation over the collapse bound.
-const MEDIAN_OVER_BOUND: f64 = 1.6;
-
-fn median_edge(mesh: &pdcmatch::mesh::TriMesh) -> f64 {
-    median_edge_where(mesh, |_| true)
-}
-
 /// The unit direction named by `--direction`; `random` draws one per shape from blake3 of the
 /// seed and the name, uniform on the sphere.
 fn direction(name_of_dir: &str, seed: u64, shape: &str) -> [f64; 3] {
@@ -109,10 +103,6 @@ fn direction(name_of_dir: &str, seed: u64, shape: &str) -> [f64; 3] {
         }
         _ => [1.0, 0.0, 0.0],
     }
-}
-
-fn points(positions: &[[f64; 3]]) -> Mat<f64> {
-    Mat::from_fn(positions.len(), 3, |i, j| positions[i][j])
 }
 
 pub fn run(args: &RemeshArgs) -> anyhow::Result<()> {
@@ -203,12 +193,7 @@ fn remesh_one(
         .iter()
         .map(|&v| input.positions[v as usize])
         .collect();
-    let landmarks_out = nearest_neighbors_spatial(
-        points(&landmark_positions).as_ref(),
-        points(&out.mesh.positions).as_ref(),
-        None,
-        Par::Seq,
-    )?;
+    let landmarks_out = nearest_vertices(&landmark_positions, &out.mesh.positions)?;
     let (mut n_moved, mut max_moved) = (0usize, 0.0f64);
     for (&to, from) in landmarks_out.iter().zip(&landmark_positions) {
         let at = out.mesh.positions[to as usize];
@@ -221,10 +206,7 @@ fn remesh_one(
         }
         max_moved = max_moved.max(d);
     }
-    let vts: String = landmarks_out
-        .iter()
-        .map(|v| format!("{}\n", v + 1))
-        .collect();
+    let vts = vts_text(&landmarks_out);
     let off_path = args.out.join("off").join(format!("{name}.off"));
     let vts_path = args.out.join("corres").join(format!("{name}.vts"));
     std::fs::write(&off_path, write_off(&out.mesh))
@@ -244,29 +226,6 @@ fn remesh_one(
         smallest_angle_p10(&out.mesh),
     );
     Ok(())
-}
-
-/// Median length of the edges whose midpoint satisfies `keep`.
-fn median_edge_where(mesh: &pdcmatch::mesh::TriMesh, keep: impl Fn([f64; 3]) -> bool) -> f64 {
-    let p = &mesh.positions;
-    let mut lengths: Vec<f64> = mesh
-        .faces
-        .iter()
-        .flat_map(|f| [(f[0], f[1]), (f[1], f[2]), (f[2], f[0])])
-        .filter_map(|(a, b)| {
-            let (pa, pb) = (p[a as usize], p[b as usize]);
-            let mid = [
-                0.5 * (pa[0] + pb[0]),
-                0.5 * (pa[1] + pb[1]),
-                0.5 * (pa[2] + pb[2]),
-            ];
-            keep(mid).then(|| {
-                ((pa[0] - pb[0]).powi(2) + (pa[1] - pb[1]).powi(2) + (pa[2] - pb[2]).powi(2)).sqrt()
-            })
-        })
-        .collect();
-    lengths.sort_unstable_by(f64::total_cmp);
-    lengths.get(lengths.len() / 2).copied().unwrap_or(0.0)
 }
 
 /// The 10th percentile over faces of each face's smallest angle, in degrees.

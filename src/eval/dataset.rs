@@ -4,8 +4,11 @@
 //! - `off/<name>.<ext>`: one mesh per shape (any format [`crate::mesh::read_mesh_file`] reads;
 //!   the benchmarks ship `.off`);
 //! - `corres/<name>.vts`: optional ground truth, one **1-based** vertex id per line; line `k` of
-//!   every file is the same point, so a pair's truth is `A.vts[k] <-> B.vts[k]`. Shapes without
-//!   a `.vts` file (the whole SCAPE set) use [`Correspondence::Identity`];
+//!   every file is the same point, so a pair's truth is `A.vts[k] <-> B.vts[k]`. A `0` line says
+//!   that point has no counterpart on this shape (it was cut away, e.g. by `pdcmatch perturb
+//!   --kind holes`): it is read as [`NO_COUNTERPART`] and a pair skips every landmark that is
+//!   missing on either side ([`paired_landmarks`]). Shapes without a `.vts` file (the whole
+//!   SCAPE set) use [`Correspondence::Identity`];
 //! - `train.txt` / `test.txt`: optional split files, one shape name per line (SMAL_r).
 //!
 //! Splits, when there are no split files, are built in by set name: `FAUST_r` (100 shapes sorted
@@ -52,10 +55,14 @@ impl std::str::FromStr for Split {
     }
 }
 
+/// The landmark id of a point that has no counterpart on the shape (a `0` line in a `.vts`).
+pub const NO_COUNTERPART: u32 = u32::MAX;
+
 /// Ground truth of one shape: which vertex carries landmark `k`.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Correspondence {
-    /// `[n_landmarks]` 0-based vertex ids (from a 1-based `.vts` file).
+    /// `[n_landmarks]` 0-based vertex ids (from a 1-based `.vts` file); [`NO_COUNTERPART`]
+    /// where the point is missing on this shape.
     Landmarks(Vec<u32>),
     /// Vertex `i` is landmark `i` for every vertex (SCAPE: all meshes share a vertex order).
     Identity,
@@ -63,7 +70,7 @@ pub enum Correspondence {
 
 impl Correspondence {
     /// The landmark vertices on a mesh of `n_vertices`, `[n_landmarks]`, range-checked
-    /// (`what` names the shape in the error).
+    /// (`what` names the shape in the error); [`NO_COUNTERPART`] entries are kept as they are.
     pub fn landmarks(&self, n_vertices: usize, what: &str) -> Result<Vec<u32>, EvalError> {
         match self {
             Correspondence::Identity => Ok((0..n_vertices as u32).collect()),
@@ -71,7 +78,7 @@ impl Correspondence {
                 if let Some((k, &bad)) = v
                     .iter()
                     .enumerate()
-                    .find(|(_, i)| **i as usize >= n_vertices)
+                    .find(|(_, i)| **i != NO_COUNTERPART && **i as usize >= n_vertices)
                 {
                     return Err(EvalError::InvalidInput(format!(
                         "{what}: landmark {k} (line {}) is vertex {} (1-based) but the mesh has {n_vertices} vertices",
@@ -105,7 +112,41 @@ pub struct BenchmarkSet {
     test: Vec<String>,
 }
 
-/// Reads a `.vts` file: one 1-based vertex id per line (blank lines ignored), returned 0-based.
+/// The landmarks present on both shapes of a pair: `(target, source)` with every `k` dropped
+/// where either side is [`NO_COUNTERPART`], order kept. Errors if the lists differ in length.
+pub fn paired_landmarks(target: &[u32], source: &[u32]) -> Result<(Vec<u32>, Vec<u32>), EvalError> {
+    if target.len() != source.len() {
+        return Err(EvalError::InvalidInput(format!(
+            "{} target landmarks but {} source landmarks (line k of every .vts must be the same point)",
+            target.len(),
+            source.len()
+        )));
+    }
+    Ok(target
+        .iter()
+        .zip(source)
+        .filter(|&(&t, &s)| t != NO_COUNTERPART && s != NO_COUNTERPART)
+        .map(|(&t, &s)| (t, s))
+        .unzip())
+}
+
+/// The text of a `.vts` file for `[n_landmarks]` 0-based ids: one 1-based id per line, `0` for
+/// [`NO_COUNTERPART`] (what [`read_vts`] reads back).
+pub fn vts_text(landmarks: &[u32]) -> String {
+    landmarks
+        .iter()
+        .map(|&v| {
+            if v == NO_COUNTERPART {
+                "0\n".to_string()
+            } else {
+                format!("{}\n", u64::from(v) + 1)
+            }
+        })
+        .collect()
+}
+
+/// Reads a `.vts` file: one 1-based vertex id per line (blank lines ignored), returned 0-based;
+/// `0` (no counterpart on this shape) becomes [`NO_COUNTERPART`].
 pub fn read_vts(path: &Path) -> Result<Vec<u32>, EvalError> {
     let text = std::fs::read_to_string(path).map_err(|e| EvalError::io(path, e))?;
     let mut out = Vec::new();
@@ -122,9 +163,13 @@ pub fn read_vts(path: &Path) -> Result<Vec<u32>, EvalError> {
         let v: i64 = t
             .parse()
             .map_err(|e| parse_err(format!("{t:?} is not an integer vertex id: {e}")))?;
-        if v < 1 || v > u32::MAX as i64 {
+        if v == 0 {
+            out.push(NO_COUNTERPART);
+            continue;
+        }
+        if v < 0 || v > u32::MAX as i64 {
             return Err(parse_err(format!(
-                "vertex id {v} out of range (ids are 1-based)"
+                "vertex id {v} out of range (ids are 1-based; 0 means no counterpart)"
             )));
         }
         out.push((v - 1) as u32);

@@ -211,7 +211,7 @@ impl DistanceCache {
     }
 
     /// Rows `d(s, ·)` on `normalized_mesh` for every `s` in `sources` (any order, repeats
-    /// allowed); see [`Self::rows_cancellable`].
+    /// allowed, [`super::dataset::NO_COUNTERPART`] skipped); see [`Self::rows_cancellable`].
     pub fn rows(
         &self,
         shape_name: &str,
@@ -231,7 +231,11 @@ impl DistanceCache {
         cancel: &CancelFlag,
     ) -> Result<DistanceRows, EvalError> {
         let n = normalized_mesh.n_vertices();
-        let mut wanted: Vec<u32> = sources.to_vec();
+        let mut wanted: Vec<u32> = sources
+            .iter()
+            .copied()
+            .filter(|&s| s != super::dataset::NO_COUNTERPART)
+            .collect();
         wanted.sort_unstable();
         wanted.dedup();
         if let Some(&bad) = wanted.last().filter(|&&s| s as usize >= n) {

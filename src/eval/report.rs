@@ -7,7 +7,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
 use super::EvalError;
-use super::dataset::{BenchmarkSet, Split};
+use super::dataset::{BenchmarkSet, Split, paired_landmarks};
 use super::geodesic_error::{DistanceCache, DistanceRows, pair_errors};
 use super::metrics::{self, DecileStat};
 use crate::cancel::CancelFlag;
@@ -298,7 +298,9 @@ pub fn run_evaluation(
             .shape(source)
             .ok_or_else(|| EvalError::InvalidInput(format!("no shape {source}")))?;
         let corr_source = entry.correspondence.landmarks(n_src, source)?;
-        let errors = pair_errors(rows, corr_target, &corr_source, &result.target_from_source)?;
+        // Landmarks cut away on either shape (`0` in a .vts) have no error to measure.
+        let (corr_target, corr_source) = paired_landmarks(corr_target, &corr_source)?;
+        let errors = pair_errors(rows, &corr_target, &corr_source, &result.target_from_source)?;
         match result.confidence.len() {
             0 => has_conf = false,
             n if n == n_src => {

@@ -20,7 +20,7 @@ mod screen;
 mod spatial;
 
 pub use graph::{GraphSearchParams, VertexGraph, nearest_neighbors_on_graph};
-pub use spatial::nearest_neighbors_spatial;
+pub use spatial::{nearest_neighbors_spatial, nearest_vertices};
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par};

@@ -304,3 +304,16 @@ pub fn nearest_neighbors_spatial(
         solve,
     ))
 }
+
+/// For each query position, the index of the nearest of `points` (Euclidean;
+/// [`nearest_neighbors_spatial`] on plain positions), `[queries.len()]`: how derived meshes
+/// (remeshed, decimated) carry a landmark to the vertex nearest its old position.
+pub fn nearest_vertices(queries: &[[f64; 3]], points: &[[f64; 3]]) -> Result<Vec<u32>, KnnError> {
+    let as_mat = |p: &[[f64; 3]]| faer::Mat::from_fn(p.len(), 3, |i, j| p[i][j]);
+    nearest_neighbors_spatial(
+        as_mat(queries).as_ref(),
+        as_mat(points).as_ref(),
+        None,
+        Par::Seq,
+    )
+}

@@ -181,6 +181,37 @@ impl State<'_> {
     }
 }
 
+/// Median edge length after [`decimate_to_edge_length`] over its collapse bound: collapsing
+/// every edge shorter than `h` leaves edges between `h` and about `2.5 h`, median about `1.6 h`
+/// (measured on FAUST_r), so a wanted median `m` takes the bound `m / MEDIAN_OVER_BOUND`.
+pub const MEDIAN_OVER_BOUND: f64 = 1.6;
+
+/// Median edge length of `mesh` (edges counted once per face side, so interior edges twice).
+pub fn median_edge(mesh: &TriMesh) -> f64 {
+    median_edge_where(mesh, |_| true)
+}
+
+/// Median length of the edges whose midpoint satisfies `keep` (0 if none does).
+pub fn median_edge_where(mesh: &TriMesh, keep: impl Fn([f64; 3]) -> bool) -> f64 {
+    let p = &mesh.positions;
+    let mut lengths: Vec<f64> = mesh
+        .faces
+        .iter()
+        .flat_map(|f| [(f[0], f[1]), (f[1], f[2]), (f[2], f[0])])
+        .filter_map(|(a, b)| {
+            let (pa, pb) = (p[a as usize], p[b as usize]);
+            let mid = [
+                0.5 * (pa[0] + pb[0]),
+                0.5 * (pa[1] + pb[1]),
+                0.5 * (pa[2] + pb[2]),
+            ];
+            keep(mid).then(|| dot(sub(pa, pb), sub(pa, pb)).sqrt())
+        })
+        .collect();
+    lengths.sort_unstable_by(f64::total_cmp);
+    lengths.get(lengths.len() / 2).copied().unwrap_or(0.0)
+}
+
 /// Collapses edges, shortest relative to the target first, until every remaining edge
 /// `(a, b)` is at least `target_edge(midpoint)` long or cannot be collapsed.
 ///

@@ -234,6 +234,41 @@ impl EdgeGraph {
         }
     }
 
+    /// The vertices within graph distance `radius` of `source`, as `(vertex, distance)` in
+    /// ascending order of distance (ties by vertex), `source` first: Dijkstra stopped at
+    /// `radius`, with memory and time proportional to the ball, not the mesh. Errors if
+    /// `source >= n_vertices`.
+    pub fn within(&self, source: usize, radius: f64) -> Result<Vec<(u32, f64)>, SpectralError> {
+        self.check_source(source)?;
+        let mut dist: std::collections::HashMap<u32, f64> = std::collections::HashMap::new();
+        let mut heap = BinaryHeap::new();
+        let mut settled = Vec::new();
+        dist.insert(source as u32, 0.0);
+        heap.push(Entry {
+            dist: 0.0,
+            vertex: source as u32,
+        });
+        while let Some(Entry { dist: d, vertex }) = heap.pop() {
+            if dist.get(&vertex).is_some_and(|&best| d > best) {
+                continue;
+            }
+            settled.push((vertex, d));
+            let u = vertex as usize;
+            let (a, b) = (self.offsets[u], self.offsets[u + 1]);
+            for (&v, &w) in self.neighbors[a..b].iter().zip(&self.lengths[a..b]) {
+                let nd = d + w;
+                if nd <= radius && dist.get(&v).is_none_or(|&best| nd < best) {
+                    dist.insert(v, nd);
+                    heap.push(Entry {
+                        dist: nd,
+                        vertex: v,
+                    });
+                }
+            }
+        }
+        Ok(settled)
+    }
+
     /// Shortest-path distances from `source` to every vertex, `[n_vertices]`; unreachable
     /// vertices get `f64::INFINITY`. Errors if `source >= n_vertices`.
     pub fn distances_from(&self, source: usize) -> Result<Vec<f64>, SpectralError> {
@@ -285,5 +320,29 @@ impl EdgeGraph {
                 Ok(())
             })?;
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::EdgeGraph;
+    use crate::shapes::icosphere;
+
+    #[test]
+    fn within_is_the_full_dijkstra_cut_at_the_radius() {
+        let graph = EdgeGraph::new(&icosphere(3, 1.0)).expect("graph");
+        let full = graph.distances_from(5).expect("row");
+        let ball = graph.within(5, 0.8).expect("ball");
+        assert_eq!(ball[0], (5, 0.0));
+        assert!(ball.windows(2).all(|w| w[0].1 <= w[1].1));
+        let mut expected: Vec<u32> = (0..full.len() as u32)
+            .filter(|&v| full[v as usize] <= 0.8)
+            .collect();
+        let mut got: Vec<u32> = ball.iter().map(|&(v, _)| v).collect();
+        got.sort_unstable();
+        expected.sort_unstable();
+        assert_eq!(got, expected);
+        assert!(ball.iter().all(|&(v, d)| d == full[v as usize]));
+        assert!(graph.within(10_000, 1.0).is_err());
     }
 }
