@@ -22,7 +22,12 @@
 # landmark mapped onto it has no geodesic path to the truth, its error is infinite and the mean
 # reads "inf" (the AUC column stays finite). With --limit N the pairs are the first N of eval's
 # order: target = the first test shape (tr_reg_080) against the first N shapes as sources, the
-# self pair included. The ratio is the kind's mean error over the clean row's, per method.
+# self pair included. The error column is eval's mean over the non-self pairs (a perturbed
+# shape matched to itself is trivial), the AUC eval's over all of them; the ratio is the
+# kind's error over the clean row's, per method. Slow rows: subdivide (80k-vertex shapes,
+# ~1.6 GB of distance rows per target) and unweld (a 30k-vertex triangle soup, which the
+# pipeline does not weld: its eigensolver gives up after about a minute and the row reads
+# "failed").
 set -euo pipefail
 
 data=../shared/data
@@ -40,7 +45,7 @@ while [[ $# -gt 0 ]]; do
         --methods) methods=$2; shift 2 ;;
         --seed) seed=$2; shift 2 ;;
         --scratch) scratch=$2; shift 2 ;;
-        -h|--help) sed -n '2,28p' "$0"; exit 0 ;;
+        -h|--help) sed -n "2,/^set -euo/p" "$0" | sed "$ d"; exit 0 ;;
         -*) echo "error: unknown option $1 (see --help)" >&2; exit 2 ;;
         *) data=$1; shift ;;
     esac
@@ -65,14 +70,19 @@ echo "perturbing FAUST_r's test split ($kinds) into $scratch/sets" >&2
 IFS=, read -r -a kind_list <<<"$kinds"
 IFS=, read -r -a method_list <<<"$methods"
 
-# mean error x100 and AUC of a report, "failed" when eval did not write one.
+# A report's value: the non-self mean error x100 ("inf" where a landmark's error is infinite,
+# which the JSON writes as null; "-" with no non-self pair) or the AUC; "failed" when eval did
+# not write a report.
 field() {
     local report=$1 key=$2
-    if [[ -f $report ]]; then
-        jq -r --arg k "$key" '.[$k] | if . == null then "inf" else (. * 1000 | round / 1000 | tostring) end' "$report"
-    else
+    if [[ ! -f $report ]]; then
         echo failed
+        return
     fi
+    jq -r --arg k "$key" '.[$k] as $v
+        | if $v != null then ($v * 1000 | round / 1000 | tostring)
+          elif ([.pairs[] | select(.source != .target)] | length) == 0 then "-"
+          else "inf" end' "$report"
 }
 
 for kind in "${kind_list[@]}"; do
@@ -104,16 +114,17 @@ for m in "${method_list[@]}"; do
     rule+="---|---|---|"
 done
 echo
-echo "FAUST_r test split, first $limit pairs per row, seed $seed (both shapes of each pair perturbed)"
+echo "FAUST_r test split, first $limit pairs per row, seed $seed; both shapes of each pair perturbed;"
+echo "error: mean geodesic error x100 over the non-self pairs; AUC over all pairs (self pair included)"
 echo
 echo "$header"
 echo "$rule"
 for kind in "${kind_list[@]}"; do
     row="| $kind |"
     for m in "${method_list[@]}"; do
-        e=$(field "$scratch/reports/$kind-$m.json" mean_geodesic_error)
+        e=$(field "$scratch/reports/$kind-$m.json" mean_geodesic_error_non_self)
         auc=$(field "$scratch/reports/$kind-$m.json" auc)
-        base=$(field "$scratch/reports/clean-$m.json" mean_geodesic_error)
+        base=$(field "$scratch/reports/clean-$m.json" mean_geodesic_error_non_self)
         row+=" $e | $auc | $(ratio "$e" "$base") |"
     done
     echo "$row"

@@ -9,11 +9,11 @@
 //!
 //! Lengths are relative to the input's bounding-box diagonal and areas to its total area, so
 //! the parameters mean the same on a 2 m body and on a unit sphere. One concept per file:
-//! - [`transform`]: `rigid`, `scale-small`, `scale-large`, `noise`, `flip`;
-//! - [`resample`]: `decimate`, `subdivide`, `unweld`;
-//! - [`removal`]: `holes`, `partial`;
-//! - [`clutter`]: `eyeballs`, `hat` (and the head rule they share);
-//! - [`weld`]: `topo-noise`.
+//! - `rigid`, `scale-small`, `scale-large`, `noise`, `flip` in [`transform`];
+//! - `decimate`, `subdivide`, `unweld` in [`resample`];
+//! - `holes`, `partial` in [`removal`];
+//! - `eyeballs`, `hat` (and the head rule they share) in [`clutter`];
+//! - `topo-noise` in [`weld`].
 
 pub mod clutter;
 pub mod random;

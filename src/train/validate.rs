@@ -7,7 +7,7 @@ use faer::Par;
 
 use super::TrainError;
 use super::data::TrainData;
-use crate::eval::dataset::Correspondence;
+use crate::eval::dataset::{Correspondence, paired_landmarks};
 use crate::eval::geodesic_error::{DistanceCache, DistanceRows, pair_errors};
 use crate::features::DiffusionNet;
 use crate::learned::pair::{BasisRef, Branch, normalized_rows, reference_pair};
@@ -134,13 +134,11 @@ impl Validator {
             )
             .map_err(|e| net_err(e.to_string()))?;
             let (tx, ty) = (&self.truth[&x], &self.truth[&y]);
-            let errs = pair_errors(
-                &tx.rows,
-                &tx.landmarks,
-                &ty.landmarks,
-                &maps.target_from_source,
-            )
-            .map_err(|e| net_err(e.to_string()))?;
+            // Landmarks cut away on either shape (`0` in a .vts) have no error to measure.
+            let (lx, ly) = paired_landmarks(&tx.landmarks, &ty.landmarks)
+                .map_err(|e| net_err(e.to_string()))?;
+            let errs = pair_errors(&tx.rows, &lx, &ly, &maps.target_from_source)
+                .map_err(|e| net_err(e.to_string()))?;
             sum += errs.iter().sum::<f64>();
             count += errs.len();
         }
