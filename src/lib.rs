@@ -16,6 +16,7 @@ pub mod learned;
 pub mod linalg;
 pub mod mesh;
 pub mod pdc;
+pub mod perturb;
 pub mod pipeline;
 pub mod prepare;
 pub mod quality;

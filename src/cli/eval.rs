@@ -35,6 +35,16 @@ vertex, as if the match were as far as possible on the truth's own component; su
 count in every mean and are counted in `unreachable_landmarks` (per pair and in total) and in \
 the summary line. No error is ever infinite.";
 
+impl SplitArg {
+    pub fn split(self) -> Split {
+        match self {
+            SplitArg::Train => Split::Train,
+            SplitArg::Test => Split::Test,
+            SplitArg::All => Split::All,
+        }
+    }
+}
+
 #[derive(Args)]
 #[command(after_help = AFTER_HELP)]
 pub struct EvalArgs {
@@ -153,11 +163,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let dir = args.data.join(&args.set);
     let set = BenchmarkSet::open(&dir, Some(&args.set))
         .with_context(|| format!("opening {}", dir.display()))?;
-    let split = match args.split {
-        SplitArg::Train => Split::Train,
-        SplitArg::Test => Split::Test,
-        SplitArg::All => Split::All,
-    };
+    let split = args.split.split();
     let mut params = PrepareParams::default();
     params.eigen.k = args.k;
     params.eigen.threads = args.threads;

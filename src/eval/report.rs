@@ -7,7 +7,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
 use super::EvalError;
-use super::dataset::{BenchmarkSet, Split};
+use super::dataset::{BenchmarkSet, Split, paired_landmarks};
 use super::geodesic_error::{DistanceCache, DistanceRows};
 use super::landmark_errors::landmark_errors;
 use super::metrics::{self, DecileStat};
@@ -402,7 +402,10 @@ pub fn run_pair_list(
             .shape(source)
             .ok_or_else(|| EvalError::InvalidInput(format!("no shape {source}")))?;
         let corr_source = entry.correspondence.landmarks(n_src, source)?;
-        let scored = landmark_errors(rows, corr_target, &corr_source, &result.target_from_source)?;
+        // Landmarks cut away on either shape (`0` in a .vts) have no error to measure.
+        let (corr_target, corr_source) = paired_landmarks(corr_target, &corr_source)?;
+        let scored =
+            landmark_errors(rows, &corr_target, &corr_source, &result.target_from_source)?;
         let errors = scored.errors;
         unreachable_total += scored.unreachable;
         match result.confidence.len() {

@@ -17,7 +17,7 @@ pub mod orient;
 pub mod ply;
 pub mod relax;
 pub mod stl;
-mod union_find;
+pub(crate) mod union_find;
 pub mod validate;
 mod vec3;
 pub mod write;
