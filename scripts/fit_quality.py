@@ -2,6 +2,8 @@
 """Fits the pair-quality weights (src/quality.rs, QualityWeights::default) by logistic regression.
 
 Usage: scripts/fit_quality.py REPORT.json [REPORT.json ...] [--threshold 10]
+       scripts/fit_quality.py --weights B,W1,W2,W3 REPORT.json [...]   (score reports with
+       given weights instead of fitting: the same formula as src/quality.rs)
 
 Each REPORT is a `pdcmatch eval --report` JSON whose per-pair records carry `quality`
 (`mean_confidence`, `coverage`, `orthogonality_residual`) and `mean_geodesic_error` (x100).
@@ -81,12 +83,17 @@ def main():
         i = args.index("--threshold")
         threshold = float(args[i + 1])
         del args[i : i + 2]
+    given = None
+    if "--weights" in args:
+        i = args.index("--weights")
+        given = [float(v) for v in args[i + 1].split(",")]
+        del args[i : i + 2]
     rows = load(args)
     if not rows:
         sys.exit("no pairs with quality and error in the reports")
     xs = [r[0] for r in rows]
     ys = [1.0 if r[1] <= threshold else 0.0 for r in rows]
-    w = fit(xs, ys)
+    w = given if given else fit(xs, ys)
     scores = [1.0 / (1.0 + math.exp(-sum(a * b for a, b in zip(w, x)))) for x in xs]
     bad = [y == 0.0 for y in ys]
     print(json.dumps({

@@ -217,6 +217,10 @@ fn learned_params(options: &MatcherOptions) -> crate::learned::LearnedParams {
         ..Default::default()
     };
     params.refine = options.refine.unwrap_or(params.refine);
+    if options.refine == Some(false) {
+        // An explicit --no-refine means never, not "only when the map looks bad".
+        params.refine_below_quality = None;
+    }
     if options.zoomout == Some(false) {
         params.zoomout_from = None;
     } else if let Some(k_start) = options.zoomout_from {

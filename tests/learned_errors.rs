@@ -334,3 +334,49 @@ fn an_ensemble_averages_its_members_and_refuses_mismatched_ones() {
         Err(MatcherError::NotApplicable { .. })
     ));
 }
+
+/// The quality gate refines a map only below its threshold and never returns a map of lower
+/// quality than the unrefined one.
+#[test]
+fn quality_gated_refinement_keeps_the_better_map() {
+    let wks = random_weights(128, "gate-run.safetensors");
+    let (s, t) = (sphere(140, true), sphere(140, true));
+    let matcher = |gate: Option<f64>| {
+        LearnedMatcher::from_safetensors(
+            &wks,
+            LearnedParams {
+                refine_below_quality: gate,
+                ..Default::default()
+            },
+        )
+        .expect("weights")
+    };
+    let quality = |r: &pdcmatch::pipeline::MatchResult| {
+        pdcmatch::quality::pair_quality(
+            &s,
+            &t,
+            &r.target_from_source,
+            &r.confidence,
+            r.fmap_source_from_target.as_ref(),
+            &pdcmatch::quality::QualityWeights::default(),
+        )
+        .score
+    };
+    let plain = matcher(None)
+        .match_shapes(&s, &t, &CancelFlag::new())
+        .unwrap();
+    assert!(plain.timings.get("confidence_em").is_some());
+    assert!(plain.timings.get("pdc_refine_gated").is_none());
+    // A threshold above every score always tries the refinement.
+    let gated = matcher(Some(1.01))
+        .match_shapes(&s, &t, &CancelFlag::new())
+        .unwrap();
+    assert!(gated.timings.get("pdc_refine_gated").is_some());
+    assert!(quality(&gated) >= quality(&plain));
+    // A threshold below every score never does, and changes nothing.
+    let never = matcher(Some(-1.0))
+        .match_shapes(&s, &t, &CancelFlag::new())
+        .unwrap();
+    assert!(never.timings.get("pdc_refine_gated").is_none());
+    assert_eq!(never.target_from_source, plain.target_from_source);
+}

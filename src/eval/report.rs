@@ -404,8 +404,7 @@ pub fn run_pair_list(
         let corr_source = entry.correspondence.landmarks(n_src, source)?;
         // Landmarks cut away on either shape (`0` in a .vts) have no error to measure.
         let (corr_target, corr_source) = paired_landmarks(corr_target, &corr_source)?;
-        let scored =
-            landmark_errors(rows, &corr_target, &corr_source, &result.target_from_source)?;
+        let scored = landmark_errors(rows, &corr_target, &corr_source, &result.target_from_source)?;
         let errors = scored.errors;
         unreachable_total += scored.unreachable;
         match result.confidence.len() {

@@ -59,12 +59,22 @@ pub struct LearnedParams {
     /// Run the PDC refinement from the network's map. Off: confidences are the EM posteriors
     /// of the unrefined map (`max_rounds = 0`).
     pub refine: bool,
+    /// With `refine` off: refine anyway when the unrefined map's pair quality
+    /// ([`crate::quality::PairQuality::score`]) is below this, and keep whichever of the two maps
+    /// scores higher. A map that quality flags (a shape missing a part, a partial flip) is where
+    /// refinement repairs more than it moves; a good map is left alone, at no cost. `None`: never.
+    pub refine_below_quality: Option<f64>,
     pub refine_params: RefineParams,
     /// Threads for the per-pair kernels (1 = sequential, 0 = all cores).
     pub threads: usize,
     /// Bytes of per-shape features kept across pairs (0: none; a 5k-vertex shape takes 10 MB).
     pub feature_cache_bytes: u64,
 }
+
+/// [`LearnedParams::refine_below_quality`]'s default: below the quality of nearly every
+/// benchmark pair's unrefined map, above that of the maps refinement repairs (see
+/// `docs/experiments.md`, "Quality-gated refinement").
+pub const REFINE_BELOW_QUALITY: f64 = 0.8;
 
 impl Default for LearnedParams {
     fn default() -> Self {
@@ -82,6 +92,7 @@ impl Default for LearnedParams {
             // 1.669 with; the reference weights 1.338 / 1.416). It repaired the weak maps of an
             // early model (2.50 -> 1.80), so it stays available (`--refine`).
             refine: false,
+            refine_below_quality: Some(REFINE_BELOW_QUALITY),
             // Learned maps are mostly right: only matches the deformation cannot explain are
             // re-matched (on 20 FAUST_r pairs as accurate as re-matching all, at a fraction
             // of the nearest-neighbour work).
@@ -426,37 +437,78 @@ impl Matcher for LearnedMatcher {
             }
             _ => maps.target_from_source,
         };
-        let mut refine_params = p.refine_params.clone();
-        if !p.refine {
-            refine_params.max_rounds = 0;
-        }
-        let refined = timings
-            .time("pdc_refine", || {
-                pdc_refine(
-                    source,
-                    target,
-                    &initial,
-                    Some(Descriptors {
-                        source: f_s.as_ref().as_ref(),
-                        target: f_t.as_ref().as_ref(),
-                    }),
-                    &refine_params,
-                    par,
-                    cancel,
-                )
-            })
-            .map_err(MatchError::from_pdc("pdc_refine"))?;
+        let descriptors = Descriptors {
+            source: f_s.as_ref().as_ref(),
+            target: f_t.as_ref().as_ref(),
+        };
+        let run = |rounds: Option<usize>, timings: &mut Timings, stage: &'static str| {
+            let mut refine_params = p.refine_params.clone();
+            if let Some(r) = rounds {
+                refine_params.max_rounds = r;
+            }
+            timings
+                .time(stage, || {
+                    pdc_refine(
+                        source,
+                        target,
+                        &initial,
+                        Some(descriptors),
+                        &refine_params,
+                        par,
+                        cancel,
+                    )
+                })
+                .map_err(MatchError::from_pdc(stage))
+        };
+        // Without refinement the EM only scores the map: its posteriors are the confidences.
+        let (rounds, stage) = if p.refine {
+            (None, "pdc_refine")
+        } else {
+            (Some(0), "confidence_em")
+        };
+        let refined = run(rounds, &mut timings, stage)?;
         // The documented fmap of the result is the one induced by the final map; without
         // ZoomOut and refinement (and for the non-isometric branch) that differs from the
         // reference's Cxy only through p2p vs pyx, so it is recomputed rather than reused.
-        crate::pipeline::finish_match(
-            source,
-            target,
-            refined,
-            crate::pipeline::FinalFmap { k, par },
-            timings,
-            "learned",
-            Some(self.model.clone()),
-        )
+        let finish = |refined, timings| {
+            crate::pipeline::finish_match(
+                source,
+                target,
+                refined,
+                crate::pipeline::FinalFmap { k, par },
+                timings,
+                "learned",
+                Some(self.model.clone()),
+            )
+        };
+        let result = finish(refined, timings)?;
+        let Some(threshold) = p.refine_below_quality.filter(|_| !p.refine) else {
+            return Ok(result);
+        };
+        let quality = |r: &MatchResult| {
+            crate::quality::pair_quality(
+                source,
+                target,
+                &r.target_from_source,
+                &r.confidence,
+                r.fmap_source_from_target.as_ref(),
+                &crate::quality::QualityWeights::default(),
+            )
+            .score
+        };
+        let before = quality(&result);
+        if before >= threshold {
+            return Ok(result);
+        }
+        let mut timings = result.timings.clone();
+        let refined = run(None, &mut timings, "pdc_refine_gated")?;
+        let candidate = finish(refined, timings)?;
+        Ok(if quality(&candidate) > before {
+            candidate
+        } else {
+            let mut kept = result;
+            kept.timings = candidate.timings;
+            kept
+        })
     }
 }
