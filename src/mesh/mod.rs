@@ -16,6 +16,7 @@ pub mod off;
 pub mod orient;
 pub mod ply;
 pub mod relax;
+pub mod rigid;
 pub mod stl;
 pub(crate) mod union_find;
 pub mod validate;

@@ -121,10 +121,22 @@ fn em_for_map(
     previous: Option<&FittedEm>,
     cancel: &CancelFlag,
 ) -> Result<FittedEm, PdcError> {
-    let x = positions(&source.mesh);
-    let y = Mat::from_fn(x.nrows(), 3, |r, c| {
+    let y = Mat::from_fn(source.n_vertices(), 3, |r, c| {
         target.mesh.positions[target_from_source[r] as usize][c]
     });
+    // The rigid part of the match first (Kabsch on the matched pairs): the smooth deformation
+    // `x + U W` then only models the non-rigid part, so a rotated input gets the same fit as
+    // an aligned one (a rotation is not in the span of a few low-frequency eigenvectors).
+    let pairs: Vec<([f64; 3], [f64; 3], f64)> = source
+        .mesh
+        .positions
+        .iter()
+        .enumerate()
+        .map(|(r, &p)| (p, [y[(r, 0)], y[(r, 1)], y[(r, 2)]], 1.0))
+        .collect();
+    let motion = crate::mesh::rigid::RigidMotion::fit(&pairs);
+    let aligned: Vec<[f64; 3]> = pairs.iter().map(|p| motion.apply(p.0)).collect();
+    let x = Mat::from_fn(aligned.len(), 3, |r, c| aligned[r][c]);
     let normalized = norm2(x.as_ref(), y.as_ref())?;
     let (center, scale) = (
         normalized.y_transform.center.clone(),
