@@ -18,16 +18,15 @@
 # both sides (source and target), each shape with its own seeded draw (different holes, cuts,
 # rotations). Errors are measured as always, on the target, over the landmarks present on
 # both shapes: landmarks cut away by holes or partial (a 0 in the .vts) are skipped, so those
-# rows measure the surviving points only. Clutter (eyeballs, hat) has no landmarks; a source
-# landmark mapped onto it has no geodesic path to the truth, its error is infinite and the mean
-# reads "inf" (the AUC column stays finite). With --limit N the pairs are the first N of eval's
+# rows measure the surviving points only. Clutter (eyeballs, hat) has no landmarks; the
+# pipeline matches it as carried components. With --limit N the pairs are the first N of eval's
 # order: target = the first test shape (tr_reg_080) against the first N shapes as sources, the
 # self pair included. The error column is eval's mean over the non-self pairs (a perturbed
 # shape matched to itself is trivial), the AUC eval's over all of them; the ratio is the
 # kind's error over the clean row's, per method. Slow rows: subdivide (80k-vertex shapes,
-# ~1.6 GB of distance rows per target) and unweld (a 30k-vertex triangle soup, which the
-# pipeline does not weld: its eigensolver gives up after about a minute and the row reads
-# "failed").
+# ~1.6 GB of distance rows per target). The unweld row is not a measurement: eval's geodesic
+# distances use the target's own edge graph, which for a triangle soup is one triangle per
+# component, so every error is at most one triangle wide.
 set -euo pipefail
 
 data=../shared/data
