@@ -183,7 +183,7 @@ fn expand(
             counts.source_carried_components += 1;
             counts.source_carried_vertices += members.len();
             let anchors = grow_anchors(&graph, members.iter().map(|&(_, a)| a));
-            let pairs: Vec<([f64; 3], [f64; 3], f64)> = anchors
+            let pairs: Vec<crate::mesh::rigid::PointPair> = anchors
                 .iter()
                 .map(|&a| (source.mesh.positions[a], sent[a], main.confidence[a]))
                 .collect();

@@ -3,6 +3,9 @@
 
 use faer::Mat;
 
+/// `(p, q, weight)`: a point, where it should go, and how much that pair counts.
+pub type PointPair = ([f64; 3], [f64; 3], f64);
+
 /// `x -> R x + t`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RigidMotion {
@@ -25,13 +28,13 @@ impl RigidMotion {
     /// sum w (p - p0)(q - q0)^T = U S V^T`, `R = V diag(1, 1, det(V U^T)) U^T`, `t = q0 - R p0`).
     /// Weights are floored at 1e-6 so that all-zero confidences still give the unweighted fit;
     /// a translation only when the SVD fails or there are fewer than three pairs.
-    pub fn fit(pairs: &[([f64; 3], [f64; 3], f64)]) -> Self {
+    pub fn fit(pairs: &[PointPair]) -> Self {
         let w = |c: f64| if c.is_finite() { c.max(1e-6) } else { 1e-6 };
         let total: f64 = pairs.iter().map(|p| w(p.2)).sum();
         if pairs.is_empty() || total <= 0.0 {
             return Self::IDENTITY;
         }
-        let mean = |f: &dyn Fn(&([f64; 3], [f64; 3], f64)) -> [f64; 3]| {
+        let mean = |f: &dyn Fn(&PointPair) -> [f64; 3]| {
             let mut m = [0.0; 3];
             for p in pairs {
                 let v = f(p);

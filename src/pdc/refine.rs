@@ -127,7 +127,7 @@ fn em_for_map(
     // The rigid part of the match first (Kabsch on the matched pairs): the smooth deformation
     // `x + U W` then only models the non-rigid part, so a rotated input gets the same fit as
     // an aligned one (a rotation is not in the span of a few low-frequency eigenvectors).
-    let pairs: Vec<([f64; 3], [f64; 3], f64)> = source
+    let pairs: Vec<crate::mesh::rigid::PointPair> = source
         .mesh
         .positions
         .iter()
