@@ -19,6 +19,13 @@ impl RigidMotion {
         translation: [0.0; 3],
     };
 
+    /// The rotation's angle in degrees, in `[0, 180]` (`acos((trace R - 1) / 2)`).
+    pub fn angle_degrees(&self) -> f64 {
+        let r = &self.rotation;
+        let c = ((r[0][0] + r[1][1] + r[2][2] - 1.0) / 2.0).clamp(-1.0, 1.0);
+        c.acos().to_degrees()
+    }
+
     pub fn apply(&self, x: [f64; 3]) -> [f64; 3] {
         let r = &self.rotation;
         [0, 1, 2].map(|i| r[i][0] * x[0] + r[i][1] * x[1] + r[i][2] * x[2] + self.translation[i])
@@ -110,6 +117,8 @@ mod tests {
         ];
         let pairs: Vec<_> = pts.iter().map(|&p| (p, truth.apply(p), 0.7)).collect();
         let fit = RigidMotion::fit(&pairs);
+        assert!((fit.angle_degrees() - 0.6f64.to_degrees()).abs() < 1e-8);
+        assert_eq!(RigidMotion::IDENTITY.angle_degrees(), 0.0);
         for p in pts {
             let (a, b) = (fit.apply(p), truth.apply(p));
             assert!((0..3).all(|k| (a[k] - b[k]).abs() < 1e-10), "{a:?} {b:?}");

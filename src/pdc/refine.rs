@@ -93,6 +93,9 @@ pub struct Refined {
     pub em_passes: usize,
 }
 
+/// Rotations between the matched inputs above this many degrees are removed before the EM.
+pub const ALIGN_ABOVE_DEGREES: f64 = 30.0;
+
 fn positions(mesh: &crate::mesh::TriMesh) -> Mat<f64> {
     Mat::from_fn(mesh.n_vertices(), 3, |r, c| mesh.positions[r][c])
 }
@@ -124,9 +127,10 @@ fn em_for_map(
     let y = Mat::from_fn(source.n_vertices(), 3, |r, c| {
         target.mesh.positions[target_from_source[r] as usize][c]
     });
-    // The rigid part of the match first (Kabsch on the matched pairs): the smooth deformation
-    // `x + U W` then only models the non-rigid part, so a rotated input gets the same fit as
-    // an aligned one (a rotation is not in the span of a few low-frequency eigenvectors).
+    // A large rotation between the inputs first (Kabsch on the matched pairs): a rotation is
+    // not in the span of a few low-frequency eigenvectors, so the smooth deformation `x + U W`
+    // fits a rotated input badly. Small ones are left to the deformation, which absorbs them
+    // and is not misled by the wrong matches that bias a Kabsch fit.
     let pairs: Vec<crate::mesh::rigid::PointPair> = source
         .mesh
         .positions
@@ -134,7 +138,12 @@ fn em_for_map(
         .enumerate()
         .map(|(r, &p)| (p, [y[(r, 0)], y[(r, 1)], y[(r, 2)]], 1.0))
         .collect();
-    let motion = crate::mesh::rigid::RigidMotion::fit(&pairs);
+    let fitted = crate::mesh::rigid::RigidMotion::fit(&pairs);
+    let motion = if fitted.angle_degrees() > ALIGN_ABOVE_DEGREES {
+        fitted
+    } else {
+        crate::mesh::rigid::RigidMotion::IDENTITY
+    };
     let aligned: Vec<[f64; 3]> = pairs.iter().map(|p| motion.apply(p.0)).collect();
     let x = Mat::from_fn(aligned.len(), 3, |r, c| aligned[r][c]);
     let normalized = norm2(x.as_ref(), y.as_ref())?;
