@@ -122,15 +122,19 @@ fn em_for_map(
     target_from_source: &[u32],
     params: &RefineParams,
     previous: Option<&FittedEm>,
+    align: bool,
     cancel: &CancelFlag,
 ) -> Result<FittedEm, PdcError> {
     let y = Mat::from_fn(source.n_vertices(), 3, |r, c| {
         target.mesh.positions[target_from_source[r] as usize][c]
     });
-    // A large rotation between the inputs first (Kabsch on the matched pairs): a rotation is
-    // not in the span of a few low-frequency eigenvectors, so the smooth deformation `x + U W`
-    // fits a rotated input badly. Small ones are left to the deformation, which absorbs them
-    // and is not misled by the wrong matches that bias a Kabsch fit.
+    // With `align` (the final EM, whose posteriors are the confidences): a large rotation
+    // between the inputs first (Kabsch on the matched pairs). A rotation is not in the span of
+    // a few low-frequency eigenvectors, so the smooth deformation `x + U W` fits a rotated input
+    // badly and every posterior drops. Small ones are left to the deformation, which absorbs
+    // them and is not misled by the wrong matches that bias a Kabsch fit. The re-matching
+    // rounds do not align: their deformed positions re-match better unaligned on inputs in one
+    // frame (FAUST_r, axiomatic: 3.90 unaligned, 4.31 aligned; docs/experiments.md).
     let pairs: Vec<crate::mesh::rigid::PointPair> = source
         .mesh
         .positions
@@ -139,7 +143,7 @@ fn em_for_map(
         .map(|(r, &p)| (p, [y[(r, 0)], y[(r, 1)], y[(r, 2)]], 1.0))
         .collect();
     let fitted = crate::mesh::rigid::RigidMotion::fit(&pairs);
-    let motion = if fitted.angle_degrees() > ALIGN_ABOVE_DEGREES {
+    let motion = if align && fitted.angle_degrees() > ALIGN_ABOVE_DEGREES {
         fitted
     } else {
         crate::mesh::rigid::RigidMotion::IDENTITY
@@ -306,7 +310,7 @@ pub fn pdc_refine(
         let warm = previous
             .as_ref()
             .filter(|_| params.warm_start == WarmStart::EveryRound);
-        let fitted = em_for_map(source, target, &map, params, warm, cancel)?;
+        let fitted = em_for_map(source, target, &map, params, warm, false, cancel)?;
         let (em, center, scale) = (&fitted.em, &fitted.center, fitted.scale);
         // Target vertices in the EM's normalized target frame.
         let target_n = Mat::from_fn(n_t, 3, |r, c| (target_all[(r, c)] - center[c]) / scale);
@@ -380,7 +384,7 @@ pub fn pdc_refine(
     let warm = previous
         .as_ref()
         .filter(|_| params.warm_start != WarmStart::Off);
-    let fitted = em_for_map(source, target, &map, params, warm, cancel)?;
+    let fitted = em_for_map(source, target, &map, params, warm, true, cancel)?;
     let deformed_source = (0..n_s)
         .map(|r| [0, 1, 2].map(|c| fitted.deformed_original(r, c)))
         .collect();
