@@ -27,32 +27,15 @@ use faer::{Mat, Par};
 use crate::cancel::CancelFlag;
 use crate::knn::VertexGraph;
 use crate::knn::nearest_neighbors_spatial;
+use crate::matcher::{ComponentsMatched, MatchError, MatchResult, Matcher};
 use crate::mesh::TriMesh;
 use crate::mesh::components::UNREFERENCED;
 use crate::mesh::rigid::RigidMotion;
-use crate::pipeline::{MatchError, MatchResult, Matcher};
 use crate::prepare::PreparedShape;
 use crate::quality::{QualityWeights, pair_quality};
 
 /// Fewest anchors of one island's rigid motion (3 would determine it; more average out noise).
 pub const MIN_ANCHORS: usize = 16;
-
-/// What was done with each side's components (vertex counts of the caller's input).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, utoipa::ToSchema)]
-pub struct ComponentsMatched {
-    /// Source vertices on its main part, matched intrinsically by the method.
-    pub source_main_vertices: usize,
-    /// Source vertices of other components, carried into place and matched in space.
-    pub source_carried_vertices: usize,
-    /// Source vertices of other components (islands) carried.
-    pub source_carried_components: usize,
-    /// Source vertices that no face uses (confidence 0).
-    pub source_unreferenced_vertices: usize,
-    /// Target vertices on its main part (the only ones main-part matches can land on).
-    pub target_main_vertices: usize,
-    /// Target vertices off its main part (reachable by carried vertices only).
-    pub target_other_vertices: usize,
-}
 
 /// Matches `source` to `target` with `matcher` and returns a result over the caller's input
 /// vertices (`[source.n_input_vertices()]`, values `< target.n_input_vertices()`), with the

@@ -2,7 +2,7 @@
 
 use pdcmatch::CancelFlag;
 use pdcmatch::mesh::{ReadInfo, TriMesh};
-use pdcmatch::pipeline::{MatcherOptions, Method, matcher_for};
+use pdcmatch::methods::{MatcherOptions, Method, matcher_for};
 use pdcmatch::prepare::{PrepareParams, prepare_mesh};
 use pdcmatch::shapes;
 use pdcmatch::spectral::geodesic::EdgeGraph;

@@ -5,8 +5,9 @@
 use faer::Par;
 use pdcmatch::assemble::match_inputs;
 use pdcmatch::cancel::CancelFlag;
+use pdcmatch::matcher::Matcher;
 use pdcmatch::mesh::{ReadInfo, TriMesh};
-use pdcmatch::pipeline::{Matcher, MatcherOptions, Method, matcher_for};
+use pdcmatch::methods::{MatcherOptions, Method, matcher_for};
 use pdcmatch::prepare::{PrepareError, PrepareParams, PreparedShape, prepare_mesh};
 use pdcmatch::quality::{QualityWeights, pair_quality};
 use pdcmatch::shapes;
@@ -68,7 +69,7 @@ fn eyes(mesh: &TriMesh) -> Vec<[f64; 3]> {
         .collect()
 }
 
-fn run(source: &PreparedShape, target: &PreparedShape) -> pdcmatch::pipeline::MatchResult {
+fn run(source: &PreparedShape, target: &PreparedShape) -> pdcmatch::matcher::MatchResult {
     match_inputs(matcher().as_ref(), source, target, &CancelFlag::new()).expect("match")
 }
 

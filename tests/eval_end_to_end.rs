@@ -8,9 +8,9 @@ use pdcmatch::cancel::CancelFlag;
 use pdcmatch::eval::{
     BenchmarkSet, DistanceCache, EvalError, EvalReport, Split, run_evaluation, write_pck_plot,
 };
+use pdcmatch::matcher::{MatchError, MatchResult, Matcher};
 use pdcmatch::mesh::normalize;
 use pdcmatch::mesh::write::write_off;
-use pdcmatch::pipeline::{MatchError, MatchResult, Matcher};
 use pdcmatch::prepare::{PrepareParams, PreparedShape};
 use pdcmatch::shapes::{bend, icosphere};
 use pdcmatch::spectral::geodesic::EdgeGraph;

@@ -2,8 +2,9 @@
 //! `pck -> auc` relation and thresholds.
 mod common;
 
-use pdcmatch::eval::metrics::linspace;
-use pdcmatch::eval::{auc, auroc, error_by_confidence_decile, mean, pck, pck_thresholds};
+use pdcmatch::eval::{auc, error_by_confidence_decile, mean, pck, pck_thresholds};
+use pdcmatch::stats::auroc;
+use pdcmatch::stats::linspace;
 
 #[test]
 fn pck_and_auc_hand_example() {

@@ -8,8 +8,9 @@ use std::sync::Arc;
 use pdcmatch::CancelFlag;
 use pdcmatch::learned::embedded::MODEL_BYTES;
 use pdcmatch::learned::{AdaptParams, AdaptedMatcher, LearnedMatcher, LearnedParams};
+use pdcmatch::matcher::{MatchError, Matcher};
 use pdcmatch::mesh::ReadInfo;
-use pdcmatch::pipeline::{MatchError, Matcher, MatcherOptions, adapted_matcher_for};
+use pdcmatch::methods::{MatcherOptions, adapted_matcher_for};
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_mesh};
 use pdcmatch::shapes;
 

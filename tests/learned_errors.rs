@@ -9,8 +9,9 @@ use candle_nn::{VarBuilder, VarMap};
 use pdcmatch::CancelFlag;
 use pdcmatch::features::{DiffusionNet, DiffusionNetConfig, InputKind};
 use pdcmatch::learned::{Branch, LearnedError, LearnedMatcher, LearnedParams};
+use pdcmatch::matcher::{MatchError, Matcher};
 use pdcmatch::mesh::ReadInfo;
-use pdcmatch::pipeline::{MatchError, Matcher, MatcherError, MatcherOptions, Method, matcher_for};
+use pdcmatch::methods::{MatcherError, MatcherOptions, Method, matcher_for};
 
 const ONE_THREAD: MatcherOptions = MatcherOptions {
     refine: None,
@@ -245,7 +246,7 @@ fn a_server_computing_fewer_eigenpairs_than_the_network_needs_refuses_to_start()
     let e = pdcmatch::server::AppState::new(small, m.clone())
         .err()
         .expect("refused");
-    assert!(e.to_string().contains("k >= 128"), "{e}");
+    assert!(e.to_string().contains("at least 128 eigenpairs"), "{e}");
     let enough = pdcmatch::server::ServerConfig {
         k: 128,
         max_k: 300,
@@ -326,7 +327,7 @@ fn an_ensemble_averages_its_members_and_refuses_mismatched_ones() {
         "{e:?}"
     );
     assert!(matches!(
-        pdcmatch::pipeline::adapted_matcher_for(
+        pdcmatch::methods::adapted_matcher_for(
             &[a, b],
             &ONE_THREAD,
             pdcmatch::learned::AdaptParams::default()
@@ -351,7 +352,7 @@ fn quality_gated_refinement_keeps_the_better_map() {
         )
         .expect("weights")
     };
-    let quality = |r: &pdcmatch::pipeline::MatchResult| {
+    let quality = |r: &pdcmatch::matcher::MatchResult| {
         pdcmatch::quality::pair_quality(
             &s,
             &t,

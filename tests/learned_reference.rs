@@ -171,7 +171,7 @@ fn end_to_end_from_raw_off_matches_the_fixture() {
     let mean100 = 100.0 * err.iter().sum::<f64>() / err.len() as f64;
     // The MatchResult path (ZoomOut and refinement off) must give the same map.
     let result =
-        pdcmatch::pipeline::Matcher::match_shapes(&matcher, &source, &target, &CancelFlag::new())
+        pdcmatch::matcher::Matcher::match_shapes(&matcher, &source, &target, &CancelFlag::new())
             .expect("match");
     eprintln!(
         "raw .off: pyx agreement {pyx:.5}, p2p {p2p:.5}, |Cxy| rel Frobenius {c20:.3e} (20x20) \
@@ -203,10 +203,10 @@ fn faust_r_subset_matches_reference_run() {
         .expect("pairs")
         .clone();
     let set = BenchmarkSet::open(&shared.join("data/FAUST_r"), None).expect("open FAUST_r");
-    let matcher = pdcmatch::pipeline::matcher_for(
-        pdcmatch::pipeline::Method::Learned,
+    let matcher = pdcmatch::methods::matcher_for(
+        pdcmatch::methods::Method::Learned,
         &[weights(&shared)],
-        &pdcmatch::pipeline::MatcherOptions {
+        &pdcmatch::methods::MatcherOptions {
             refine: Some(false),
             zoomout: Some(false),
             threads: 0,

@@ -7,10 +7,10 @@ use faer::Par;
 use pdcmatch::CancelFlag;
 use pdcmatch::mesh::ReadInfo;
 use pdcmatch::pdc::PdcError;
-use pdcmatch::pdc::auroc;
 use pdcmatch::pdc::refine::{Descriptors, RefineParams, WarmStart, pdc_refine};
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_mesh};
 use pdcmatch::shapes;
+use pdcmatch::stats::auroc;
 
 fn prepared(bend: f64) -> PreparedShape {
     let mut t = shapes::torus(40, 16, 1.0, 0.35);

@@ -2,9 +2,10 @@
 //! deformation recovery on meshes with their own eigenbasis, plus the AUROC helper.
 
 use faer::Mat;
-use pdcmatch::pdc::{EmParams, EmStart, PdcError, auroc, norm2, pdc_em, pdc_em_from};
+use pdcmatch::pdc::{EmParams, EmStart, PdcError, norm2, pdc_em, pdc_em_from};
 use pdcmatch::spectral::eigen::{EigenParams, Eigenbasis, eigenbasis};
 use pdcmatch::spectral::laplacian::{cotan_laplacian, lumped_mass};
+use pdcmatch::stats::auroc;
 use pdcmatch::{CancelFlag, TriMesh, shapes};
 
 /// SplitMix64: a tiny seeded generator, enough for reproducible test data.

@@ -61,7 +61,10 @@ async fn every_request_form_gives_the_same_match() {
     assert_eq!(a["n_target"], tgt.n_vertices());
     assert_eq!(a["method"], "axiomatic");
     assert_eq!(a["source_report"]["n_vertices"], n);
-    assert!(a["fmap"].is_null(), "fmap only on request");
+    assert!(
+        a["fmap_source_from_target"].is_null(),
+        "fmap only on request"
+    );
     assert!(a["timings_ms"]["total"].as_f64().unwrap() > 0.0);
 
     // 2. Inline JSON, asking for the fmap too: same map. The source is sent as the positions
@@ -84,7 +87,7 @@ async fn every_request_form_gives_the_same_match() {
         close(&b["confidence"], &a["confidence"]),
         "confidences differ"
     );
-    let fmap = b["fmap"].as_array().unwrap();
+    let fmap = b["fmap_source_from_target"].as_array().unwrap();
     assert_eq!(fmap.len(), 12);
     assert_eq!(fmap[0].as_array().unwrap().len(), 12);
     // Same canonical mesh as the OFF part, so the JSON request hit the cache.
@@ -275,7 +278,7 @@ async fn faust_pair_over_http_equals_the_library() {
         .unwrap();
     assert_eq!(res.status(), 200);
     let v: Value = res.json().await.unwrap();
-    let params = pdcmatch::server::work::prepare_params(&state, 30);
+    let params = pdcmatch::server::work::prepare_params(&state, 30).expect("k = 30 is valid");
     let flag = pdcmatch::CancelFlag::new();
     let pa = pdcmatch::prepare::prepare_bytes(&sa, Some("a.off"), &params, &flag).unwrap();
     let pb = pdcmatch::prepare::prepare_bytes(&sb, Some("b.off"), &params, &flag).unwrap();

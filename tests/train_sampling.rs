@@ -5,8 +5,8 @@
 use candle_core::DType;
 use pdcmatch::CancelFlag;
 use pdcmatch::mesh::ReadInfo;
-use pdcmatch::mesh::decimate::{DecimateParams, decimate_to_edge_length};
 use pdcmatch::prepare::{PrepareParams, prepare_mesh};
+use pdcmatch::remesh::decimate::{DecimateParams, decimate_to_edge_length};
 use pdcmatch::shapes::icosphere;
 use pdcmatch::train::{
     SampleBy, TrainShape, inclusion_probabilities, projector_on, sample_vertices_weighted,

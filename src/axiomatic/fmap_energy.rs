@@ -26,7 +26,7 @@ use faer::linalg::solvers::Solve;
 use faer::{Accum, Mat, MatRef, Par, Side};
 
 use crate::fmap::resolvent_mask;
-use crate::pipeline::MatchError;
+use crate::matcher::MatchError;
 use crate::prepare::PreparedShape;
 
 /// Term weights of the energy (each term is normalized to unit scale first, see module doc).
@@ -70,6 +70,20 @@ pub struct ReducedOperators {
     pub orientation: Vec<Mat<f64>>,
 }
 
+/// Heap bytes of the [`ReducedOperators`] this method will memoize in `shape` at the default
+/// parameters (`k^2` per descriptor for the multiplication and orientation operators, plus the
+/// `[k, n_descriptors]` spectral descriptors); 0 for a shape without gradient operators, which
+/// the method refuses. The service's cache weighs shapes with it before any match ran.
+pub fn memo_bytes(shape: &PreparedShape) -> u64 {
+    if shape.gradients.is_none() {
+        return 0;
+    }
+    let params = OrientedFmapParams::default();
+    let k = params.k.min(shape.basis.k()) as u64;
+    let nf = shape.wks.ncols().div_ceil(params.descriptor_stride.max(1)) as u64;
+    8 * (k * k * 2 * nf + k * nf)
+}
+
 /// `y = G x` for a CSR `g: [n, n]` and dense `x: [n, k]`.
 fn csr_times(g: &faer::sparse::SparseRowMat<usize, f64>, x: MatRef<'_, f64>) -> Mat<f64> {
     let (n, k) = (g.nrows(), x.ncols());
@@ -97,16 +111,21 @@ pub fn shape_operators(
 ) -> Result<std::sync::Arc<ReducedOperators>, MatchError> {
     let k = params.k.min(shape.basis.k());
     let stride = params.descriptor_stride.max(1);
-    if let Some(ops) = shape.axiomatic_operators.get()
+    if let Some(ops) = shape.memo.get::<ReducedOperators>()
         && ops.k == k
         && ops.descriptor_stride == stride
     {
-        return Ok(ops.clone());
+        return Ok(ops);
     }
     let ops = std::sync::Arc::new(reduced_operators(shape, params)?);
-    // Another thread may have set it meanwhile: either value is the same computation.
-    let _ = shape.axiomatic_operators.set(ops.clone());
-    Ok(ops)
+    // Another thread may have stored one meanwhile (the same computation); a stored one of
+    // other parameters stays and this call's is used once.
+    let stored = shape.memo.get_or_insert(ops.clone());
+    if stored.k == k && stored.descriptor_stride == stride {
+        Ok(stored)
+    } else {
+        Ok(ops)
+    }
 }
 
 /// Builds the reduced operators of `shape` for the first `k` eigenpairs.

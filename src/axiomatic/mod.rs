@@ -12,9 +12,9 @@ use faer::Par;
 use crate::cancel::CancelFlag;
 use crate::fmap::{ZoomOutParams, zoomout};
 use crate::knn::{GraphSearchParams, VertexGraph, nearest_neighbors_on_graph};
+use crate::matcher::{MatchError, MatchResult, Matcher};
 use crate::pdc::GramPrecision;
 use crate::pdc::refine::{RefineParams, WarmStart, pdc_refine};
-use crate::pipeline::{MatchError, MatchResult, Matcher};
 use crate::prepare::PreparedShape;
 use crate::spectral::eigen::par_for;
 use crate::timing::Timings;
@@ -30,31 +30,25 @@ pub struct AxiomaticParams {
     /// Intermediate ZoomOut steps on this many area-sampled vertices per shape (None: all).
     pub zoomout_subsample: Option<usize>,
     /// ZoomOut's extra full-resolution projection after the sampled steps (see
-    /// [`ZoomOutParams::project_at_full`]). Off by default: on the first 100 test pairs it
-    /// improves FAUST_a from 5.85 to 5.40 (error x100) for one more full-resolution search
-    /// (+25 % of the 5k pair's time), which the pair's time budget does not have.
+    /// [`ZoomOutParams::project_at_full`]). Off by default: it helps anisotropic meshes for one
+    /// more full-resolution search, which the pair's time budget does not have
+    /// (docs/experiments.md, "Axiomatic ZoomOut").
     pub zoomout_project_at_full: bool,
     /// With `zoomout_project_at_full`: that projection's search against this many area-sampled
-    /// source vertices (see [`ZoomOutParams::project_sample`]; None: all). 2000: FAUST_a 5.50,
-    /// FAUST_r 3.43 (3.49 without the projection) on the first 100 test pairs, for 0.4 of a
-    /// full search at 5k.
+    /// source vertices (see [`ZoomOutParams::project_sample`]; None: all).
     pub zoomout_project_sample: Option<usize>,
     /// ZoomOut's final point map among this many area-sampled target vertices (see
     /// [`ZoomOutParams::final_sample`]; None: all), then polished on the full target mesh
-    /// (`zoomout_final_polish`). The exhaustive `n_s x n_t x k_end` search was a quarter of
-    /// the 5k pair's time and 85 % of a 100k pair's; among 1200 samples it costs a quarter of
-    /// that at 5k and grows linearly with the mesh. All test pairs (error x100, exact search ->
-    /// 1200 samples + polish): FAUST_r 4.826 -> 4.825, FAUST_a 7.807 -> 7.909 (+1.3 %),
-    /// SCAPE_a 14.181 -> 14.144, SMAL_r 30.144 -> 30.126. Without the polish, 2500 samples
-    /// cost FAUST_a 4.5 % (8.16).
+    /// (`zoomout_final_polish`). The exhaustive search costs `O(n_s n_t k_end)`; among `m`
+    /// samples it is `O(n_s m k_end)` plus the polish, linear in the target's size
+    /// (accuracy against the exhaustive search: docs/experiments.md, "Axiomatic ZoomOut").
     pub zoomout_final_sample: Option<usize>,
     /// With `zoomout_final_sample` below the target's vertex count: each match among the
     /// samples is polished into a match among all target vertices by a local search on the
     /// target mesh in ZoomOut's final embedding ([`crate::knn::nearest_neighbors_on_graph`]:
     /// two rings, then downhill along edges), which removes the sampling's quantization for a
-    /// few dozen distances per vertex. What it cannot recover are exact winners in another
-    /// basin of the distance than the best sample's (FAUST_a's 1.3 %). `None`: the sampled
-    /// matches are kept.
+    /// few dozen distances per vertex. It cannot recover exact winners in another basin of the
+    /// distance than the best sample's. `None`: the sampled matches are kept.
     pub zoomout_final_polish: Option<GraphSearchParams>,
     /// PDC refinement (and confidences). With `refine = false` the confidences still come from
     /// one EM on the ZoomOut map.
@@ -83,14 +77,9 @@ impl Default for AxiomaticParams {
 }
 
 /// The refinement settings of `axiomatic`: [`RefineParams::default`] with three changes for
-/// speed, measured on all 400 FAUST_r test pairs (`pdcmatch eval --set FAUST_r --method
-/// axiomatic`; error x100, AUC, confidence AUROC). The f32 block Gram and a warm-started final
-/// EM left the result unchanged (5.34, 0.854, 0.728 before and after); then capping every EM
-/// at `max_iter` 7 (6 passes instead of up to 19) moved it to 5.37, 0.855, 0.767, for about
-/// half the refinement time. (Capping only the EMs that steer re-matching and keeping 19
-/// passes for the final one gave 5.37, 0.855, 0.765: the confidences do not need them.)
-/// Chosen on FAUST_r alone: on all 400 FAUST_a pairs the cap cost 3.7 % (10.43 -> 10.81, with
-/// ZoomOut's earlier uniform vertex samples).
+/// speed: the f32 block Gram, a warm-started final EM, and every EM capped at `max_iter` 7
+/// (6 passes instead of up to 19), about half the refinement time; the measurements behind
+/// them are in docs/experiments.md ("Axiomatic refinement").
 pub fn axiomatic_refine_params() -> RefineParams {
     let mut params = RefineParams {
         warm_start: WarmStart::Final,
@@ -233,11 +222,11 @@ impl Matcher for AxiomaticMatcher {
             })
             .map_err(MatchError::from_pdc("pdc_refine"))?;
 
-        crate::pipeline::finish_match(
+        crate::matcher::finish_match(
             source,
             target,
             refined,
-            crate::pipeline::FinalFmap { k: k_end, par },
+            crate::matcher::FinalFmap { k: k_end, par },
             timings,
             "axiomatic",
             None,

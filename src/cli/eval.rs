@@ -16,7 +16,7 @@ use pdcmatch::eval::pairs::PairList;
 use pdcmatch::eval::plot::write_pck_plot;
 use pdcmatch::eval::protocol::Protocol;
 use pdcmatch::eval::report::run_pair_list;
-use pdcmatch::pipeline::Method;
+use pdcmatch::methods::Method;
 use pdcmatch::prepare::PrepareParams;
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -164,15 +164,13 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let set = BenchmarkSet::open(&dir, Some(&args.set))
         .with_context(|| format!("opening {}", dir.display()))?;
     let split = args.split.split();
-    let mut params = PrepareParams::default();
-    params.eigen.k = args.k;
-    params.eigen.threads = args.threads;
     let matcher = super::build_matcher(
         args.method,
         &args.weights,
         &args.pipeline.options(args.threads),
         adapt_steps,
     )?;
+    let params = PrepareParams::for_method(matcher.as_ref(), args.k, args.threads)?;
     let cache = DistanceCache::new(Some(args.cache_dir.clone()));
     let progress = std::io::stderr().is_terminal();
     let pairs = match &args.pairs {

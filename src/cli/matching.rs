@@ -6,9 +6,11 @@ use anyhow::Context;
 use clap::{Args, ValueEnum};
 use faer::Mat;
 use pdcmatch::CancelFlag;
+use pdcmatch::matcher::MatchResult;
 use pdcmatch::mesh::{PlyEncoding, TriMesh, write::write_ply};
-use pdcmatch::pipeline::{MatchResult, Method};
+use pdcmatch::methods::Method;
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_bytes};
+use pdcmatch::response::{Include, MatchResponse};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum OutputFormat {
@@ -63,42 +65,42 @@ fn prepare(path: &Path, params: &PrepareParams) -> anyhow::Result<PreparedShape>
 }
 
 pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
-    let mut params = PrepareParams::default();
-    params.eigen.k = args.k;
-    params.eigen.threads = args.threads;
-    let source = prepare(&args.source, &params)?;
-    let target = prepare(&args.target, &params)?;
     let matcher = super::build_matcher(
         args.method,
         &args.weights,
         &args.pipeline.options(args.threads),
         args.adapt,
     )?;
+    let params = PrepareParams::for_method(matcher.as_ref(), args.k, args.threads)?;
+    let source = prepare(&args.source, &params)?;
+    let target = prepare(&args.target, &params)?;
     let result =
         pdcmatch::assemble::match_inputs(matcher.as_ref(), &source, &target, &CancelFlag::new())
             .context("matching")?;
-    let json = result_json(&source, &target, &result, args.full);
-    let text = serde_json::to_string(&json)?;
+    if let Some(dir) = &args.export_colors {
+        export_colors(dir, &source, &target, &result)?;
+    }
+    let response = response(&source, &target, result, args.k, args.full);
+    let text = serde_json::to_string(&response)?;
     match &args.out {
         Some(path) => {
             std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?
         }
         None => println!("{text}"),
     }
-    if let Some(dir) = &args.export_colors {
-        export_colors(dir, &source, &target, &result)?;
-    }
     Ok(())
 }
 
-/// The documented JSON result (shared with `eval`-style tooling): `target_from_source`,
-/// `confidence`, `timings_ms` (preparation of each shape and the match stages), ...
-pub fn result_json(
+/// The result as the service returns it ([`MatchResponse`]): the map and confidences, and with
+/// `full` the functional map and the deformed source; timings include both shapes'
+/// preparation (`source_*`, `target_*`).
+fn response(
     source: &PreparedShape,
     target: &PreparedShape,
-    result: &MatchResult,
+    result: MatchResult,
+    k: usize,
     full: bool,
-) -> serde_json::Value {
+) -> MatchResponse {
     let mut timings = pdcmatch::timing::Timings::new();
     for (s, ms) in &source.timings.0 {
         timings.add(&format!("source_{s}"), *ms);
@@ -107,34 +109,12 @@ pub fn result_json(
         timings.add(&format!("target_{s}"), *ms);
     }
     timings.extend(&result.timings);
-    let mut v = serde_json::json!({
-        "method": result.method,
-        "model": result.model,
-        "n_source": source.n_input_vertices(),
-        "n_target": target.n_input_vertices(),
-        "quality": result.quality,
-        "components": result.components,
-        "target_from_source": result.target_from_source,
-        "confidence": result.confidence.iter().map(|&c| c as f32).collect::<Vec<f32>>(),
-        "timings_ms": timings,
-        "source_report": source.report,
-        "target_report": target.report,
-    });
-    if full {
-        let c = &result.fmap_source_from_target;
-        v["fmap_source_from_target"] = serde_json::json!(
-            (0..c.nrows())
-                .map(|r| (0..c.ncols()).map(|q| c[(r, q)]).collect::<Vec<f64>>())
-                .collect::<Vec<_>>()
-        );
-        // In the caller's target units.
-        v["deformed_source"] = serde_json::json!(result.deformed_source.as_ref().map(|d| {
-            d.iter()
-                .map(|&p| target.normalization.to_caller(p))
-                .collect::<Vec<[f64; 3]>>()
-        }));
-    }
-    v
+    let include = if full {
+        Include::all()
+    } else {
+        Include::default()
+    };
+    MatchResponse::new(source, target, result, include, k, timings)
 }
 
 /// A smooth colour per source vertex: its normalized position mapped to RGB.

@@ -1,10 +1,6 @@
 //! Subcommand implementations of the `pdcmatch` binary.
 
 pub mod bench;
-pub mod bench_dnet;
-pub mod bench_learned;
-pub mod bench_pair;
-pub mod bench_train;
 pub mod eval;
 pub mod heap;
 pub mod matching;
@@ -14,7 +10,8 @@ pub mod serve;
 pub mod spectrum;
 pub mod train;
 
-use pdcmatch::pipeline::{Matcher, MatcherOptions, Method, adapted_matcher_for, matcher_for};
+use pdcmatch::matcher::Matcher;
+use pdcmatch::methods::{MatcherOptions, Method, adapted_matcher_for, matcher_for};
 
 /// `--X` / `--no-X` (mutually exclusive) as an on/off choice; neither: the method's default.
 pub fn on_off_flag(on: bool, off: bool) -> Option<bool> {

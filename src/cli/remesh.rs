@@ -5,9 +5,9 @@
 //! shapes are test shapes, so settings meant for such meshes are chosen here on held-out
 //! *training* shapes remeshed the same way: a target edge length that ramps from `dense` to
 //! `coarse` across a plane normal to `--direction`, reached by half-edge collapses
-//! ([`pdcmatch::mesh::decimate`]), optionally after midpoint subdivision so that the dense side
+//! ([`pdcmatch::remesh::decimate`]), optionally after midpoint subdivision so that the dense side
 //! can be finer than the input, then tangential relaxation with Delaunay flips
-//! ([`pdcmatch::mesh::relax`], [`pdcmatch::mesh::flip`]) for a remesher's triangle quality.
+//! ([`pdcmatch::remesh::relax`], [`pdcmatch::remesh::flip`]) for a remesher's triangle quality.
 //! Each landmark goes to the output vertex nearest its input position (Euclidean; at most
 //! about one coarse edge away), as FAUST_a's own truth was transferred; with `--relax 0` kept
 //! vertices are input vertices and their landmarks stay exactly where they were.
@@ -17,13 +17,13 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use pdcmatch::eval::dataset::{BenchmarkSet, Correspondence, vts_text};
 use pdcmatch::knn::nearest_vertices;
-use pdcmatch::mesh::decimate::{
+use pdcmatch::mesh::format::{ReadLimits, read_mesh_file};
+use pdcmatch::mesh::write::write_off;
+use pdcmatch::remesh::decimate::{
     DecimateParams, MEDIAN_OVER_BOUND, decimate_to_edge_length, median_edge, median_edge_where,
 };
-use pdcmatch::mesh::flip::{FlipParams, flip_to_delaunay};
-use pdcmatch::mesh::format::{ReadLimits, read_mesh_file};
-use pdcmatch::mesh::relax::relax_onto;
-use pdcmatch::mesh::write::write_off;
+use pdcmatch::remesh::flip::{FlipParams, flip_to_delaunay};
+use pdcmatch::remesh::relax::relax_onto;
 use pdcmatch::shapes::subdivide_midpoint;
 
 #[derive(clap::Args, Debug)]

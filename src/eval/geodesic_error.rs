@@ -12,7 +12,8 @@
 //! # Cache file (`<dir>/<shape>-<key>.dist`, little endian)
 //! `b"PDCDIST\0"`, `u32` version, `u32` 0, `u64` key, `u64` n_vertices, `u64` n_sources,
 //! `[u32; n_sources]` ascending source ids, `[f32; n_sources * n_vertices]` rows, then a `u64`
-//! checksum of every preceding byte. `key` hashes the normalized positions (f64 bits) and faces,
+//! checksum of every preceding byte (blake3, first 8 bytes). `key` is the normalized mesh's
+//! content key ([`crate::store::mesh_key`], first 8 bytes),
 //! so a changed mesh or normalization never reads stale distances. Files are written to a
 //! temporary name and renamed, so readers see a whole file or none; a truncated or corrupted file
 //! (length or checksum mismatch) is reported in [`RowsOrigin::Recomputed`] and rewritten.
@@ -26,89 +27,25 @@ use super::EvalError;
 use crate::cancel::CancelFlag;
 use crate::mesh::TriMesh;
 use crate::spectral::geodesic::EdgeGraph;
+use crate::store::ContentHasher;
 
 pub use super::landmark_errors::pair_errors;
 
 const MAGIC: &[u8; 8] = b"PDCDIST\0";
-/// Bump when the distance definition or the file layout changes.
-const VERSION: u32 = 1;
+/// Bump when the distance definition, the file layout or the hashing changes (2: blake3 key and
+/// checksum).
+const VERSION: u32 = 2;
+/// Domain of the file checksum ([`ContentHasher`] over every preceding byte, first 8 bytes).
+const CHECKSUM_DOMAIN: &str = "pdcmatch-geodesic-rows-v2";
 const HEADER_BYTES: u64 = 8 + 4 + 4 + 8 + 8 + 8;
 /// Sources per parallel Dijkstra batch: bounds the f64 scratch (256 x 5000 x 8 B = 10 MB) and
 /// how often `cancel` is checked.
 const BATCH: usize = 256;
 
-/// A 64-bit word-wise hash: `h = (h ^ w) * P` per little-endian u64 word (tail zero-padded, length
-/// mixed in at the end). Each step is a bijection of `h`, so any change confined to one word always
-/// changes the result; it is a corruption check and a cache key, not a cryptographic hash.
-#[derive(Clone)]
-struct Fold64 {
-    h: u64,
-    buf: [u8; 8],
-    fill: usize,
-    len: u64,
-}
-
-impl Fold64 {
-    const P: u64 = 0x0000_0100_0000_01b3; // FNV-64 prime (odd)
-    fn new() -> Self {
-        Self {
-            h: 0xcbf2_9ce4_8422_2325,
-            buf: [0; 8],
-            fill: 0,
-            len: 0,
-        }
-    }
-    fn word(&mut self, w: u64) {
-        self.h = (self.h ^ w).wrapping_mul(Self::P).rotate_left(29);
-    }
-    fn update(&mut self, mut bytes: &[u8]) {
-        self.len += bytes.len() as u64;
-        while self.fill > 0 && !bytes.is_empty() {
-            self.buf[self.fill] = bytes[0];
-            self.fill = (self.fill + 1) % 8;
-            bytes = &bytes[1..];
-            if self.fill == 0 {
-                self.word(u64::from_le_bytes(self.buf));
-            }
-        }
-        let mut chunks = bytes.chunks_exact(8);
-        for c in &mut chunks {
-            let mut w = [0u8; 8];
-            w.copy_from_slice(c);
-            self.word(u64::from_le_bytes(w));
-        }
-        for &b in chunks.remainder() {
-            self.buf[self.fill] = b;
-            self.fill += 1;
-        }
-    }
-    fn finish(mut self) -> u64 {
-        if self.fill > 0 {
-            self.buf[self.fill..].fill(0);
-            self.word(u64::from_le_bytes(self.buf));
-        }
-        let len = self.len;
-        self.word(len);
-        self.h
-    }
-}
-
-/// Cache key of a normalized mesh: its counts, positions (f64 bits) and faces.
+/// Cache key of a normalized mesh: the first 8 bytes of its content key
+/// ([`crate::store::mesh_key`]: counts, positions, faces).
 pub fn mesh_key(mesh: &TriMesh) -> u64 {
-    let mut h = Fold64::new();
-    h.update(&(mesh.n_vertices() as u64).to_le_bytes());
-    h.update(&(mesh.n_faces() as u64).to_le_bytes());
-    for p in &mesh.positions {
-        for c in p {
-            h.update(&c.to_bits().to_le_bytes());
-        }
-    }
-    for f in &mesh.faces {
-        for i in f {
-            h.update(&i.to_le_bytes());
-        }
-    }
-    h.finish()
+    crate::store::key::short(&crate::store::mesh_key(mesh))
 }
 
 /// Where a [`DistanceRows`] came from.
@@ -333,11 +270,11 @@ fn read_cache(path: &Path, key: u64, n: usize) -> Result<(Vec<u32>, Vec<f32>), S
     let file = File::open(path).map_err(|e| format!("open: {e}"))?;
     let file_len = file.metadata().map_err(|e| format!("stat: {e}"))?.len();
     let mut r = BufReader::with_capacity(1 << 20, file);
-    let mut h = Fold64::new();
+    let mut h = ContentHasher::new(CHECKSUM_DOMAIN);
     let mut header = [0u8; HEADER_BYTES as usize];
     r.read_exact(&mut header)
         .map_err(|_| "truncated header".to_string())?;
-    h.update(&header);
+    h.bytes(&header);
     let u64_at = |o: usize| {
         let mut b = [0u8; 8];
         b.copy_from_slice(&header[o..o + 8]);
@@ -369,7 +306,7 @@ fn read_cache(path: &Path, key: u64, n: usize) -> Result<(Vec<u32>, Vec<f32>), S
     let mut buf = vec![0u8; 4 * n_src as usize];
     r.read_exact(&mut buf)
         .map_err(|e| format!("read sources: {e}"))?;
-    h.update(&buf);
+    h.bytes(&buf);
     let sources: Vec<u32> = buf
         .chunks_exact(4)
         .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
@@ -385,7 +322,7 @@ fn read_cache(path: &Path, key: u64, n: usize) -> Result<(Vec<u32>, Vec<f32>), S
         let take = (4 * (total - data.len())).min(chunk.len());
         r.read_exact(&mut chunk[..take])
             .map_err(|e| format!("read rows: {e}"))?;
-        h.update(&chunk[..take]);
+        h.bytes(&chunk[..take]);
         data.extend(
             chunk[..take]
                 .chunks_exact(4)
@@ -395,7 +332,7 @@ fn read_cache(path: &Path, key: u64, n: usize) -> Result<(Vec<u32>, Vec<f32>), S
     let mut stored = [0u8; 8];
     r.read_exact(&mut stored)
         .map_err(|e| format!("read checksum: {e}"))?;
-    if u64::from_le_bytes(stored) != h.finish() {
+    if u64::from_le_bytes(stored) != h.finish_u64() {
         return Err("checksum mismatch (corrupted)".into());
     }
     Ok((sources, data))
@@ -419,9 +356,9 @@ fn write_cache(
     ));
     let result = (|| -> std::io::Result<()> {
         let mut w = BufWriter::with_capacity(1 << 20, File::create(&tmp)?);
-        let mut h = Fold64::new();
+        let mut h = ContentHasher::new(CHECKSUM_DOMAIN);
         let mut put = |w: &mut BufWriter<File>, b: &[u8]| -> std::io::Result<()> {
-            h.update(b);
+            h.bytes(b);
             w.write_all(b)
         };
         put(&mut w, MAGIC)?;
@@ -438,7 +375,7 @@ fn write_cache(
             chunk.extend(block.iter().flat_map(|d| d.to_le_bytes()));
             put(&mut w, &chunk)?;
         }
-        let sum = h.finish();
+        let sum = h.finish_u64();
         w.write_all(&sum.to_le_bytes())?;
         w.into_inner().map_err(|e| e.into_error())?.sync_all()
     })();

@@ -1,23 +1,7 @@
 //! Accuracy metrics over per-landmark geodesic errors (normalized units, not x100) and quality
 //! metrics of per-landmark confidences.
 
-use std::cmp::Ordering;
-
-/// `n` evenly spaced values from `start` to `stop` inclusive, computed as numpy's `linspace`
-/// (`start + i * ((stop - start) / (n - 1))`, last value set to `stop`), so thresholds compare
-/// bit-identically with the reference's.
-pub fn linspace(start: f64, stop: f64, n: usize) -> Vec<f64> {
-    match n {
-        0 => Vec::new(),
-        1 => vec![start],
-        _ => {
-            let step = (stop - start) / (n - 1) as f64;
-            let mut v: Vec<f64> = (0..n).map(|i| i as f64 * step + start).collect();
-            v[n - 1] = stop;
-            v
-        }
-    }
-}
+use crate::stats::linspace;
 
 /// The reference's PCK thresholds: `linspace(0, 0.20, 40)`, normalized units.
 pub fn pck_thresholds() -> Vec<f64> {
@@ -56,38 +40,6 @@ pub fn auc(pck: &[f64]) -> f64 {
     (1..pck.len())
         .map(|i| (x[i] - x[i - 1]) * (pck[i] + pck[i - 1]) / 2.0)
         .sum()
-}
-
-/// Area under the ROC curve of `scores` for binary `labels` (true = positive): the probability
-/// that a random positive scores higher than a random negative, ties counted 1/2 (Mann-Whitney U
-/// with mid-ranks). O(n log n). NaN when there are no positives or no negatives, or the lengths
-/// differ.
-pub fn auroc(scores: &[f64], labels: &[bool]) -> f64 {
-    if scores.len() != labels.len() {
-        return f64::NAN;
-    }
-    let n_pos = labels.iter().filter(|&&l| l).count();
-    let n_neg = labels.len() - n_pos;
-    if n_pos == 0 || n_neg == 0 {
-        return f64::NAN;
-    }
-    let mut order: Vec<usize> = (0..scores.len()).collect();
-    order.sort_unstable_by(|&a, &b| scores[a].total_cmp(&scores[b]));
-    // Sum of the (1-based, mid-rank for ties) ranks of the positives.
-    let mut rank_sum = 0.0;
-    let mut i = 0;
-    while i < order.len() {
-        let mut j = i + 1;
-        while j < order.len() && scores[order[j]].total_cmp(&scores[order[i]]) == Ordering::Equal {
-            j += 1;
-        }
-        let mid_rank = (i + 1 + j) as f64 / 2.0;
-        let pos_in_tie = order[i..j].iter().filter(|&&k| labels[k]).count();
-        rank_sum += mid_rank * pos_in_tie as f64;
-        i = j;
-    }
-    let (p, n) = (n_pos as f64, n_neg as f64);
-    (rank_sum - p * (p + 1.0) / 2.0) / (p * n)
 }
 
 /// Errors of the landmarks in one confidence decile.

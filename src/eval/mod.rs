@@ -5,7 +5,7 @@
 //! The reference evaluates a benchmark pair `(X, Y)` with a point map `p2p: Y -> X` (for every
 //! vertex of Y a vertex of X) and measures on X:
 //! `err_l = d_X(X.vts[l], p2p[Y.vts[l]])`.
-//! Our [`crate::pipeline::Matcher`] maps **source -> target** (`target_from_source`), so for the
+//! Our [`crate::matcher::Matcher`] maps **source -> target** (`target_from_source`), so for the
 //! pair `(X, Y)` the harness matches **source = Y, target = X** and computes
 //! `err_l = d_target(corr_target[l], target_from_source[corr_source[l]])`.
 //! Every [`report::PairReport`] names its `source` and `target` explicitly.
@@ -50,15 +50,15 @@ use std::path::{Path, PathBuf};
 
 use thiserror::Error;
 
+use crate::matcher::MatchError;
 use crate::mesh::MeshError;
-use crate::pipeline::MatchError;
 use crate::prepare::PrepareError;
 use crate::spectral::SpectralError;
 
 pub use dataset::{BenchmarkSet, Correspondence, ShapeEntry, Split};
 pub use geodesic_error::{DistanceCache, DistanceRows};
 pub use landmark_errors::{LandmarkErrors, landmark_errors, pair_errors};
-pub use metrics::{DecileStat, auc, auroc, error_by_confidence_decile, mean, pck, pck_thresholds};
+pub use metrics::{DecileStat, auc, error_by_confidence_decile, mean, pck, pck_thresholds};
 pub use pairs::{PairFileError, PairList, PairOrigin, parse_pair_file};
 pub use plot::{Axes, write_line_plot, write_pck_plot};
 pub use protocol::{Protocol, ProtocolError, reference_adapt_steps};

@@ -13,8 +13,8 @@ use super::landmark_errors::landmark_errors;
 use super::metrics::{self, DecileStat};
 use super::pairs::{PairList, PairOrigin};
 use crate::cancel::CancelFlag;
+use crate::matcher::{MatchError, MatchResult, Matcher};
 use crate::mesh::{normalize, read_mesh_file};
-use crate::pipeline::{MatchError, MatchResult, Matcher};
 use crate::prepare::{PrepareError, PrepareParams, PreparedShape, prepare_bytes};
 use crate::spectral::SpectralError;
 use crate::timing::Timings;
@@ -463,7 +463,7 @@ pub fn run_pair_list(
             .iter()
             .map(|&e| e < CONFIDENCE_POSITIVE_ERROR)
             .collect();
-        let a = metrics::auroc(&all_conf, &labels);
+        let a = crate::stats::auroc(&all_conf, &labels);
         (
             a.is_finite().then_some(a),
             metrics::error_by_confidence_decile(&all_err, &all_conf),
@@ -480,7 +480,7 @@ pub fn run_pair_list(
             })
             .collect();
         let (scores, bad): (Vec<f64>, Vec<bool>) = scored.into_iter().unzip();
-        let a = metrics::auroc(&scores, &bad);
+        let a = crate::stats::auroc(&scores, &bad);
         a.is_finite().then_some(a)
     };
     Ok(EvalReport {

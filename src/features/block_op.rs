@@ -15,17 +15,22 @@
 use std::ops::Range;
 use std::sync::{Arc, Mutex};
 
+use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
 use faer::reborrow::ReborrowMut;
 use rayon::prelude::*;
 
+use super::dtype::for_real_dtype;
 use super::kernels::{DropoutMask, Real, col_sums, gemm, gemm_new, par_rows, rm, rm_mut, slice};
 use super::linear_op::with_slice;
 use super::sparse_op::SparseCsr;
 
+/// The reference clamps diffusion times from below at this value before every forward.
+pub const MIN_DIFFUSION_TIME: f64 = 1e-8;
+
 /// Clamp of the diffusion times, applied as a straight-through estimator: the forward uses
-/// `max(t, 1e-8)`, the gradient reaches `t` unchanged.
-const MIN_T: f64 = super::diffusion_net::MIN_DIFFUSION_TIME;
+/// `max(t, MIN_DIFFUSION_TIME)`, the gradient reaches `t` unchanged.
+const MIN_T: f64 = MIN_DIFFUSION_TIME;
 
 /// Spectral coefficients below this are flushed to zero: long times on high modes underflow
 /// into subnormals that make every later GEMM several times slower on x86, and a coefficient
@@ -113,11 +118,16 @@ pub(crate) struct BlockOp {
     pub saved: Option<SavedSlot>,
 }
 
-fn wrap_f32(s: Saved<f32>) -> AnySaved {
-    AnySaved::F32(s)
+impl From<Saved<f32>> for AnySaved {
+    fn from(s: Saved<f32>) -> Self {
+        AnySaved::F32(s)
+    }
 }
-fn wrap_f64(s: Saved<f64>) -> AnySaved {
-    AnySaved::F64(s)
+
+impl From<Saved<f64>> for AnySaved {
+    fn from(s: Saved<f64>) -> Self {
+        AnySaved::F64(s)
+    }
 }
 
 /// Scale of hidden layer `l`'s mask: the value a kept unit is multiplied by.
@@ -440,7 +450,7 @@ impl CustomOp2 for BlockOp {
             }
         }
         macro_rules! go {
-            ($ty:ty, $wrap:ident) => {{
+            ($ty:ty) => {{
                 let x = slice::<$ty>(s1, l1, "block x")?;
                 let prm = slice::<$ty>(s2, l2, "block params")?;
                 let (out, saved) = self.fwd::<$ty>(x, prm, n)?;
@@ -448,17 +458,13 @@ impl CustomOp2 for BlockOp {
                     *slot
                         .lock()
                         .map_err(|_| candle_core::Error::Msg("block: poisoned".into()))? =
-                        Some($wrap(saved));
+                        Some(AnySaved::from(saved));
                 }
                 Ok((<$ty>::to_cpu_storage_owned(out), Shape::from((n, c))))
             }};
         }
         use candle_core::WithDType;
-        match s1 {
-            CpuStorage::F32(_) => go!(f32, wrap_f32),
-            CpuStorage::F64(_) => go!(f64, wrap_f64),
-            _ => candle_core::bail!("block: only f32 and f64 are supported"),
-        }
+        for_real_dtype!(s1.dtype(), "block", |T| go!(T))
     }
 
     fn bwd(

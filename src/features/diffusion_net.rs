@@ -18,14 +18,12 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
 
 use super::FeatureError;
+pub use super::block_op::MIN_DIFFUSION_TIME;
 use super::block_op::{AnySaved, BlockConsts, BlockOp, PackedLayout, SavedSlot};
 use super::dropout::Dropout;
 use super::inputs::ShapeInputs;
 use super::kernels::{DropoutMask, splitmix64};
 use super::linear_op::linear;
-
-/// The reference clamps diffusion times from below at this value before every forward.
-pub const MIN_DIFFUSION_TIME: f64 = 1e-8;
 
 /// Architecture hyper-parameters. [`Default`] is the PDCMatch WKS model.
 #[derive(Debug, Clone, PartialEq)]

@@ -3,8 +3,10 @@
 //! when `x` carries no gradient (the WKS input), which saves a third of its GEMM work.
 //! The gradients it returns are constants (first-order autograd only).
 
+use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 
+use super::dtype::for_real_dtype;
 use super::kernels::{Real, col_sums, gemm_new, par_rows, rm, slice};
 
 pub(crate) struct LinearOp;
@@ -85,11 +87,11 @@ impl CustomOp3 for LinearOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        match s1 {
-            CpuStorage::F32(_) => fwd::<f32>((s1, l1), (s2, l2), (s3, l3)),
-            CpuStorage::F64(_) => fwd::<f64>((s1, l1), (s2, l2), (s3, l3)),
-            _ => candle_core::bail!("linear: only f32 and f64 are supported"),
-        }
+        for_real_dtype!(s1.dtype(), "linear", |T| fwd::<T>(
+            (s1, l1),
+            (s2, l2),
+            (s3, l3)
+        ))
     }
 
     fn bwd(
@@ -112,25 +114,14 @@ impl CustomOp3 for LinearOp {
                 )))
             };
         }
-        let (dx, dw, db) = match x.dtype() {
-            candle_core::DType::F32 => {
-                let (dx, dw, db) = go!(f32);
-                (
-                    dx.map(|v| Tensor::from_vec(v, (n, i), dev)).transpose()?,
-                    Tensor::from_vec(dw, (o, i), dev)?,
-                    Tensor::from_vec(db, o, dev)?,
-                )
-            }
-            candle_core::DType::F64 => {
-                let (dx, dw, db) = go!(f64);
-                (
-                    dx.map(|v| Tensor::from_vec(v, (n, i), dev)).transpose()?,
-                    Tensor::from_vec(dw, (o, i), dev)?,
-                    Tensor::from_vec(db, o, dev)?,
-                )
-            }
-            d => candle_core::bail!("linear: unsupported dtype {d:?}"),
-        };
+        let (dx, dw, db) = for_real_dtype!(x.dtype(), "linear", |T| {
+            let (dx, dw, db) = go!(T);
+            (
+                dx.map(|v| Tensor::from_vec(v, (n, i), dev)).transpose()?,
+                Tensor::from_vec(dw, (o, i), dev)?,
+                Tensor::from_vec(db, o, dev)?,
+            )
+        });
         Ok((dx, w.track_op().then_some(dw), b.track_op().then_some(db)))
     }
 }

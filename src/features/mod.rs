@@ -9,6 +9,7 @@
 mod block_op;
 pub mod diffusion_net;
 pub mod dropout;
+pub(crate) mod dtype;
 pub mod inputs;
 pub(crate) mod kernels;
 pub(crate) mod linear_op;

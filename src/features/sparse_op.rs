@@ -9,11 +9,13 @@
 
 use std::sync::Arc;
 
+use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Shape, Tensor, WithDType};
 
 use rayon::prelude::*;
 
 use super::FeatureError;
+use super::dtype::for_real_dtype;
 
 /// Rows are processed in parallel once `rows * channels` exceeds this (below it the rayon
 /// hand-off costs more than the loop).
@@ -67,17 +69,9 @@ impl Csr {
             vals_f32,
         }
     }
-
-    /// `out[r, :] = sum_k vals[k] * x[col_idx[k], :]` for contiguous row-major `x [n_cols, c]`
+    /// `out[r, :] += sum_k vals[k] * x[col_idx[k], :]` for contiguous row-major `x [n_cols, c]`
     /// and `out [n_rows, c]`. Each output row is written by exactly one task with a fixed
     /// summation order, so results do not depend on the thread count.
-    fn matmul<T: WithDType>(&self, vals: &[T], x: &[T], c: usize) -> Vec<T> {
-        let mut out = vec![T::from_f64(0.0); self.n_rows * c];
-        self.matmul_acc(vals, x, c, &mut out);
-        out
-    }
-
-    /// `out += G x` (same layout and order rules as [`Csr::matmul`]).
     fn matmul_acc<T: WithDType>(&self, vals: &[T], x: &[T], c: usize, out: &mut [T]) {
         if c == 0 {
             return;
@@ -96,6 +90,23 @@ impl Csr {
         } else {
             out.chunks_mut(c).enumerate().for_each(row);
         }
+    }
+}
+
+/// The operator's stored values at one precision.
+trait CsrValues: WithDType {
+    fn values(g: &Csr) -> &[Self];
+}
+
+impl CsrValues for f32 {
+    fn values(g: &Csr) -> &[f32] {
+        &g.vals_f32
+    }
+}
+
+impl CsrValues for f64 {
+    fn values(g: &Csr) -> &[f64] {
+        &g.vals_f64
     }
 }
 
@@ -322,17 +333,12 @@ impl CustomOp1 for SparseCsr {
             );
         }
         let shape = Shape::from((g.n_rows, cols));
-        match storage {
-            CpuStorage::F32(data) => {
-                let (x, _, c) = contiguous_2d(data, layout)?;
-                Ok((CpuStorage::F32(g.matmul(&g.vals_f32, &x, c)), shape))
-            }
-            CpuStorage::F64(data) => {
-                let (x, _, c) = contiguous_2d(data, layout)?;
-                Ok((CpuStorage::F64(g.matmul(&g.vals_f64, &x, c)), shape))
-            }
-            _ => candle_core::bail!("sparse matmul: only f32 and f64 are supported"),
-        }
+        for_real_dtype!(storage.dtype(), "sparse matmul", |T| {
+            let (x, _, c) = contiguous_2d(T::cpu_storage_as_slice(storage)?, layout)?;
+            let mut out = vec![T::from_f64(0.0); g.n_rows * c];
+            g.matmul_acc(T::values(g), &x, c, &mut out);
+            Ok((T::to_cpu_storage_owned(out), shape))
+        })
     }
 
     fn bwd(

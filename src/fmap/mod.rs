@@ -1,7 +1,9 @@
 //! Functional maps: the regularized least-squares solve, conversions between point maps and
-//! functional maps, and ZoomOut refinement.
+//! functional maps, ZoomOut refinement, and the reference's test-time pair path from two
+//! shapes' features ([`reference_pair`], used by the learned method and the trainer's
+//! validation).
 //!
-//! Naming is by direction (see DESIGN.md):
+//! Naming is by direction:
 //! - `fmap_target_from_source: [k_t, k_s]` maps spectral coefficients of a function on the source
 //!   to coefficients on the target (`g = Phi_t C a` transports `f = Phi_s a`). The reference's
 //!   `Cxy` is `fmap_target_from_source` with X = source, Y = target.
@@ -16,6 +18,7 @@
 //! no `n_s x n_t` matrix is ever formed.
 
 mod convert;
+pub mod reference_pair;
 mod solve;
 mod zoomout;
 

@@ -17,7 +17,7 @@ use std::time::Instant;
 use super::{LearnedError, LearnedMatcher, LearnedParams};
 use crate::cancel::CancelFlag;
 use crate::features::InputKind;
-use crate::pipeline::{MatchError, MatchResult, Matcher};
+use crate::matcher::{MatchError, MatchResult, Matcher};
 use crate::prepare::PreparedShape;
 use crate::train::data::{LoadedShape, TrainData};
 use crate::train::pair_loss::{DeformMode, TrainShape};

@@ -9,6 +9,7 @@ use faer::Mat;
 use moka::sync::Cache;
 
 use crate::prepare::PreparedShape;
+use crate::store::ContentHasher;
 
 /// blake3 over the normalized mesh, the eigenvalues (which pin the eigenbasis the network
 /// diffuses with), `k_eig` and whether the shape has gradient operators (without them the
@@ -16,26 +17,12 @@ use crate::prepare::PreparedShape;
 pub(crate) type FeatureKey = [u8; 32];
 
 pub(crate) fn feature_key(shape: &PreparedShape, k_eig: usize) -> FeatureKey {
-    let mut h = blake3::Hasher::new();
-    h.update(b"pdcmatch-features-v1\0");
-    h.update(&(k_eig as u64).to_le_bytes());
-    h.update(&[u8::from(shape.gradients.is_some())]);
-    h.update(&(shape.mesh.positions.len() as u64).to_le_bytes());
-    h.update(&(shape.mesh.faces.len() as u64).to_le_bytes());
-    for p in &shape.mesh.positions {
-        for c in p {
-            h.update(&c.to_le_bytes());
-        }
-    }
-    for f in &shape.mesh.faces {
-        for v in f {
-            h.update(&v.to_le_bytes());
-        }
-    }
-    for e in &shape.basis.evals {
-        h.update(&e.to_le_bytes());
-    }
-    *h.finalize().as_bytes()
+    ContentHasher::new("pdcmatch-features-v1")
+        .u64(k_eig as u64)
+        .bytes(&[u8::from(shape.gradients.is_some())])
+        .mesh(&shape.mesh)
+        .f64s(&shape.basis.evals)
+        .finish()
 }
 
 /// L2-normalized features `[n, d]` by [`feature_key`], at most `max_bytes` of them.

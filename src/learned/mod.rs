@@ -1,5 +1,5 @@
 //! The `learned` method: DiffusionNet features of both shapes -> the reference's test-time
-//! inference path ([`pair::reference_pair`], SPEC section 8) -> ZoomOut of that map (isometric
+//! inference path ([`crate::fmap::reference_pair`], SPEC section 8) -> ZoomOut of that map (isometric
 //! branch; `LearnedParams::zoomout_from`, off for the reference's exact path) -> optional PDC
 //! refinement -> confidences from the PDC EM.
 //!
@@ -15,7 +15,6 @@
 pub mod adapt;
 pub mod embedded;
 mod feature_cache;
-pub mod pair;
 
 use std::path::Path;
 use std::sync::Arc;
@@ -25,15 +24,17 @@ use faer::{Mat, Par};
 
 use crate::cancel::CancelFlag;
 use crate::features::{DiffusionNet, FeatureError, InputKind, ShapeInputs};
+pub use crate::fmap::reference_pair::{
+    BasisRef, Branch, PairMaps, normalized_rows, reference_pair,
+};
 use crate::fmap::{ZoomOutParams, zoomout_target_from_source};
+use crate::matcher::{MatchError, MatchResult, Matcher};
 use crate::pdc::refine::{Descriptors, RefineParams, pdc_refine};
-use crate::pipeline::{MatchError, MatchResult, Matcher};
 use crate::prepare::PreparedShape;
 use crate::spectral::eigen::par_for;
 use crate::timing::Timings;
 pub use adapt::{AdaptParams, AdaptedMatcher};
 use feature_cache::{FeatureCache, feature_key};
-pub use pair::{BasisRef, Branch, PairMaps, normalized_rows, reference_pair};
 
 /// Parameters of [`LearnedMatcher`].
 #[derive(Clone, Debug)]
@@ -88,14 +89,14 @@ impl Default for LearnedParams {
             zoomout_from: Some(100),
             zoomout_step: 20,
             // Off: on the maps of a well-trained model refinement moves more correct matches
-            // than it repairs (first 20 FAUST_r test pairs: the embedded model 1.566 without,
-            // 1.669 with; the reference weights 1.338 / 1.416). It repaired the weak maps of an
-            // early model (2.50 -> 1.80), so it stays available (`--refine`).
+            // than it repairs; it repairs weak maps, so the quality gate below runs it where
+            // the map looks bad, and `--refine` always (docs/experiments.md, "Refinement of
+            // learned maps").
             refine: false,
             refine_below_quality: Some(REFINE_BELOW_QUALITY),
             // Learned maps are mostly right: only matches the deformation cannot explain are
-            // re-matched (on 20 FAUST_r pairs as accurate as re-matching all, at a fraction
-            // of the nearest-neighbour work).
+            // re-matched (as accurate as re-matching all, at a fraction of the
+            // nearest-neighbour work).
             refine_params: RefineParams {
                 rematch_below: Some(0.5),
                 ..RefineParams::default()
@@ -471,11 +472,11 @@ impl Matcher for LearnedMatcher {
         // ZoomOut and refinement (and for the non-isometric branch) that differs from the
         // reference's Cxy only through p2p vs pyx, so it is recomputed rather than reused.
         let finish = |refined, timings| {
-            crate::pipeline::finish_match(
+            crate::matcher::finish_match(
                 source,
                 target,
                 refined,
-                crate::pipeline::FinalFmap { k, par },
+                crate::matcher::FinalFmap { k, par },
                 timings,
                 "learned",
                 Some(self.model.clone()),

@@ -17,7 +17,7 @@
 
 use super::TriMesh;
 use super::union_find::UnionFind;
-use super::validate::triangle_area;
+use super::vec3::triangle_area;
 
 /// Components listed one by one in a [`super::MeshReport`]; the rest are counted.
 pub const LISTED_COMPONENTS: usize = 16;

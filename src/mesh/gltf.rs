@@ -8,7 +8,7 @@
 //! in f64) applied to positions, and concatenated: vertex order is primitive order, then
 //! accessor order. Buffers come from the GLB `BIN` chunk or base64 `data:` URIs; any other URI is
 //! refused with [`MeshError::ExternalUri`]. Positions are f32 in glTF (inherent to the format).
-use super::format::{ReadLimits, check_bytes, check_limit};
+use super::parse::{ReadLimits, check_bytes, check_limit};
 use super::{MeshError, MeshFormat, ReadInfo, TriMesh};
 use base64::Engine as _;
 use gltf::accessor::{DataType, Dimensions};

@@ -5,22 +5,20 @@
 //! correspondences are indices into the caller's own vertex list.
 
 pub mod components;
-pub mod decimate;
 mod error;
-pub mod flip;
 pub mod format;
 pub mod gltf;
 pub mod normalize;
 pub mod obj;
 pub mod off;
 pub mod orient;
+pub mod parse;
 pub mod ply;
-pub mod relax;
 pub mod rigid;
 pub mod stl;
 pub(crate) mod union_find;
 pub mod validate;
-mod vec3;
+pub mod vec3;
 pub mod write;
 
 pub use error::MeshError;

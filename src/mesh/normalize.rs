@@ -4,7 +4,7 @@
 //! does); `scale = sqrt(total_area * (1 + 1e-8))`, which equals `sqrt(sum_i m_i)` for the
 //! reference's lumped mass `m_i = area_i / 3 + 1e-8 * mean_j(area_j / 3)`. The area is computed in
 //! f64 on the centred positions. Normalized positions are `(p - centre) / scale`.
-use super::validate::triangle_area;
+use super::vec3::triangle_area;
 use super::{MeshError, TriMesh};
 
 /// The similarity that maps caller coordinates to normalized ones.

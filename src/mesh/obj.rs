@@ -5,7 +5,7 @@
 //! `v x y z [w]` and `v x y z r g b` (extra columns ignored); `f` corners as `i`, `i/t`, `i//n`,
 //! `i/t/n`, with negative indices relative to the vertices defined so far; polygons are
 //! fan-triangulated; `\` line continuations are joined; all other statements are ignored.
-use super::format::{
+use super::parse::{
     Fan, Lines, ReadLimits, check_bytes, parse_err, parse_i64, parse_xyz, push_face, push_vertex,
     tokens,
 };
@@ -17,7 +17,7 @@ const FMT: &str = "OBJ";
 /// checked against the final count); relative indices must refer to vertices already defined.
 pub fn read_obj(bytes: &[u8], limits: &ReadLimits) -> Result<(TriMesh, ReadInfo), MeshError> {
     check_bytes(bytes, limits)?;
-    let text = super::format::strip_bom(bytes);
+    let text = super::parse::strip_bom(bytes);
     let mut positions: Vec<[f64; 3]> = Vec::new();
     let mut faces: Vec<[u32; 3]> = Vec::new();
     // (file face number, first triangle, end triangle) of polygons with a forward reference,

@@ -4,7 +4,7 @@
 //! (`OFF 8 12 0`) or on the next line, the edge count missing or ignored, extra per-vertex columns
 //! (colours, normals, texture coordinates) and per-face colour columns ignored, polygons
 //! fan-triangulated. Not accepted: `OFF BINARY`, 4D / n-dimensional OFF.
-use super::format::{
+use super::parse::{
     Fan, Lines, ReadLimits, check_bytes, check_fits, check_limit, parse_err, parse_u64, parse_xyz,
     push_face, tokens,
 };
@@ -63,7 +63,7 @@ fn next_content<'a>(lines: &mut Lines<'a>) -> Option<(usize, &'a [u8])> {
 /// polygons that were fan-triangulated. Face indices are checked against the vertex count.
 pub fn read_off(bytes: &[u8], limits: &ReadLimits) -> Result<(TriMesh, ReadInfo), MeshError> {
     check_bytes(bytes, limits)?;
-    let text = super::format::strip_bom(bytes);
+    let text = super::parse::strip_bom(bytes);
     let mut lines = Lines::new(text);
     let (kw_line, header) = next_content(&mut lines).ok_or_else(|| MeshError::Truncated {
         format: FMT,

@@ -16,7 +16,7 @@
 //! Cost: `O(F log F)` (one sort of the `3 F` edge records), `O(F)` memory.
 
 use super::TriMesh;
-use super::validate::triangle_area;
+use super::vec3::triangle_area;
 
 /// Flips faces of `mesh` in place (reversing their winding) so that orientation is consistent;
 /// returns how many were flipped. Faces keep their vertices and their order in the list.

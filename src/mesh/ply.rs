@@ -4,7 +4,7 @@
 //! element's `vertex_indices` (or `vertex_index`) list are read; every other element and property
 //! is skipped, which for binary files needs each type's size (and, for lists, the count read
 //! first). Polygons are fan-triangulated. Vertex order and count are the file's.
-use super::format::{Fan, Lines, ReadLimits, check_bytes, check_fits, check_limit, push_face};
+use super::parse::{Fan, Lines, ReadLimits, check_bytes, check_fits, check_limit, push_face};
 use super::{MeshError, MeshFormat, ReadInfo, TriMesh};
 
 const FMT: &str = "PLY";
@@ -88,7 +88,7 @@ struct Header {
 }
 
 fn header_err(line: usize, msg: impl Into<String>) -> MeshError {
-    super::format::parse_err(FMT, line, msg)
+    super::parse::parse_err(FMT, line, msg)
 }
 
 fn parse_header(bytes: &[u8]) -> Result<Header, MeshError> {
@@ -100,7 +100,7 @@ fn parse_header(bytes: &[u8]) -> Result<Header, MeshError> {
     let mut encoding = None;
     let mut elements: Vec<Element> = Vec::new();
     for (no, line) in lines.by_ref() {
-        let mut t = super::format::tokens(line);
+        let mut t = super::parse::tokens(line);
         match t.next() {
             None | Some(b"comment") | Some(b"obj_info") => {}
             Some(b"format") => {
@@ -118,7 +118,7 @@ fn parse_header(bytes: &[u8]) -> Result<Header, MeshError> {
                 let name = t
                     .next()
                     .ok_or_else(|| header_err(no, "element without a name"))?;
-                let count = super::format::parse_u64(FMT, no, t.next().unwrap_or_default())?;
+                let count = super::parse::parse_u64(FMT, no, t.next().unwrap_or_default())?;
                 elements.push(Element {
                     name: name.to_vec(),
                     count,
@@ -418,7 +418,7 @@ impl<'a> Body<'a> {
         if self.encoding == Encoding::Ascii {
             let line = self.line;
             let tok = self.token()?;
-            return super::format::parse_f64(FMT, line, tok);
+            return super::parse::parse_f64(FMT, line, tok);
         }
         Ok(match s {
             Scalar::F32 => f64::from(f32::from_le_bytes(self.raw::<4>()?)),
@@ -431,7 +431,7 @@ impl<'a> Body<'a> {
         if self.encoding == Encoding::Ascii {
             let line = self.line;
             let tok = self.token()?;
-            return super::format::parse_i64(FMT, line, tok);
+            return super::parse::parse_i64(FMT, line, tok);
         }
         Ok(match s {
             Scalar::I8 => i64::from(i8::from_le_bytes(self.raw::<1>()?)),

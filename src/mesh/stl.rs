@@ -4,7 +4,7 @@
 //! bit-identical coordinates are merged into one shared vertex, in first-seen order, and
 //! `ReadInfo::vertices_merged` reports `corners - unique vertices`. (Bit-identical means `0.0`
 //! and `-0.0` stay distinct; nothing is merged by tolerance.) Normals are ignored.
-use super::format::{ReadLimits, check_bytes, check_limit, parse_err, parse_f64, push_face};
+use super::parse::{ReadLimits, check_bytes, check_limit, parse_err, parse_f64, push_face};
 use super::{MeshError, MeshFormat, ReadInfo, TriMesh};
 use std::collections::HashMap;
 
@@ -39,7 +39,7 @@ fn declared_triangles(bytes: &[u8]) -> Option<u32> {
 /// exactly, or when the file does not start with `solid`; otherwise ASCII.
 pub fn read_stl(bytes: &[u8], limits: &ReadLimits) -> Result<(TriMesh, ReadInfo), MeshError> {
     check_bytes(bytes, limits)?;
-    let text = super::format::trim_start(super::format::strip_bom(bytes));
+    let text = super::parse::trim_start(super::parse::strip_bom(bytes));
     if is_binary_stl(bytes) || !text.starts_with(b"solid") {
         read_binary(bytes, limits)
     } else {
@@ -135,11 +135,11 @@ fn read_ascii(bytes: &[u8], limits: &ReadLimits) -> Result<(TriMesh, ReadInfo), 
     let mut faces = Vec::new();
     let mut polygons = 0;
     // Corners of the current facet: (first, previous, count) for fan triangulation.
-    let mut fan = super::format::Fan::new();
+    let mut fan = super::parse::Fan::new();
     let mut in_facet = false;
     let mut facet_line = 0;
-    for (no, line) in super::format::Lines::new(bytes) {
-        let mut toks = super::format::tokens(line);
+    for (no, line) in super::parse::Lines::new(bytes) {
+        let mut toks = super::parse::tokens(line);
         match toks.next() {
             Some(b"facet") => {
                 if in_facet {
@@ -151,7 +151,7 @@ fn read_ascii(bytes: &[u8], limits: &ReadLimits) -> Result<(TriMesh, ReadInfo), 
                 }
                 in_facet = true;
                 facet_line = no;
-                fan = super::format::Fan::new();
+                fan = super::parse::Fan::new();
             }
             Some(b"vertex") => {
                 if !in_facet {

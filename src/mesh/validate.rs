@@ -2,6 +2,7 @@
 //! report. Vertices are never removed or reordered (their indices are the caller's identity).
 use super::components::{Components, LISTED_COMPONENTS, components};
 use super::union_find::UnionFind;
+use super::vec3::{sub, triangle_area};
 use super::{MeshError, MeshFormat, ReadInfo, TriMesh};
 
 /// How many unreferenced vertex indices the report lists.
@@ -57,21 +58,6 @@ pub struct MeshReport {
     pub total_area: f64,
     pub bbox_min: [f64; 3],
     pub bbox_max: [f64; 3],
-}
-
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-/// Area of triangle `(a, b, c)`.
-pub(crate) fn triangle_area(a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> f64 {
-    let (u, v) = (sub(b, a), sub(c, a));
-    let x = [
-        u[1] * v[2] - u[2] * v[1],
-        u[2] * v[0] - u[0] * v[2],
-        u[0] * v[1] - u[1] * v[0],
-    ];
-    0.5 * (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt()
 }
 
 /// Validates a mesh read by a reader and reports its topology; see [`validate_components`].

@@ -43,40 +43,6 @@ pub enum PdcError {
     Cancelled,
 }
 
-/// Area under the ROC curve of `scores` for the binary labels `positives` (`true` = positive):
-/// the probability that a random positive scores higher than a random negative, ties counted
-/// as 0.5 (Mann-Whitney U with average ranks). `O(m log m)`.
-///
-/// Returns NaN when the lengths differ, when either class is empty, or when a score is NaN:
-/// the AUROC is undefined there and a NaN cannot pass a `>=` threshold by accident.
-pub fn auroc(scores: &[f64], positives: &[bool]) -> f64 {
-    if scores.len() != positives.len() || scores.iter().any(|s| s.is_nan()) {
-        return f64::NAN;
-    }
-    let n_pos = positives.iter().filter(|&&b| b).count();
-    let n_neg = positives.len() - n_pos;
-    if n_pos == 0 || n_neg == 0 {
-        return f64::NAN;
-    }
-    let mut order: Vec<usize> = (0..scores.len()).collect();
-    order.sort_by(|&a, &b| scores[a].total_cmp(&scores[b]));
-    // Sum of the (1-based, tie-averaged) ranks of the positives.
-    let mut rank_sum = 0.0;
-    let mut start = 0;
-    while start < order.len() {
-        let mut end = start + 1;
-        while end < order.len() && scores[order[end]] == scores[order[start]] {
-            end += 1;
-        }
-        let avg_rank = 0.5 * ((start + 1) + end) as f64;
-        let pos_in_group = order[start..end].iter().filter(|&&i| positives[i]).count();
-        rank_sum += avg_rank * pos_in_group as f64;
-        start = end;
-    }
-    let (np, nn) = (n_pos as f64, n_neg as f64);
-    (rank_sum - np * (np + 1.0) / 2.0) / (np * nn)
-}
-
 /// Checks that every entry of `m` is finite; `what` names the argument in the error.
 pub(crate) fn check_finite(m: faer::MatRef<'_, f64>, what: &str) -> Result<(), PdcError> {
     for j in 0..m.ncols() {

@@ -4,7 +4,7 @@
 use super::{NO_COUNTERPART, PerturbError, Perturbed};
 use crate::knn::nearest_vertices;
 use crate::mesh::TriMesh;
-use crate::mesh::decimate::{
+use crate::remesh::decimate::{
     DecimateParams, MEDIAN_OVER_BOUND, decimate_to_edge_length, median_edge,
 };
 use crate::shapes::subdivide_midpoint;
@@ -38,7 +38,7 @@ pub fn decimate(mesh: &TriMesh, target: usize) -> Result<Perturbed, PerturbError
     let mut bound = median_edge(mesh) * (n as f64 / target as f64).sqrt() / MEDIAN_OVER_BOUND;
     // Bracket of bounds: `lo` left too many vertices, `hi` too few.
     let (mut lo, mut hi) = (None::<f64>, None::<f64>);
-    let mut best: Option<crate::mesh::decimate::Decimated> = None;
+    let mut best: Option<crate::remesh::decimate::Decimated> = None;
     let off = |m: usize| (m as f64 / target as f64 - 1.0).abs();
     for _ in 0..DECIMATE_TRIES {
         let out = decimate_to_edge_length(mesh, |_| bound, &DecimateParams::default());

@@ -8,8 +8,8 @@ use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
+use crate::matcher::MatchError;
 use crate::mesh::MeshError;
-use crate::pipeline::MatchError;
 use crate::prepare::PrepareError;
 use crate::spectral::SpectralError;
 

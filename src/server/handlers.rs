@@ -11,7 +11,7 @@ use tokio::time::Instant;
 use super::error::{AppError, Problem, RETRY_AFTER_S};
 use super::input::{self, JsonMatch, MatchMultipart, MatchRequest, MeshInput};
 use super::jobs::JobView;
-use super::openapi::Binary;
+use super::schema::Binary;
 use super::state::AppState;
 use super::work::{MatchResponse, MatchWork, Side, run_match};
 use crate::cancel::CancelFlag;
@@ -40,12 +40,7 @@ fn resolve(state: &AppState, req: MatchRequest) -> Result<MatchWork, AppError> {
         Side::Input(_) => None,
     });
     let k = req.options.k.or(stored_k).unwrap_or(state.config.k);
-    if !(2..=state.config.max_k).contains(&k) {
-        return Err(AppError::bad_request(format!(
-            "k = {k} is outside 2..={}",
-            state.config.max_k
-        )));
-    }
+    super::work::prepare_params(state, k)?;
     Ok(MatchWork {
         source,
         target,

@@ -77,9 +77,9 @@ pub struct MatchRequest {
     "faces": [[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]]
 }))]
 pub struct JsonMesh {
-    #[schema(schema_with = super::openapi::vertices_schema)]
+    #[schema(schema_with = super::schema::vertices_schema)]
     vertices: Option<Vec<[f64; 3]>>,
-    #[schema(schema_with = super::openapi::faces_schema)]
+    #[schema(schema_with = super::schema::faces_schema)]
     faces: Option<Vec<[u32; 3]>>,
     /// The id returned by `POST /v1/meshes`.
     mesh_id: Option<String>,
@@ -277,34 +277,20 @@ pub async fn upload_request(req: Request) -> Result<MeshInput, AppError> {
 /// blake3 over a decoded request (for `Idempotency-Key`): independent of multipart boundaries
 /// and JSON whitespace.
 pub fn fingerprint(req: &MatchRequest, options_json: &str) -> [u8; 32] {
-    let mut h = blake3::Hasher::new();
+    let mut h = crate::store::ContentHasher::new("pdcmatch-request-v1");
     for side in [&req.source, &req.target] {
         match side {
             MeshInput::File { bytes, .. } => {
-                h.update(b"file");
-                h.update(&(bytes.len() as u64).to_le_bytes());
-                h.update(bytes);
+                h.bytes(b"file").u64(bytes.len() as u64).bytes(bytes);
             }
             MeshInput::Inline(m) => {
-                h.update(b"inline");
-                h.update(&(m.positions.len() as u64).to_le_bytes());
-                for p in &m.positions {
-                    for c in p {
-                        h.update(&c.to_le_bytes());
-                    }
-                }
-                for f in &m.faces {
-                    for i in f {
-                        h.update(&i.to_le_bytes());
-                    }
-                }
+                h.bytes(b"inline").mesh(m);
             }
             MeshInput::Id(id) => {
-                h.update(b"id");
-                h.update(id.as_bytes());
+                h.bytes(b"id").u64(id.len() as u64).bytes(id.as_bytes());
             }
         }
     }
-    h.update(options_json.as_bytes());
-    *h.finalize().as_bytes()
+    h.bytes(options_json.as_bytes());
+    h.finish()
 }

@@ -10,8 +10,8 @@ use serde::Serialize;
 
 use super::error::{AppError, Problem};
 use super::time::{Timestamp, now};
-use super::work::MatchResponse;
 use crate::cancel::CancelFlag;
+use crate::response::MatchResponse;
 
 /// The lifecycle of a job.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, utoipa::ToSchema)]

@@ -6,10 +6,10 @@ use std::sync::{Arc, Mutex};
 
 use serde::Serialize;
 
-use super::cache::{CanonicalMesh, ShapeKey, key_hex};
 use super::error::{AppError, Problem};
 use super::time::{Timestamp, now};
 use crate::mesh::MeshReport;
+use crate::store::{CanonicalMesh, ShapeKey, key_hex};
 
 /// Where an upload's preparation stands.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, utoipa::ToSchema)]

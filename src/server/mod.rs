@@ -1,10 +1,8 @@
 //! The HTTP service (`pdcmatch serve`): routes, the tower layer stack, and the run loop with
-//! graceful shutdown. The matching method is any [`crate::pipeline::Matcher`] given to
+//! graceful shutdown. The matching method is any [`crate::matcher::Matcher`] given to
 //! [`AppState::new`]; nothing here depends on which one.
 
-pub mod cache;
 pub mod config;
-pub mod disk;
 pub mod error;
 pub mod handlers;
 pub mod input;
@@ -13,6 +11,7 @@ pub mod meshes;
 pub mod openapi;
 pub mod pool;
 pub mod proto;
+pub mod schema;
 pub mod state;
 pub mod telemetry;
 pub mod time;
@@ -38,7 +37,7 @@ pub use config::{ServeArgs, ServerConfig};
 pub use error::AppError;
 pub use state::AppState;
 
-use crate::pipeline::Matcher;
+use crate::matcher::Matcher;
 
 const REQUEST_ID: HeaderName = HeaderName::from_static("x-request-id");
 
@@ -114,13 +113,13 @@ pub fn matcher_by_name_with_weights(
     weights: &[std::path::PathBuf],
 ) -> anyhow::Result<Arc<dyn Matcher>> {
     use clap::ValueEnum;
-    let method = crate::pipeline::Method::from_str(name, true)
+    let method = crate::methods::Method::from_str(name, true)
         .map_err(|e| anyhow::anyhow!("unknown --method {name:?}: {e}"))?;
     // threads 0: the kernels use the worker's own rayon pool.
-    Ok(Arc::from(crate::pipeline::matcher_for(
+    Ok(Arc::from(crate::methods::matcher_for(
         method,
         weights,
-        &crate::pipeline::MatcherOptions::default(),
+        &crate::methods::MatcherOptions::default(),
     )?))
 }
 

@@ -1,22 +1,16 @@
 //! `/openapi.json`, generated from the handlers' `#[utoipa::path]` annotations and the
 //! `ToSchema` types they name, so the document cannot drift from the code the way a
-//! hand-written file did. `tests/server_openapi.rs` checks it against the router.
+//! hand-written file did. `tests/server_openapi.rs` checks it against the router. Hand-built
+//! schemas of the request and response types are in [`super::schema`].
 
 use std::sync::OnceLock;
 
 use axum::http::{HeaderValue, header};
 use axum::response::{IntoResponse, Response};
 use utoipa::OpenApi;
-use utoipa::openapi::schema::{Array, ArrayBuilder, ObjectBuilder, SchemaType, Type};
 
 use super::error::AppError;
 use super::{handlers, telemetry, uploads};
-
-// A schema only: nothing is built from it.
-/// Raw bytes: a protobuf message, or a mesh file.
-#[derive(utoipa::ToSchema)]
-#[schema(value_type = String, format = Binary)]
-pub struct Binary(pub Vec<u8>);
 
 #[derive(OpenApi)]
 #[openapi(
@@ -50,51 +44,6 @@ pub struct Binary(pub Vec<u8>);
     ),
 )]
 pub struct ApiDoc;
-
-/// A nullable list of 3-tuples. utoipa renders serde's `[T; 3]` as an unbounded array; the
-/// bounds are part of the contract (a wrong length is a 400), so they are spelled out here.
-fn triple_list(item: ObjectBuilder, description: &str) -> Array {
-    let triple = ArrayBuilder::new()
-        .items(item)
-        .min_items(Some(3))
-        .max_items(Some(3));
-    ArrayBuilder::new()
-        .schema_type(
-            [Type::Array, Type::Null]
-                .into_iter()
-                .collect::<SchemaType>(),
-        )
-        .items(triple)
-        .description(Some(description))
-        .build()
-}
-
-/// `JsonMesh.vertices`.
-pub(crate) fn vertices_schema() -> Array {
-    triple_list(
-        ObjectBuilder::new().schema_type(Type::Number),
-        "Vertex positions `[x, y, z]`.",
-    )
-}
-
-/// `JsonMesh.faces`.
-pub(crate) fn faces_schema() -> Array {
-    triple_list(
-        ObjectBuilder::new()
-            .schema_type(Type::Integer)
-            .minimum(Some(0)),
-        "Triangles as 0-based vertex indices `[a, b, c]`.",
-    )
-}
-
-/// `MatchResponse.deformed_source`.
-pub(crate) fn deformed_schema() -> Array {
-    triple_list(
-        ObjectBuilder::new().schema_type(Type::Number),
-        "The source deformed onto the target, one `[x, y, z]` per source vertex, in the \
-         target's own coordinates (`return` has `deformed_source`; not every method has one).",
-    )
-}
 
 /// The document as JSON, built once (it depends only on the code).
 fn document() -> Result<&'static str, AppError> {

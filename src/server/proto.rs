@@ -4,7 +4,7 @@ use axum::http::{HeaderMap, HeaderValue, header};
 use axum::response::{IntoResponse, Response};
 use prost::Message;
 
-use super::work::MatchResponse;
+use crate::response::MatchResponse;
 
 /// Generated from `proto/pdcmatch/v1/match.proto` by `build.rs`.
 #[allow(missing_docs, clippy::all)]
@@ -26,7 +26,7 @@ pub fn wants_protobuf(headers: &HeaderMap) -> bool {
 
 /// The protobuf message of a response.
 pub fn to_message(r: &MatchResponse) -> pb::MatchResponse {
-    let (rows, cols, fmap) = match &r.fmap {
+    let (rows, cols, fmap) = match &r.fmap_source_from_target {
         Some(m) => (
             m.len() as u32,
             m.first().map_or(0, Vec::len) as u32,
@@ -62,8 +62,8 @@ pub fn to_message(r: &MatchResponse) -> pb::MatchResponse {
         n_target: r.n_target as u32,
         source_report_json: serde_json::to_string(&r.source_report).unwrap_or_default(),
         target_report_json: serde_json::to_string(&r.target_report).unwrap_or_default(),
-        cache_source: r.cache.source.to_string(),
-        cache_target: r.cache.target.to_string(),
+        cache_source: r.cache.as_ref().map_or("", |c| c.source).to_string(),
+        cache_target: r.cache.as_ref().map_or("", |c| c.target).to_string(),
         quality: r.quality.map_or(0.0, |q| q.score),
         quality_mean_confidence: r.quality.map_or(0.0, |q| q.mean_confidence),
         quality_coverage: r.quality.map_or(0.0, |q| q.coverage),

@@ -5,21 +5,14 @@ use std::ops::Deref;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use tokio::time::Instant;
-
-use super::cache::ShapeCache;
 use super::config::ServerConfig;
-use super::disk::DiskCache;
 use super::error::AppError;
-use super::input::{MatchOptions, MeshInput};
 use super::jobs::JobStore;
 use super::meshes::MeshStore;
 use super::pool::WorkerPool;
-use super::work::{MatchWork, Side, run_match};
-use crate::cancel::CancelFlag;
-use crate::mesh::TriMesh;
-use crate::pipeline::Matcher;
-use crate::shapes;
+use crate::matcher::Matcher;
+use crate::store::DiskCache;
+use crate::store::ShapeCache;
 
 /// Cheaply clonable handle to the service state.
 #[derive(Clone)]
@@ -45,17 +38,16 @@ impl Deref for AppState {
 }
 
 impl AppState {
-    /// Builds the state and starts the workers. Not ready until [`AppState::self_test`] passes.
+    /// Builds the state and starts the workers. Not ready until
+    /// [`AppState::self_test`] (in [`super::work`]) passes.
     pub fn new(config: ServerConfig, matcher: Arc<dyn Matcher>) -> anyhow::Result<Self> {
         // A method that needs more eigenpairs than the server computes could match nothing.
-        if config.k < matcher.min_eigenpairs() {
-            anyhow::bail!(
-                "method {} needs k >= {} eigenpairs per shape, the server computes k = {}",
-                matcher.name(),
-                matcher.min_eigenpairs(),
-                config.k
-            );
-        }
+        crate::prepare::PrepareParams::for_method(
+            matcher.as_ref(),
+            config.k,
+            config.threads_per_worker,
+        )
+        .map_err(|e| anyhow::anyhow!("--k / PDCMATCH_K: {e}"))?;
         let disk = match &config.cache_dir {
             Some(dir) => Some(
                 DiskCache::open(dir)
@@ -65,7 +57,11 @@ impl AppState {
         };
         let pool = WorkerPool::new(config.workers, config.threads_per_worker, config.queue_size);
         Ok(Self(Arc::new(Inner {
-            cache: ShapeCache::new(config.cache_bytes, disk),
+            cache: ShapeCache::new(
+                config.cache_bytes,
+                disk,
+                crate::methods::shape_bytes_with_memos,
+            ),
             meshes: MeshStore::new(config.max_meshes),
             jobs: JobStore::new(config.max_finished_jobs),
             pool,
@@ -77,6 +73,11 @@ impl AppState {
     }
 
     /// Ready: the self-test passed and the server is not draining.
+    /// Marks the server ready (after its self-test passed).
+    pub(crate) fn mark_ready(&self) {
+        self.ready.store(true, Ordering::Relaxed);
+    }
+
     pub fn is_ready(&self) -> bool {
         self.ready.load(Ordering::Relaxed) && !self.is_draining()
     }
@@ -97,37 +98,6 @@ impl AppState {
                 .increment(1);
             return Err(AppError::overloaded("the server is shutting down"));
         }
-        Ok(())
-    }
-
-    /// Runs the configured matcher on a built-in pair (a bent torus against itself, bent
-    /// further) through the whole worker path, and marks the server ready when the result is
-    /// well formed. (Accuracy is measured by `pdcmatch eval`; here only the
-    /// shape of the result is checked.)
-    pub async fn self_test(&self) -> Result<(), AppError> {
-        let base = shapes::torus(24, 12, 1.0, 0.4);
-        let inline = |m: TriMesh| Side::Input(MeshInput::Inline(m));
-        let work = MatchWork {
-            source: inline(shapes::bend(&base, 0.3)),
-            target: inline(shapes::bend(&base, 0.6)),
-            options: MatchOptions::default(),
-            k: self.config.k.min(30.max(self.matcher.min_eigenpairs())),
-        };
-        let state = self.clone();
-        let deadline = Instant::now() + self.config.deadline;
-        let res = self
-            .pool
-            .run(CancelFlag::new(), deadline, move |c| {
-                run_match(&state, &work, c, &|_, _| {})
-            })
-            .await?;
-        if res.n_source != 288 || res.target_from_source.as_ref().map(Vec::len) != Some(288) {
-            return Err(AppError::internal(
-                "self-test produced a wrong-sized result",
-            ));
-        }
-        self.ready.store(true, Ordering::Relaxed);
-        tracing::info!(method = %res.method, ms = res.timings_ms.get("total"), "self-test passed; ready");
         Ok(())
     }
 }

@@ -7,15 +7,15 @@ use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use tokio::time::Instant;
 
-use super::cache::shape_key;
 use super::error::{AppError, Problem};
 use super::handlers::retry_after;
 use super::input::{self, JsonMesh, MeshMultipart};
 use super::meshes::{MeshStatus, MeshView};
-use super::openapi::Binary;
+use super::schema::Binary;
 use super::state::AppState;
 use super::work::{canonical, prepare_params, read_limits};
 use crate::cancel::CancelFlag;
+use crate::store::shape_key;
 
 #[derive(serde::Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
@@ -69,33 +69,28 @@ pub async fn upload_mesh(
 ) -> Result<Response, AppError> {
     state.admit()?;
     let k = q.k.unwrap_or(state.config.k);
-    if !(2..=state.config.max_k).contains(&k) {
-        return Err(AppError::bad_request(format!(
-            "k = {k} is outside 2..={}",
-            state.config.max_k
-        )));
-    }
+    let params = prepare_params(&state, k)?;
     let input = input::upload_request(req).await?;
-    let params = prepare_params(&state, k);
     let limits = read_limits(&state);
     let until = Instant::now() + state.config.deadline;
+    let key_params = params.clone();
     // Parsing and hashing are CPU work: one short job on the pool.
     let (mesh, key) = state
         .pool
         .run(CancelFlag::new(), until, move |_| {
             let mesh = canonical(&input, &limits)?;
-            let key = shape_key(&mesh.mesh, &params);
+            let key = shape_key(&mesh.mesh, &key_params);
             Ok((mesh, key))
         })
         .await?;
     let (entry, new) = state.meshes.insert(key, mesh, k)?;
     if new {
         let (st, e) = (state.clone(), entry.clone());
-        let params = prepare_params(&state, k);
         let handle = state.pool.start(CancelFlag::new(), until, move |c| {
             st.cache
                 .get_or_prepare(e.key, &e.mesh, &params, c)
                 .map(|(s, _)| s.report.clone())
+                .map_err(AppError::from)
         });
         match handle {
             Ok(h) => {

@@ -4,16 +4,16 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use serde::Serialize;
-
-use super::cache::{CacheOutcome, CanonicalMesh, shape_key};
 use super::error::AppError;
 use super::input::{MatchOptions, MeshInput, ReturnField};
 use super::meshes::StoredMesh;
 use super::state::AppState;
 use crate::cancel::CancelFlag;
-use crate::mesh::{MeshReport, ReadInfo, ReadLimits, read_mesh};
+use crate::mesh::{ReadInfo, ReadLimits, TriMesh, read_mesh};
 use crate::prepare::{PrepareParams, PreparedShape};
+pub use crate::response::{CacheReport, Include, MatchResponse};
+use crate::shapes;
+use crate::store::{CacheOutcome, CanonicalMesh, shape_key};
 use crate::timing::Timings;
 
 /// A side whose mesh id was already looked up (so unknown ids fail before queueing).
@@ -32,81 +32,22 @@ pub struct MatchWork {
     pub k: usize,
 }
 
-/// The match result (JSON; the protobuf message `pdcmatch.v1.MatchResponse` mirrors it).
-#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
-pub struct MatchResponse {
-    /// For each source vertex, the index of its target vertex (`return` has `map`).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub target_from_source: Option<Vec<u32>>,
-    /// Per source vertex, in `[0, 1]` (`return` has `confidence`).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub confidence: Option<Vec<f64>>,
-    /// `[k_target][k_source]`.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub fmap: Option<Vec<Vec<f64>>>,
-    /// The source deformed onto the target, in the target's own (caller) coordinates.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    #[schema(schema_with = super::openapi::deformed_schema)]
-    pub deformed_source: Option<Vec<[f64; 3]>>,
-    /// Per-stage wall time: `prepare_source`, `prepare_target` (0 when cached), the matcher's
-    /// own stages, and `total`.
-    #[schema(value_type = std::collections::BTreeMap<String, f64>)]
-    pub timings_ms: Timings,
-    pub method: String,
-    /// The learned method's weights, `null` for weight-free methods (always present).
-    #[schema(required = true)]
-    pub model: Option<String>,
-    pub k: usize,
-    pub n_source: usize,
-    pub n_target: usize,
-    /// The pair-level verdict: `score` in `[0, 1]` (reject matches below a threshold of your
-    /// choice) and the signals it is made of.
-    #[schema(required = true)]
-    pub quality: Option<crate::quality::PairQuality>,
-    /// What was done with each side's connected components: main parts matched intrinsically,
-    /// other source components carried into place (see `source_report.components`).
-    #[schema(required = true)]
-    pub components: Option<crate::assemble::ComponentsMatched>,
-    pub source_report: MeshReport,
-    pub target_report: MeshReport,
-    /// Where each prepared shape came from: `memory`, `disk` or `computed`.
-    pub cache: CacheReport,
-}
-
-/// Where each prepared shape came from.
-#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
-pub struct CacheReport {
-    #[schema(schema_with = cache_outcome_schema)]
-    pub source: &'static str,
-    #[schema(schema_with = cache_outcome_schema)]
-    pub target: &'static str,
-}
-
-/// The values [`outcome_label`] produces (the fields stay `&'static str` for the protobuf).
-fn cache_outcome_schema() -> utoipa::openapi::Object {
-    utoipa::openapi::ObjectBuilder::new()
-        .schema_type(utoipa::openapi::schema::Type::String)
-        .enum_values(Some(["memory", "disk", "computed"]))
-        .build()
-}
-
-fn outcome_label(o: CacheOutcome) -> &'static str {
-    match o {
-        CacheOutcome::Memory => "memory",
-        CacheOutcome::Disk => "disk",
-        CacheOutcome::Computed => "computed",
+/// The preparation parameters of a request with `k` eigenpairs: [`PrepareParams::for_method`]
+/// of the served method, this server's limits and options; a `k` outside `2..=max_k` or below
+/// the method's minimum is the caller's error (400).
+pub fn prepare_params(state: &AppState, k: usize) -> Result<PrepareParams, AppError> {
+    if !(2..=state.config.max_k).contains(&k) {
+        return Err(AppError::bad_request(format!(
+            "k = {k} is outside 2..={} (the server's --max-k)",
+            state.config.max_k
+        )));
     }
-}
-
-/// The preparation parameters of a request.
-pub fn prepare_params(state: &AppState, k: usize) -> PrepareParams {
-    let mut p = PrepareParams::default();
-    p.eigen.k = k;
-    p.eigen.threads = state.config.threads_per_worker;
-    p.k_descriptor = k.min(p.k_descriptor);
+    let mut p =
+        PrepareParams::for_method(state.matcher.as_ref(), k, state.config.threads_per_worker)
+            .map_err(|e| AppError::bad_request(e.to_string()))?;
     p.gradients = state.config.gradients;
     p.limits = read_limits(state);
-    p
+    Ok(p)
 }
 
 /// Read limits derived from the configuration.
@@ -159,7 +100,7 @@ fn shape_of(
         }
     };
     let key = shape_key(&mesh.mesh, params);
-    state.cache.get_or_prepare(key, mesh, params, cancel)
+    Ok(state.cache.get_or_prepare(key, mesh, params, cancel)?)
 }
 
 /// Runs one match on the current (worker) thread. `stage` reports progress.
@@ -170,7 +111,7 @@ pub fn run_match(
     stage: &dyn Fn(&'static str, f64),
 ) -> Result<MatchResponse, AppError> {
     let started = Instant::now();
-    let params = prepare_params(state, work.k);
+    let params = prepare_params(state, work.k)?;
     let mut timings = Timings::new();
     stage("prepare_source", 0.0);
     let t = Instant::now();
@@ -188,52 +129,25 @@ pub fn run_match(
             .record(ms / 1e3);
     }
     timings.extend(&result.timings);
-    let o = &work.options;
-    let fmap = o.wants(ReturnField::Fmap).then(|| {
-        let c = &result.fmap_source_from_target;
-        (0..c.nrows())
-            .map(|r| (0..c.ncols()).map(|j| c[(r, j)]).collect())
-            .collect()
-    });
-    let deformed = if o.wants(ReturnField::DeformedSource) {
-        result.deformed_source.as_ref().map(|d| {
-            d.iter()
-                .map(|&p| tgt.normalization.to_caller(p))
-                .collect::<Vec<_>>()
-        })
-    } else {
-        None
-    };
     timings.add("total", started.elapsed().as_secs_f64() * 1e3);
-    Ok(MatchResponse {
-        target_from_source: o
-            .wants(ReturnField::Map)
-            .then(|| result.target_from_source.clone()),
-        confidence: o
-            .wants(ReturnField::Confidence)
-            .then(|| result.confidence.clone()),
-        fmap,
-        deformed_source: deformed,
-        timings_ms: timings,
-        method: result.method,
-        model: result.model,
-        k: work.k,
-        n_source: src.n_input_vertices(),
-        n_target: tgt.n_input_vertices(),
-        quality: result.quality,
-        components: result.components,
-        source_report: src.report.clone(),
-        target_report: tgt.report.clone(),
-        cache: CacheReport {
-            source: outcome_label(src_from),
-            target: outcome_label(tgt_from),
-        },
-    })
+    let o = &work.options;
+    let include = Include {
+        map: o.wants(ReturnField::Map),
+        confidence: o.wants(ReturnField::Confidence),
+        fmap: o.wants(ReturnField::Fmap),
+        deformed_source: o.wants(ReturnField::DeformedSource),
+    };
+    let mut response = MatchResponse::new(&src, &tgt, result, include, work.k, timings);
+    response.cache = Some(CacheReport {
+        source: src_from.label(),
+        target: tgt_from.label(),
+    });
+    Ok(response)
 }
 
 /// A matcher's output must index the caller's vertices; a bad one is the service's fault.
 fn check_result(
-    r: &crate::pipeline::MatchResult,
+    r: &crate::matcher::MatchResult,
     n_source: usize,
     n_target: usize,
 ) -> Result<(), AppError> {
@@ -253,5 +167,38 @@ fn check_result(
             "matcher {} returned a malformed result",
             r.method
         )))
+    }
+}
+
+impl AppState {
+    /// Runs the configured matcher on a built-in pair (a bent torus against itself, bent
+    /// further) through the whole worker path, and marks the server ready when the result is
+    /// well formed. (Accuracy is measured by `pdcmatch eval`; here only the
+    /// shape of the result is checked.)
+    pub async fn self_test(&self) -> Result<(), AppError> {
+        let base = shapes::torus(24, 12, 1.0, 0.4);
+        let inline = |m: TriMesh| Side::Input(MeshInput::Inline(m));
+        let work = MatchWork {
+            source: inline(shapes::bend(&base, 0.3)),
+            target: inline(shapes::bend(&base, 0.6)),
+            options: MatchOptions::default(),
+            k: self.config.k.min(30.max(self.matcher.min_eigenpairs())),
+        };
+        let state = self.clone();
+        let deadline = tokio::time::Instant::now() + self.config.deadline;
+        let res = self
+            .pool
+            .run(CancelFlag::new(), deadline, move |c| {
+                run_match(&state, &work, c, &|_, _| {})
+            })
+            .await?;
+        if res.n_source != 288 || res.target_from_source.as_ref().map(Vec::len) != Some(288) {
+            return Err(AppError::internal(
+                "self-test produced a wrong-sized result",
+            ));
+        }
+        self.mark_ready();
+        tracing::info!(method = %res.method, ms = res.timings_ms.get("total"), "self-test passed; ready");
+        Ok(())
     }
 }

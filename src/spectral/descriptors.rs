@@ -103,32 +103,9 @@ fn sorted_abs(evals: &[f64]) -> Vec<f64> {
     ev
 }
 
-/// numpy's `linspace(a, b, n)`: `a + i * (b - a) / (n - 1)`, last entry exactly `b`.
-fn linspace(a: f64, b: f64, n: usize) -> Vec<f64> {
-    match n {
-        0 => Vec::new(),
-        1 => vec![a],
-        _ => {
-            let step = (b - a) / (n - 1) as f64;
-            let mut v: Vec<f64> = (0..n).map(|i| a + i as f64 * step).collect();
-            v[n - 1] = b;
-            v
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn linspace_matches_numpy_endpoints() {
-        assert_eq!(linspace(1.0, 2.0, 0), Vec::<f64>::new());
-        assert_eq!(linspace(1.0, 2.0, 1), vec![1.0]);
-        assert_eq!(linspace(1.0, 2.0, 3), vec![1.0, 1.5, 2.0]);
-        let v = linspace(-0.3, 0.7, 11);
-        assert_eq!(v[10], 0.7);
-    }
 
     #[test]
     fn zero_column_stays_zero() {

@@ -1,8 +1,8 @@
 //! Vertex normals and tangent frames, as DiffusionNet's `compute_operators` builds them
 //! (reference spec section 1, "Tangent frames").
 
-use super::laplacian::{cross, dot, norm, sub};
 use crate::mesh::TriMesh;
+use crate::mesh::vec3::{cross, dot, norm, scale, sub};
 
 /// Guard of the reference's `normalize` (`x / (|x| + eps)`), used for the tangent basis.
 pub const NORMALIZE_EPS: f64 = 1e-12;
@@ -14,11 +14,6 @@ pub const FALLBACK_NORMAL: [f64; 3] = [0.0, 0.0, 1.0];
 
 /// One tangent frame: rows `[basisX, basisY, normal]`, orthonormal and right-handed.
 pub type Frame = [[f64; 3]; 3];
-
-#[inline]
-fn scale(a: [f64; 3], s: f64) -> [f64; 3] {
-    [a[0] * s, a[1] * s, a[2] * s]
-}
 
 #[inline]
 fn add_assign(a: &mut [f64; 3], b: [f64; 3]) {

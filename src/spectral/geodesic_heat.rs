@@ -18,8 +18,9 @@ use rayon::prelude::*;
 
 use super::SpectralError;
 use super::cholesky::SpdFactor;
-use super::laplacian::{cotan_laplacian, cross, dot, lumped_mass, norm, sub};
+use super::laplacian::{cotan_laplacian, lumped_mass};
 use crate::mesh::TriMesh;
+use crate::mesh::vec3::{cross, dot, norm, sub};
 
 /// Relative regularization of the Poisson matrix: `L + POISSON_SHIFT * M` (in the internal
 /// unit-mean-edge scaling), which makes the singular Laplacian definite per component.

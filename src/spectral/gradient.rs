@@ -5,8 +5,8 @@ use faer::sparse::{SparseColMat, SparseRowMat, SymbolicSparseRowMat};
 
 use super::SpectralError;
 use super::frames::Frame;
-use super::laplacian::{dot, sub};
 use crate::mesh::TriMesh;
+use crate::mesh::vec3::{dot, sub};
 
 /// Tikhonov term of the reference least-squares fit: `(A^T A + 1e-5 I)^{-1} A^T R`.
 ///

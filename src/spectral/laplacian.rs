@@ -5,36 +5,13 @@ use faer::sparse::{SparseColMat, Triplet};
 
 use super::SpectralError;
 use crate::mesh::TriMesh;
+use crate::mesh::vec3::{cross, dot, norm, sub};
 
 /// Denominator guard of the reference cotangent weights (no clamping of negative cotangents).
 pub const COTAN_DENOM_EPS: f64 = 1e-10;
 /// Relative floor added to every lumped mass entry so that no entry (an unreferenced vertex)
 /// is zero: `m += MASS_FLOOR * mean(m)`.
 pub const MASS_FLOOR: f64 = 1e-8;
-
-#[inline]
-pub(crate) fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-#[inline]
-pub(crate) fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-#[inline]
-pub(crate) fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-
-#[inline]
-pub(crate) fn norm(a: [f64; 3]) -> f64 {
-    dot(a, a).sqrt()
-}
 
 /// Area of every face: `[n_faces]`.
 pub fn face_areas(mesh: &TriMesh) -> Vec<f64> {

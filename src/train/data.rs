@@ -19,9 +19,9 @@ use crate::eval::dataset::{BenchmarkSet, Split};
 use crate::features::InputKind;
 use crate::mesh::read_mesh_file;
 use crate::prepare::{PrepareParams, PreparedShape, prepare_mesh_with_basis};
-use crate::server::cache::{CanonicalMesh, shape_key};
-use crate::server::disk::DiskCache;
 use crate::spectral::eigen::eigenbasis;
+use crate::store::DiskCache;
+use crate::store::{CanonicalMesh, shape_key};
 
 /// A loaded training shape: the tensors of the loss, and for validation shapes the prepared
 /// shape (its f64 basis and normalized mesh feed the evaluation).

@@ -3,8 +3,10 @@
 //! constant basis (`Phi^+` is `[k, n]`), so half of each product's backward, and a
 //! `[k, n]` buffer per product, went to a cotangent nobody reads.
 
+use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
 
+use crate::features::dtype::for_real_dtype;
 use crate::features::kernels::{Real, gemm_new, rm, slice};
 use crate::features::linear_op::with_slice;
 
@@ -48,11 +50,10 @@ impl CustomOp2 for Matmul {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        match (s1, s2) {
-            (CpuStorage::F32(_), CpuStorage::F32(_)) => fwd::<f32>((s1, l1), (s2, l2)),
-            (CpuStorage::F64(_), CpuStorage::F64(_)) => fwd::<f64>((s1, l1), (s2, l2)),
-            _ => candle_core::bail!("matmul: a and b must both be f32 or both f64"),
+        if s1.dtype() != s2.dtype() {
+            candle_core::bail!("matmul: a and b must both be f32 or both f64");
         }
+        for_real_dtype!(s1.dtype(), "matmul", |T| fwd::<T>((s1, l1), (s2, l2)))
     }
 
     fn bwd(
@@ -89,11 +90,7 @@ impl CustomOp2 for Matmul {
                 })
             }};
         }
-        Ok(match a.dtype() {
-            candle_core::DType::F32 => go!(f32),
-            candle_core::DType::F64 => go!(f64),
-            d => candle_core::bail!("matmul: unsupported dtype {d:?}"),
-        })
+        Ok(for_real_dtype!(a.dtype(), "matmul", |T| go!(T)))
     }
 }
 

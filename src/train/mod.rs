@@ -21,6 +21,7 @@ pub mod matmul_op;
 pub mod mstep_op;
 pub mod pair_loss;
 pub mod run;
+pub mod sampling;
 pub mod softmap_op;
 pub mod softmap_pair_op;
 pub mod solve_op;
@@ -36,9 +37,8 @@ pub use pair_loss::{
     bijectivity_orthogonality, deform_loss_tensor, pair_loss, projector_on,
 };
 pub use run::{RunOptions, run_training};
-pub use trainer::{
-    StepRecord, TrainConfig, Trainer, inclusion_probabilities, sample_vertices_weighted,
-};
+pub use sampling::{inclusion_probabilities, sample_vertices_weighted};
+pub use trainer::{StepRecord, TrainConfig, Trainer};
 
 use thiserror::Error;
 

@@ -334,7 +334,7 @@ pub fn projector_on(
         SampleBy::Area => {
             // Horvitz-Thompson: each sample weighs its mass over its inclusion probability,
             // `total / m` except for vertices heavy enough to be drawn for sure.
-            let pi = crate::train::trainer::inclusion_probabilities(&shape.mass, m);
+            let pi = super::sampling::inclusion_probabilities(&shape.mass, m);
             let w: Vec<f64> = idx
                 .iter()
                 .map(|&i| shape.mass[i as usize] / pi[i as usize].max(f64::MIN_POSITIVE))

@@ -10,8 +10,10 @@
 //! Memory is `O(block m_k)` instead of the composed candle ops' several `m_q x m_k` temporaries
 //! per direction (forward and tape), and every pass is fused. Gradients are first order.
 
-use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor};
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 
+use crate::features::dtype::for_real_dtype;
 use crate::features::kernels::{Real, gemm, par_rows, rm, rm_mut, slice};
 use crate::features::linear_op::with_slice;
 
@@ -199,11 +201,10 @@ impl CustomOp3 for SoftMapOp {
                 ))
             }};
         }
-        match (s1, s2, s3) {
-            (CpuStorage::F32(_), CpuStorage::F32(_), CpuStorage::F32(_)) => go!(f32),
-            (CpuStorage::F64(_), CpuStorage::F64(_), CpuStorage::F64(_)) => go!(f64),
-            _ => candle_core::bail!("soft map: q, k, v must all be f32 or all f64"),
+        if s1.dtype() != s2.dtype() || s1.dtype() != s3.dtype() {
+            candle_core::bail!("soft map: q, k, v must all be f32 or all f64");
         }
+        for_real_dtype!(s1.dtype(), "soft map", |T| go!(T))
     }
 
     fn bwd(
@@ -232,11 +233,7 @@ impl CustomOp3 for SoftMapOp {
                 )
             }};
         }
-        let (dq, dk, dv) = match q.dtype() {
-            DType::F32 => go!(f32),
-            DType::F64 => go!(f64),
-            d => candle_core::bail!("soft map: unsupported dtype {d:?}"),
-        };
+        let (dq, dk, dv) = for_real_dtype!(q.dtype(), "soft map", |T| go!(T));
         Ok((
             q.track_op().then_some(dq),
             k.track_op().then_some(dk),
@@ -249,6 +246,7 @@ impl CustomOp3 for SoftMapOp {
 mod tests {
     use super::*;
     use crate::train::test_util::{random, rel};
+    use candle_core::DType;
     use candle_core::{D, Var};
 
     /// The composed candle ops this op replaces.

@@ -15,9 +15,11 @@
 use std::any::Any;
 use std::sync::Mutex;
 
-use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Tensor};
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, CustomOp3, Layout, Shape, Tensor};
 
 use super::softmap_op::{soft_map_apply, softmax_rows};
+use crate::features::dtype::for_real_dtype;
 use crate::features::kernels::{Real, col_sums, gemm, par_rows, rm, rm_mut, slice};
 use crate::features::linear_op::with_slice;
 
@@ -288,11 +290,10 @@ impl CustomOp3 for PairOp {
                 ))
             }};
         }
-        match (s1, s2, s3) {
-            (CpuStorage::F32(_), CpuStorage::F32(_), CpuStorage::F32(_)) => go!(f32),
-            (CpuStorage::F64(_), CpuStorage::F64(_), CpuStorage::F64(_)) => go!(f64),
-            _ => candle_core::bail!("soft maps of a pair: inputs must all be f32 or all f64"),
+        if s1.dtype() != s2.dtype() || s1.dtype() != s3.dtype() {
+            candle_core::bail!("soft maps of a pair: inputs must all be f32 or all f64");
         }
+        for_real_dtype!(s1.dtype(), "soft maps of a pair", |T| go!(T))
     }
 
     fn bwd(
@@ -341,11 +342,7 @@ impl CustomOp3 for PairOp {
                 )
             }};
         }
-        let (dfx, dfy, dv) = match fx.dtype() {
-            DType::F32 => go!(f32),
-            DType::F64 => go!(f64),
-            d => candle_core::bail!("soft maps of a pair: unsupported dtype {d:?}"),
-        };
+        let (dfx, dfy, dv) = for_real_dtype!(fx.dtype(), "soft maps of a pair", |T| go!(T));
         Ok((
             fx.track_op().then_some(dfx),
             fy.track_op().then_some(dfy),
@@ -358,6 +355,7 @@ impl CustomOp3 for PairOp {
 mod tests {
     use super::*;
     use crate::train::test_util::{random, rel};
+    use candle_core::DType;
     use candle_core::Var;
 
     /// Both outputs and all four gradients equal two separate blockwise ops' (which are

@@ -11,7 +11,7 @@ use super::data::TrainData;
 use crate::eval::dataset::{Correspondence, paired_landmarks};
 use crate::eval::geodesic_error::{DistanceCache, DistanceRows, pair_errors};
 use crate::features::DiffusionNet;
-use crate::learned::pair::{BasisRef, Branch, normalized_rows, reference_pair};
+use crate::fmap::reference_pair::{BasisRef, Branch, normalized_rows, reference_pair};
 use crate::timing::Timings;
 
 /// Ground truth of one validation shape: landmark vertices and their distance rows.

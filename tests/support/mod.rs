@@ -11,8 +11,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
 use pdcmatch::CancelFlag;
+use pdcmatch::matcher::{MatchError, MatchResult, Matcher};
 use pdcmatch::mesh::{MeshFormat, TriMesh, write_mesh};
-use pdcmatch::pipeline::{MatchError, MatchResult, Matcher};
 use pdcmatch::prepare::PreparedShape;
 use pdcmatch::server::{AppState, ServerConfig, app};
 use pdcmatch::shapes;

@@ -57,7 +57,7 @@ impl HksParams {
         }
         let c = 4.0 * std::f64::consts::LN_10;
         let (a, b) = ((c / hi).ln(), (c / lo).ln());
-        Ok(super::linspace(a, b, self.n_times)
+        Ok(crate::stats::linspace(a, b, self.n_times)
             .into_iter()
             .map(f64::exp)
             .collect())

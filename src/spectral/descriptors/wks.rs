@@ -3,9 +3,8 @@
 
 use faer::{Mat, MatRef};
 
-use super::{
-    SpectralError, check_basis, filtered_squares, linspace, normalize_columns_mass, sorted_abs,
-};
+use super::{SpectralError, check_basis, filtered_squares, normalize_columns_mass, sorted_abs};
+use crate::stats::linspace;
 
 /// Eigenpairs with `eval <= WKS_EVAL_THRESHOLD` are dropped before filtering (the reference's
 /// `evals > 1e-5` mask). The shifted constant mode (`lambda_0 ~ 5e-5` at 5k vertices, unit area)

@@ -9,11 +9,11 @@ use std::time::Instant;
 use anyhow::Context;
 use pdcmatch::CancelFlag;
 use pdcmatch::mesh::{ReadInfo, ReadLimits, read_mesh};
-use pdcmatch::pipeline::{MatcherOptions, Method, matcher_for};
+use pdcmatch::methods::{MatcherOptions, Method, matcher_for};
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_mesh};
 use pdcmatch::shapes;
 
-use super::bench::{median, peak_rss_mib};
+use super::stats::{median, peak_rss_mib};
 
 fn prepare(path: &Path, subdivide: u32, params: &PrepareParams) -> anyhow::Result<PreparedShape> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;

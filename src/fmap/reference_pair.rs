@@ -7,7 +7,7 @@
 
 use faer::{Mat, MatRef, Par};
 
-use crate::fmap::{FmapError, fmap_from_pointmap, source_from_target_from_fmap};
+use super::{FmapError, fmap_from_pointmap, source_from_target_from_fmap};
 use crate::knn::{KnnError, max_inner_product, nearest_neighbors};
 use crate::timing::Timings;
 

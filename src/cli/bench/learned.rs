@@ -15,7 +15,7 @@ use pdcmatch::features::{DiffusionNet, InputKind, ShapeInputs};
 use pdcmatch::learned::{LearnedMatcher, LearnedParams};
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_bytes};
 
-use super::bench::median;
+use super::stats::median;
 
 fn prepare(path: &Path, params: &PrepareParams) -> anyhow::Result<PreparedShape> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;

@@ -12,8 +12,8 @@
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
-use super::TriMesh;
-use super::vec3::{cross, dot, sub};
+use crate::mesh::TriMesh;
+use crate::mesh::vec3::{cross, dist, dot, sub};
 
 /// Collapse acceptance thresholds.
 #[derive(Clone, Copy, Debug)]
@@ -65,10 +65,6 @@ impl Ord for Key {
     fn cmp(&self, other: &Self) -> std::cmp::Ordering {
         self.0.total_cmp(&other.0)
     }
-}
-
-fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
-    dot(sub(a, b), sub(a, b)).sqrt()
 }
 
 /// `(unit normal, quality)` of a triangle; quality 0 for a degenerate one.

@@ -13,7 +13,8 @@ use faer::Mat;
 use safetensors::tensor::TensorView;
 use safetensors::{Dtype, SafeTensors};
 
-use super::cache::{CanonicalMesh, ShapeKey, key_hex};
+use super::canonical::CanonicalMesh;
+use super::key::{ShapeKey, key_hex};
 use crate::prepare::{PrepareParams, PreparedShape};
 use crate::spectral::eigen::{EigenStats, Eigenbasis};
 
@@ -185,8 +186,8 @@ mod tests {
     use crate::cancel::CancelFlag;
     use crate::mesh::ReadInfo;
     use crate::prepare::prepare_mesh;
-    use crate::server::cache::shape_key;
     use crate::shapes;
+    use crate::store::key::shape_key;
 
     #[test]
     fn round_trip_matches_prepare_and_corruption_is_detected() {

@@ -11,7 +11,7 @@ use pdcmatch::prepare::PrepareParams;
 use pdcmatch::train::data::{LoadedShape, TrainData, prepare_cached};
 use pdcmatch::train::{TrainConfig, TrainShape, Trainer};
 
-use super::bench::median;
+use super::stats::median;
 
 pub fn run(
     shared: &Path,
@@ -20,7 +20,7 @@ pub fn run(
     agreement_weights: Option<&Path>,
 ) -> anyhow::Result<()> {
     // As `pdcmatch train` runs: freed tensors stay in the process between steps.
-    let kept = super::heap::keep_freed_memory();
+    let kept = crate::cli::heap::keep_freed_memory();
     let params = PrepareParams::default();
     let mut shapes = Vec::new();
     for name in ["tr_reg_080", "tr_reg_081"] {

@@ -11,8 +11,8 @@
 
 use std::collections::HashMap;
 
-use super::TriMesh;
-use super::vec3::{cross, dot, sub};
+use crate::mesh::TriMesh;
+use crate::mesh::vec3::{cross, dot, sub, unit};
 
 /// Flip acceptance thresholds.
 #[derive(Clone, Copy, Debug)]
@@ -34,10 +34,6 @@ impl Default for FlipParams {
     }
 }
 
-fn unit(a: [f64; 3]) -> Option<[f64; 3]> {
-    let n = dot(a, a).sqrt();
-    (n > 0.0 && n.is_finite()).then(|| [a[0] / n, a[1] / n, a[2] / n])
-}
 /// The angle at `at` in the triangle `(at, p, q)`.
 fn angle(at: [f64; 3], p: [f64; 3], q: [f64; 3]) -> f64 {
     let (u, v) = (sub(p, at), sub(q, at));
@@ -148,7 +144,7 @@ pub fn flip_to_delaunay(mesh: &mut TriMesh, params: &FlipParams) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mesh::decimate::decimate_to_edge_length;
+    use crate::remesh::decimate::decimate_to_edge_length;
     use crate::shapes::{grid, icosphere};
 
     fn interior_edges_delaunay(mesh: &TriMesh) -> bool {

@@ -14,9 +14,9 @@ use std::collections::HashMap;
 
 use faer::{Mat, Par};
 
-use super::TriMesh;
-use super::vec3::{add, cross, dot, scale, sub};
 use crate::knn::nearest_neighbors_spatial;
+use crate::mesh::TriMesh;
+use crate::mesh::vec3::{add, cross, dot, scale, sub};
 
 /// The closest point to `p` on the triangle `(a, b, c)` (Ericson, Real-Time Collision
 /// Detection, 5.1.5).
@@ -180,7 +180,7 @@ pub fn relax_onto(mesh: &mut TriMesh, reference: &TriMesh, iterations: usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mesh::decimate::decimate_to_edge_length;
+    use crate::remesh::decimate::decimate_to_edge_length;
     use crate::shapes::{grid, icosphere};
 
     #[test]

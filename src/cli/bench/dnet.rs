@@ -13,7 +13,7 @@ use pdcmatch::CancelFlag;
 use pdcmatch::features::{DiffusionNet, DiffusionNetConfig, InputKind, ShapeInputs};
 use pdcmatch::prepare::{PrepareParams, prepare_bytes};
 
-use super::bench::median;
+use super::stats::median;
 
 /// Reference forward (official PyTorch, 2 threads, this machine), used if the results file is
 /// missing.

@@ -2,6 +2,14 @@
 //! the reference's CPU figures (../shared/reference/reference-results.json, same machine) and,
 //! with `--scipy`, next to scipy's `eigsh` measured in the same run.
 
+mod dnet;
+mod learned;
+mod pair;
+mod stats;
+mod train;
+
+use stats::{median, peak_rss_mib};
+
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -73,20 +81,6 @@ pub struct BenchArgs {
     levels: Vec<u32>,
 }
 
-/// The median of `v` (the upper one for an even count; NaN when empty), shared by every bench.
-pub fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
-}
-
-/// Peak resident set size of this process in MiB (Linux `VmHWM`).
-pub fn peak_rss_mib() -> Option<f64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib / 1024.0)
-}
-
 fn reference_per_shape(shared: &Path) -> Option<serde_json::Value> {
     let text = std::fs::read_to_string(shared.join("reference/reference-results.json")).ok()?;
     let v: serde_json::Value = serde_json::from_str(&text).ok()?;
@@ -110,20 +104,20 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     match args.kind {
         BenchKind::Prepare => bench_prepare(args, &mesh_path, &bytes, &params),
         BenchKind::Large => bench_large(args, &bytes, &params),
-        BenchKind::Learned => super::bench_learned::run(
+        BenchKind::Learned => learned::run(
             &args.shared,
             args.weights.clone(),
             &params,
             args.repeats,
             args.threads,
         ),
-        BenchKind::Train => super::bench_train::run(
+        BenchKind::Train => train::run(
             &args.shared,
             args.repeats,
             &args.sample,
             args.weights.as_deref(),
         ),
-        BenchKind::Pair => super::bench_pair::run(
+        BenchKind::Pair => pair::run(
             &args.shared,
             (args.mesh.as_deref(), args.target_mesh.as_deref()),
             &params,
@@ -131,7 +125,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             args.repeats,
             args.threads,
         ),
-        BenchKind::Dnet => super::bench_dnet::run(
+        BenchKind::Dnet => dnet::run(
             &args.shared,
             args.mesh.clone(),
             args.weights.clone(),

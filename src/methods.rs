@@ -1,99 +1,13 @@
-//! The per-pair matcher: two prepared shapes in, a dense correspondence with per-vertex
-//! confidences out. The CLI, evaluation, training and the server all call [`Matcher`].
+//! The methods a caller can name and the one factory that builds them: [`Method`], the
+//! caller's [`MatcherOptions`], [`matcher_for`], and [`PrepareParams::for_method`], the
+//! per-shape preparation every front end (CLI, evaluation, service) derives from its method.
 
 use std::path::PathBuf;
 
-use faer::Mat;
 use thiserror::Error;
 
-use crate::cancel::CancelFlag;
-use crate::prepare::PreparedShape;
-use crate::timing::Timings;
-
-#[derive(Debug, Error, Clone, PartialEq)]
-pub enum MatchError {
-    #[error("cancelled")]
-    Cancelled,
-    #[error("invalid input: {0}")]
-    InvalidInput(String),
-    #[error("numerical failure in {stage}: {message}")]
-    Numerical {
-        stage: &'static str,
-        message: String,
-    },
-}
-
-impl MatchError {
-    /// The error of a functional-map stage: cancellation stays cancellation, anything else is a
-    /// numerical failure of `stage`.
-    pub(crate) fn from_fmap(stage: &'static str) -> impl Fn(crate::fmap::FmapError) -> Self {
-        move |e| match e {
-            crate::fmap::FmapError::Cancelled => MatchError::Cancelled,
-            other => MatchError::Numerical {
-                stage,
-                message: other.to_string(),
-            },
-        }
-    }
-
-    /// The same for a PDC stage.
-    pub(crate) fn from_pdc(stage: &'static str) -> impl Fn(crate::pdc::PdcError) -> Self {
-        move |e| match e {
-            crate::pdc::PdcError::Cancelled => MatchError::Cancelled,
-            other => MatchError::Numerical {
-                stage,
-                message: other.to_string(),
-            },
-        }
-    }
-}
-
-/// A dense correspondence from `source` to `target`.
-#[derive(Clone, Debug)]
-pub struct MatchResult {
-    /// `[n_source]`: for each source vertex, the matched target vertex (0-based, the caller's
-    /// own vertex order).
-    pub target_from_source: Vec<u32>,
-    /// `[n_source]` in `[0, 1]`: how consistent the match of each source vertex is with one
-    /// smooth deformation (the PDC posterior).
-    pub confidence: Vec<f64>,
-    /// `[k_source, k_target]`: the functional map induced by `target_from_source`: a function
-    /// `g = Phi_t b` on the target pulled back to the source (`g` composed with the map) has
-    /// source coefficients `C b`, with `C = Phi_s^+ Phi_t[target_from_source]`. For an
-    /// evaluation pair (X, Y) with source = Y this is the reference's `Cxy`.
-    pub fmap_source_from_target: Mat<f64>,
-    /// `[n_source]`: the source deformed onto the target, in the target's normalized frame,
-    /// when the method computes one.
-    pub deformed_source: Option<Vec<[f64; 3]>>,
-    pub timings: Timings,
-    /// The pair-level verdict, filled in by [`crate::assemble::match_inputs`] (a method's own
-    /// result has `None`).
-    pub quality: Option<crate::quality::PairQuality>,
-    /// What was done with each side's connected components, filled in by
-    /// [`crate::assemble::match_inputs`].
-    pub components: Option<crate::assemble::ComponentsMatched>,
-    /// Method name (`axiomatic`, `learned`, ...) and the model identifier if weights are used.
-    pub method: String,
-    pub model: Option<String>,
-}
-
-/// A matching method. Implementations must check `cancel` inside long loops.
-pub trait Matcher: Send + Sync {
-    fn name(&self) -> &str;
-
-    /// The fewest eigenpairs per shape this method runs with (the learned method diffuses with
-    /// `k_eig` of them).
-    fn min_eigenpairs(&self) -> usize {
-        1
-    }
-
-    fn match_shapes(
-        &self,
-        source: &PreparedShape,
-        target: &PreparedShape,
-        cancel: &CancelFlag,
-    ) -> Result<MatchResult, MatchError>;
-}
+use crate::matcher::Matcher;
+use crate::prepare::{PrepareParams, PreparedShape};
 
 /// The matching methods a caller can pick by name.
 #[derive(
@@ -124,8 +38,49 @@ pub enum MatcherError {
     UnexpectedWeights(String),
     #[error("{option} applies to the learned method only")]
     NotApplicable { option: &'static str },
+    #[error(
+        "method {method} needs at least {needed} eigenpairs per shape, got k = {k}: raise k \
+         (--k, PDCMATCH_K or the request's k)"
+    )]
+    TooFewEigenpairs {
+        method: String,
+        needed: usize,
+        k: usize,
+    },
     #[error(transparent)]
     Learned(#[from] crate::learned::LearnedError),
+}
+
+impl PrepareParams {
+    /// What to prepare per shape for `matcher` with `k` eigenpairs (`threads`: the
+    /// eigensolver's). The one derivation every front end uses: `k_descriptor` (WKS, the
+    /// network's spectral diffusion) is clamped to `k`, and a `k` below the method's
+    /// [`Matcher::min_eigenpairs`] is refused.
+    pub fn for_method(
+        matcher: &dyn Matcher,
+        k: usize,
+        threads: usize,
+    ) -> Result<Self, MatcherError> {
+        let needed = matcher.min_eigenpairs().max(1);
+        if k < needed {
+            return Err(MatcherError::TooFewEigenpairs {
+                method: matcher.name().to_string(),
+                needed,
+                k,
+            });
+        }
+        let mut p = PrepareParams::default();
+        p.eigen.k = k;
+        p.eigen.threads = threads;
+        p.k_descriptor = p.k_descriptor.min(k);
+        Ok(p)
+    }
+}
+
+/// The LRU weight of a prepared shape: its own bytes and what the methods memoize in it on
+/// first use ([`crate::store::memory::Weigher`]).
+pub fn shape_bytes_with_memos(shape: &PreparedShape) -> u64 {
+    crate::store::shape_bytes(shape) + crate::axiomatic::fmap_energy::memo_bytes(shape)
 }
 
 /// The caller's choices for [`matcher_for`]; `None` = the method's default.
@@ -238,61 +193,4 @@ fn axiomatic(refine: bool, threads: usize) -> crate::axiomatic::AxiomaticMatcher
     };
     params.refine_params.em.threads = threads;
     crate::axiomatic::AxiomaticMatcher::new(params)
-}
-
-/// The default method of this build (axiomatic: needs no weights, so it cannot fail).
-pub fn default_matcher() -> Box<dyn Matcher> {
-    Box::new(axiomatic(true, 1))
-}
-
-/// The result's functional map in [`finish_match`]: on the first `k` eigenpairs, its GEMM with
-/// `par`.
-#[derive(Clone, Copy, Debug)]
-pub struct FinalFmap {
-    pub k: usize,
-    pub par: faer::Par,
-}
-
-/// The common tail of every method: the functional map induced by the final map (first `k`
-/// eigenpairs), confidence 0 for unreferenced source vertices (they carry no surface, so their
-/// match means nothing), and the [`MatchResult`].
-pub fn finish_match(
-    source: &PreparedShape,
-    target: &PreparedShape,
-    refined: crate::pdc::refine::Refined,
-    FinalFmap { k, par }: FinalFmap,
-    mut timings: Timings,
-    method: &str,
-    model: Option<String>,
-) -> Result<MatchResult, MatchError> {
-    let fmap = timings
-        .time("fmap_final", || {
-            crate::fmap::fmap_from_pointmap(
-                &refined.target_from_source,
-                target.basis.evecs.as_ref().subcols(0, k),
-                source.basis.evecs_t_mass.as_ref().subrows(0, k),
-                par,
-            )
-        })
-        .map_err(|e| MatchError::Numerical {
-            stage: "fmap_final",
-            message: e.to_string(),
-        })?;
-    let mut confidence = refined.confidence;
-    for (i, c) in confidence.iter_mut().enumerate() {
-        if source.basis.evecs.row(i).iter().all(|&v| v == 0.0) {
-            *c = 0.0;
-        }
-    }
-    Ok(MatchResult {
-        target_from_source: refined.target_from_source,
-        confidence,
-        fmap_source_from_target: fmap,
-        deformed_source: Some(refined.deformed_source),
-        timings,
-        quality: None,
-        components: None,
-        method: method.into(),
-        model,
-    })
 }

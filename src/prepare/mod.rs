@@ -1,13 +1,12 @@
 //! Per-shape preparation: bytes -> validated, normalized mesh -> operators, eigenbasis,
 //! gradient operators and WKS. One code path for the CLI, evaluation, training and the server.
 
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 
 use faer::Mat;
 use faer::sparse::SparseColMat;
 use thiserror::Error;
 
-use crate::axiomatic::fmap_energy::ReducedOperators;
 use crate::cancel::CancelFlag;
 use crate::mesh::components::{Components, UNREFERENCED, main_part};
 use crate::mesh::normalize::try_normalization;
@@ -22,6 +21,10 @@ use crate::spectral::frames::{Frame, tangent_frames};
 use crate::spectral::gradient::{GradientOperators, gradient_operators};
 use crate::spectral::laplacian::{cotan_laplacian, lumped_mass};
 use crate::timing::Timings;
+
+pub mod memo;
+
+pub use memo::ShapeMemo;
 
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum PrepareError {
@@ -73,7 +76,7 @@ impl Default for PrepareParams {
 /// A mesh of one surface is its own main part. For a mesh of several connected components (or
 /// with vertices to weld, see [`crate::mesh::components`]), `mesh` and every operator hold the
 /// main part only, and `parts` the whole input and the vertex maps between the two;
-/// [`crate::assemble`] matches the main parts and carries the other components along.
+/// `assemble::match_inputs` matches the main parts and carries the other components along.
 #[derive(Clone, Debug)]
 pub struct PreparedShape {
     /// Normalized main part; for a one-surface input, the caller's vertex order and count.
@@ -93,9 +96,9 @@ pub struct PreparedShape {
     /// WKS descriptors `[n, n_energies]` from the first `k_descriptor` eigenpairs.
     pub wks: Mat<f64>,
     pub timings: Timings,
-    /// The axiomatic method's per-shape oriented-fmap operators, computed on first use and
-    /// kept with the shape (a cached template pays for them once, not once per pair).
-    pub axiomatic_operators: OnceLock<Arc<ReducedOperators>>,
+    /// What methods derive from the shape on first use and keep with it (a cached template
+    /// pays for them once, not once per pair); see [`ShapeMemo`].
+    pub memo: ShapeMemo,
 }
 
 /// The whole input of a shape whose main part is not all of it.
@@ -235,7 +238,7 @@ pub fn prepare_mesh_with_basis(
         gradients,
         wks,
         timings,
-        axiomatic_operators: OnceLock::new(),
+        memo: ShapeMemo::default(),
         parts,
     })
 }
