@@ -7,6 +7,8 @@ WORKDIR /src
 COPY Cargo.toml Cargo.lock build.rs ./
 COPY proto ./proto
 COPY src ./src
+# Embedded in the binary: the default model (assets/models) and the viewer (assets/viewer).
+COPY assets ./assets
 RUN cargo build --release --locked --bin pdcmatch \
  && strip target/release/pdcmatch
 

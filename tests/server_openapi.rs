@@ -472,6 +472,38 @@ async fn real_responses_conform_to_their_schemas() {
     let mesh = conforms(&doc, "get", "/v1/meshes/{id}", &r, "application/json");
     assert_eq!(mesh["status"], "ready", "{mesh}");
     assert!(mesh["report"].is_object());
+    let r = call(&state, "GET", &format!("{uri}/geometry"), &[], Vec::new()).await;
+    let g = conforms(
+        &doc,
+        "get",
+        "/v1/meshes/{id}/geometry",
+        &r,
+        "application/json",
+    );
+    assert_eq!(
+        g["vertices"].as_array().map(Vec::len),
+        Some(src.n_vertices())
+    );
+    let r = call(&state, "GET", "/v1/meshes/nope/geometry", &[], Vec::new()).await;
+    is_problem(&doc, "get", "/v1/meshes/{id}/geometry", &r);
+    // The viewer's page and files under the media types the document gives.
+    for (path, media) in [
+        ("/viewer", "text/html"),
+        ("/viewer/viewer.js", "text/javascript"),
+        ("/viewer/render.js", "text/javascript"),
+        ("/viewer/viewer.css", "text/css"),
+    ] {
+        let r = call(&state, "GET", path, &[], Vec::new()).await;
+        assert!(
+            r.content_type().starts_with(media),
+            "{path}: {}",
+            r.content_type()
+        );
+        assert!(
+            response(&doc, "get", path, r.status)["content"][media].is_object(),
+            "{path}: {media} is not documented"
+        );
+    }
     let r = call(&state, "DELETE", &uri, &[], Vec::new()).await;
     assert_eq!(r.status, StatusCode::NO_CONTENT);
     assert!(response(&doc, "delete", "/v1/meshes/{id}", r.status).is_object());

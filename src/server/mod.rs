@@ -17,6 +17,7 @@ pub mod state;
 pub mod telemetry;
 pub mod time;
 pub mod uploads;
+pub mod viewer;
 pub mod work;
 
 use std::sync::Arc;
@@ -53,6 +54,7 @@ pub fn app(state: AppState) -> Router {
             "/v1/meshes/{id}",
             get(uploads::get_mesh).delete(uploads::delete_mesh),
         )
+        .route("/v1/meshes/{id}/geometry", get(uploads::get_geometry))
         .route("/v1/jobs", post(handlers::create_job))
         .route(
             "/v1/jobs/{id}",
@@ -64,6 +66,10 @@ pub fn app(state: AppState) -> Router {
         .route("/v2/health/ready", get(handlers::ready_v2))
         .route("/metrics", get(telemetry::render))
         .route("/openapi.json", get(openapi::openapi))
+        .route("/viewer", get(viewer::page))
+        .route("/viewer/viewer.js", get(viewer::script))
+        .route("/viewer/render.js", get(viewer::renderer))
+        .route("/viewer/viewer.css", get(viewer::style))
         .fallback(handlers::fallback)
         .route_layer(axum::middleware::from_fn(telemetry::track))
         // axum's own 2 MiB default would refuse real meshes; the configured limit replaces it

@@ -10,7 +10,7 @@ use utoipa::OpenApi;
 use utoipa::openapi::schema::{Array, ArrayBuilder, ObjectBuilder, SchemaType, Type};
 
 use super::error::AppError;
-use super::{handlers, telemetry, uploads};
+use super::{handlers, telemetry, uploads, viewer};
 
 // A schema only: nothing is built from it.
 /// Raw bytes: a protobuf message, or a mesh file.
@@ -31,6 +31,7 @@ pub struct Binary(pub Vec<u8>);
         uploads::upload_mesh,
         uploads::get_mesh,
         uploads::delete_mesh,
+        uploads::get_geometry,
         handlers::create_job,
         handlers::get_job,
         handlers::cancel_job,
@@ -40,6 +41,10 @@ pub struct Binary(pub Vec<u8>);
         handlers::ready_v2,
         telemetry::render,
         openapi,
+        viewer::page,
+        viewer::script,
+        viewer::renderer,
+        viewer::style,
     ),
     tags(
         (name = "match", description = "Synchronous matching"),
@@ -47,6 +52,7 @@ pub struct Binary(pub Vec<u8>);
         (name = "jobs", description = "Asynchronous matches: 202 + Location, poll, cancel"),
         (name = "health", description = "Liveness and readiness (also as OIP v2 aliases)"),
         (name = "meta", description = "Metrics and this document"),
+        (name = "viewer", description = "The match viewer in the browser (static files)"),
     ),
 )]
 pub struct ApiDoc;

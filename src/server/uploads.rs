@@ -147,6 +147,62 @@ pub async fn get_mesh(
     Ok(Json(m.view()).into_response())
 }
 
+/// The positions and faces of an uploaded mesh, in the vertex order matches index.
+#[derive(serde::Serialize, utoipa::ToSchema)]
+#[schema(as = MeshGeometry)]
+pub struct MeshGeometry {
+    pub mesh_id: String,
+    /// Vertex positions `[x, y, z]` in the uploaded file's units and order: vertex `i` here is
+    /// vertex `i` of `target_from_source` and `confidence`.
+    #[schema(schema_with = super::openapi::vertices_schema)]
+    pub vertices: Vec<[f64; 3]>,
+    /// Triangles as 0-based vertex indices `[a, b, c]` (polygons as the reader triangulated
+    /// them).
+    #[schema(schema_with = super::openapi::faces_schema)]
+    pub faces: Vec<[u32; 3]>,
+}
+
+/// `GET /v1/meshes/{id}/geometry`: what a client needs to draw the mesh (the viewer uses it).
+#[utoipa::path(
+    get,
+    path = "/v1/meshes/{id}/geometry",
+    tag = "meshes",
+    summary = "Mesh positions and faces (as parsed, in the order matches index)",
+    params(("id" = String, Path, description = "The mesh id from `POST /v1/meshes`")),
+    responses(
+        (status = 200, description = "The parsed mesh", body = MeshGeometry),
+        (status = 404, description = "`not_found`: no such mesh",
+            body = Problem, content_type = "application/problem+json"),
+    ),
+)]
+pub async fn get_geometry(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, AppError> {
+    let m = state
+        .meshes
+        .get(&id)
+        .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}")))?;
+    let mesh = &m.mesh.mesh;
+    // About 60 bytes a vertex: serialize off the async threads when large.
+    let body = input::cpu_inline(mesh.n_vertices() * 60, || {
+        serde_json::to_vec(&MeshGeometry {
+            mesh_id: m.id.clone(),
+            vertices: mesh.positions.clone(),
+            faces: mesh.faces.clone(),
+        })
+    })
+    .map_err(|e| AppError::internal(format!("serializing the geometry of {id}: {e}")))?;
+    Ok((
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/json"),
+        )],
+        body,
+    )
+        .into_response())
+}
+
 /// `DELETE /v1/meshes/{id}`: forgets the mesh and drops its prepared shape from memory.
 #[utoipa::path(
     delete,
