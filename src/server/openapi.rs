@@ -10,7 +10,7 @@ use axum::response::{IntoResponse, Response};
 use utoipa::OpenApi;
 
 use super::error::AppError;
-use super::{handlers, telemetry, uploads};
+use super::{handlers, telemetry, uploads, viewer};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -25,6 +25,7 @@ use super::{handlers, telemetry, uploads};
         uploads::upload_mesh,
         uploads::get_mesh,
         uploads::delete_mesh,
+        uploads::get_geometry,
         handlers::create_job,
         handlers::get_job,
         handlers::cancel_job,
@@ -34,6 +35,10 @@ use super::{handlers, telemetry, uploads};
         handlers::ready_v2,
         telemetry::render,
         openapi,
+        viewer::page,
+        viewer::script,
+        viewer::renderer,
+        viewer::style,
     ),
     tags(
         (name = "match", description = "Synchronous matching"),
@@ -41,6 +46,7 @@ use super::{handlers, telemetry, uploads};
         (name = "jobs", description = "Asynchronous matches: 202 + Location, poll, cancel"),
         (name = "health", description = "Liveness and readiness (also as OIP v2 aliases)"),
         (name = "meta", description = "Metrics and this document"),
+        (name = "viewer", description = "The match viewer in the browser (static files)"),
     ),
 )]
 pub struct ApiDoc;
