@@ -27,9 +27,9 @@ fn geodesic_errors_match_reference_evaluation() {
     };
     let corres = shared.join("data/FAUST_r/corres");
     if !corres.is_dir() {
-        eprintln!(
-            "SKIP geodesic_errors_match_reference_evaluation: {} missing",
-            corres.display()
+        common::skip(
+            "geodesic_errors_match_reference_evaluation",
+            &format!("{} missing", corres.display()),
         );
         return;
     }

@@ -365,7 +365,9 @@ fn quality_gated_refinement_keeps_the_better_map() {
     let plain = matcher(None)
         .match_shapes(&s, &t, &CancelFlag::new())
         .unwrap();
+    // Without refinement the EM only scores the map: `confidence_em`, not `pdc_refine`.
     assert!(plain.timings.get("confidence_em").is_some());
+    assert!(plain.timings.get("pdc_refine").is_none());
     assert!(plain.timings.get("pdc_refine_gated").is_none());
     // A threshold above every score always tries the refinement.
     let gated = matcher(Some(1.01))

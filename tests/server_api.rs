@@ -260,7 +260,10 @@ async fn faust_pair_over_http_equals_the_library() {
     let dir = shared.join("data/FAUST_r/off");
     let (a, b) = (dir.join("tr_reg_080.off"), dir.join("tr_reg_081.off"));
     if !a.exists() || !b.exists() {
-        eprintln!("SKIP faust_pair_over_http: {} missing", a.display());
+        common::skip(
+            "faust_pair_over_http_equals_the_library",
+            &format!("{} missing", a.display()),
+        );
         return;
     }
     let (sa, sb) = (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());

@@ -31,6 +31,7 @@ pub enum BenchKind {
 
 #[derive(Args)]
 pub struct BenchArgs {
+    /// What to benchmark.
     #[arg(value_enum)]
     kind: BenchKind,
     /// Mesh to prepare (default: FAUST_r tr_reg_080 under --shared); `pair`: the source.
@@ -42,8 +43,11 @@ pub struct BenchArgs {
     /// The shared folder with data/ and reference/.
     #[arg(long, default_value = "../shared", env = "PDCMATCH_SHARED")]
     shared: PathBuf,
+    /// Eigenpairs per shape.
     #[arg(long, default_value_t = 200)]
     k: usize,
+    /// Timed runs of each measurement; the medians are reported (`prepare` and `learned` use at
+    /// least one, `--scipy` at most five).
     #[arg(long, default_value_t = 7)]
     repeats: usize,
     /// Threads for the numerical kernels (0 = all cores).
@@ -52,9 +56,11 @@ pub struct BenchArgs {
     /// Midpoint subdivisions for `large` (each multiplies the vertex count by about 4).
     #[arg(long, default_value_t = 2)]
     subdivide: u32,
-    /// Eigensolver block size and Krylov basis size (tuning; defaults from `EigenParams`).
+    /// Eigensolver block size: vectors added to the Krylov basis per step (tuning; default 8).
     #[arg(long)]
     block_size: Option<usize>,
+    /// Eigensolver Krylov basis size, in vectors (tuning; default max(2k, k + 64) rounded up
+    /// to a multiple of the block size).
     #[arg(long)]
     basis_size: Option<usize>,
     /// Also time scipy's eigsh on the same problem (needs python3 with numpy and scipy).
@@ -66,7 +72,7 @@ pub struct BenchArgs {
     weights: Option<PathBuf>,
     /// Soft-map vertex samples for `train` (0 = all vertices), comma-separated. With
     /// `--weights`, `train` also compares the subsampled loss's gradient with the full one.
-    #[arg(long, value_delimiter = ',', default_values_t = vec![2000, 0])]
+    #[arg(long, value_delimiter = ',', default_value = "2000,0")]
     sample: Vec<usize>,
     /// Subdivision levels for `pair` (0: the 5k-vertex meshes, 1: ~20k, 2: ~80k).
     #[arg(long, value_delimiter = ',', default_values_t = vec![0])]
@@ -98,6 +104,14 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         .mesh
         .clone()
         .unwrap_or_else(|| args.shared.join("data/FAUST_r/off/tr_reg_080.off"));
+    if args.mesh.is_none() && !mesh_path.is_file() {
+        bail!(
+            "{} not found (the default benchmark mesh). {}. Pass --shared DIR (or \
+             PDCMATCH_SHARED=DIR) for the folder that holds data/, or --mesh FILE.",
+            mesh_path.display(),
+            super::DATA_SOURCE
+        );
+    }
     let bytes =
         std::fs::read(&mesh_path).with_context(|| format!("reading {}", mesh_path.display()))?;
     let mut params = PrepareParams::default();
@@ -281,4 +295,23 @@ fn bench_large(args: &BenchArgs, bytes: &[u8], params: &PrepareParams) -> anyhow
         peak_rss_mib().unwrap_or(f64::NAN)
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Wrap {
+        #[command(flatten)]
+        bench: super::BenchArgs,
+    }
+
+    #[test]
+    fn sample_defaults_to_2000_and_all_vertices() {
+        let w = Wrap::try_parse_from(["bench", "train"]).expect("parse");
+        assert_eq!(w.bench.sample, vec![2000, 0]);
+        let w = Wrap::try_parse_from(["bench", "train", "--sample", "500,0,100"]).expect("parse");
+        assert_eq!(w.bench.sample, vec![500, 0, 100]);
+    }
 }

@@ -48,7 +48,8 @@ impl SplitArg {
 #[derive(Args)]
 #[command(after_help = AFTER_HELP)]
 pub struct EvalArgs {
-    /// Folder holding the sets (e.g. ../shared/data).
+    /// Folder holding the benchmark sets, one folder per set (e.g. ../shared/data; the data is
+    /// not shipped with pdcmatch).
     #[arg(long, env = "PDCMATCH_DATA")]
     data: PathBuf,
     /// Set name: a folder under --data with `off/` and `corres/` (FAUST_r, FAUST_a, SCAPE_a, ...).
@@ -63,6 +64,7 @@ pub struct EvalArgs {
     /// benchmark pair (X, Y): Y is matched onto X and the error is measured on X.
     #[arg(long, conflicts_with = "split")]
     pairs: Option<PathBuf>,
+    /// Matching method.
     #[arg(long, value_enum, default_value_t = Method::default())]
     method: Method,
     /// Weights (`.safetensors` model files or `pdcmatch train` checkpoints) of the `learned`
@@ -70,7 +72,7 @@ pub struct EvalArgs {
     #[arg(long, value_delimiter = ',')]
     weights: Vec<PathBuf>,
     /// Evaluate only the first N pairs: of the (X outer, Y inner) ordered pair list, or of the
-    /// --pairs file.
+    /// --pairs file (default: all).
     #[arg(long)]
     limit: Option<usize>,
     #[command(flatten)]
@@ -88,8 +90,10 @@ pub struct EvalArgs {
     /// settings it cannot reproduce (SMAL_r's Dirichlet loss) and unknown sets are refused.
     #[arg(long, value_enum, default_value_t = Protocol::Plain)]
     protocol: Protocol,
+    /// Eigenpairs per shape.
     #[arg(long, default_value_t = 200)]
     k: usize,
+    /// Threads for the numerical kernels (0 = all cores).
     #[arg(long, default_value_t = 0, env = "PDCMATCH_THREADS")]
     threads: usize,
     /// Where Dijkstra distance rows are cached between runs.
@@ -160,6 +164,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
             args.set
         );
     }
+    super::check_set_dir(&args.data, &args.set, Some("PDCMATCH_DATA"))?;
     let dir = args.data.join(&args.set);
     let set = BenchmarkSet::open(&dir, Some(&args.set))
         .with_context(|| format!("opening {}", dir.display()))?;

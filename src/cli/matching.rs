@@ -10,9 +10,17 @@ use pdcmatch::mesh::{PlyEncoding, TriMesh, write::write_ply};
 use pdcmatch::pipeline::{MatchResult, Method};
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_bytes};
 
-#[derive(Clone, Copy, Debug, ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum OutputFormat {
+    /// One JSON object: `target_from_source`, `confidence`, `timings_ms`, `quality`, the mesh
+    /// reports, ... (`--full` adds the functional map and the deformed source).
     Json,
+    /// The service's binary message `pdcmatch.v1.MatchResponse` (schema:
+    /// proto/pdcmatch/v1/match.proto); `--full` fills its fmap and deformed source.
+    Protobuf,
+    /// A header line `source,target,confidence`, then one line per source vertex (0-based
+    /// vertex indices, the confidence in [0, 1]).
+    Csv,
 }
 
 #[derive(Args)]
@@ -21,6 +29,7 @@ pub struct MatchArgs {
     source: PathBuf,
     /// Target mesh.
     target: PathBuf,
+    /// Matching method.
     #[arg(long, value_enum, default_value_t = Method::default())]
     method: Method,
     /// Weights (`.safetensors` model files or `pdcmatch train` checkpoints) of the `learned`
@@ -45,9 +54,11 @@ pub struct MatchArgs {
     /// Write the result here instead of standard output.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Output format.
     #[arg(long, value_enum, default_value_t = OutputFormat::Json)]
     format: OutputFormat,
-    /// Include the functional map and the deformed source in the output.
+    /// Include the functional map and the deformed source in the output (`json` and
+    /// `protobuf`).
     #[arg(long)]
     full: bool,
     /// Write `source.ply` and `target.ply` with vertex colours transferred through the match.
@@ -63,6 +74,11 @@ fn prepare(path: &Path, params: &PrepareParams) -> anyhow::Result<PreparedShape>
 }
 
 pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
+    if args.full && args.format == OutputFormat::Csv {
+        anyhow::bail!(
+            "--full adds the functional map and the deformed source, which CSV cannot hold: use --format json or --format protobuf"
+        );
+    }
     let mut params = PrepareParams::default();
     params.eigen.k = args.k;
     params.eigen.threads = args.threads;
@@ -77,13 +93,32 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
     let result =
         pdcmatch::assemble::match_inputs(matcher.as_ref(), &source, &target, &CancelFlag::new())
             .context("matching")?;
-    let json = result_json(&source, &target, &result, args.full);
-    let text = serde_json::to_string(&json)?;
+    let bytes = match args.format {
+        OutputFormat::Json => {
+            let mut text = serde_json::to_vec(&result_json(&source, &target, &result, args.full))?;
+            text.push(b'\n');
+            text
+        }
+        OutputFormat::Protobuf => {
+            use prost::Message;
+            pdcmatch::server::proto::to_message(&response(
+                &source, &target, &result, args.k, args.full,
+            ))
+            .encode_to_vec()
+        }
+        OutputFormat::Csv => result_csv(&result).into_bytes(),
+    };
     match &args.out {
         Some(path) => {
-            std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?
+            std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))?
         }
-        None => println!("{text}"),
+        None => {
+            use std::io::Write;
+            let mut out = std::io::stdout().lock();
+            out.write_all(&bytes)
+                .and_then(|()| out.flush())
+                .context("writing the result to standard output")?
+        }
     }
     if let Some(dir) = &args.export_colors {
         export_colors(dir, &source, &target, &result)?;
@@ -99,14 +134,7 @@ pub fn result_json(
     result: &MatchResult,
     full: bool,
 ) -> serde_json::Value {
-    let mut timings = pdcmatch::timing::Timings::new();
-    for (s, ms) in &source.timings.0 {
-        timings.add(&format!("source_{s}"), *ms);
-    }
-    for (s, ms) in &target.timings.0 {
-        timings.add(&format!("target_{s}"), *ms);
-    }
-    timings.extend(&result.timings);
+    let timings = all_timings(source, target, result);
     let mut v = serde_json::json!({
         "method": result.method,
         "model": result.model,
@@ -135,6 +163,85 @@ pub fn result_json(
         }));
     }
     v
+}
+
+/// Timings as in the JSON result: each shape's preparation stages (`source_*`, `target_*`),
+/// then the match stages.
+fn all_timings(
+    source: &PreparedShape,
+    target: &PreparedShape,
+    result: &MatchResult,
+) -> pdcmatch::timing::Timings {
+    let mut timings = pdcmatch::timing::Timings::new();
+    for (s, ms) in &source.timings.0 {
+        timings.add(&format!("source_{s}"), *ms);
+    }
+    for (s, ms) in &target.timings.0 {
+        timings.add(&format!("target_{s}"), *ms);
+    }
+    timings.extend(&result.timings);
+    timings
+}
+
+/// The service's response for this result (its protobuf message is the `protobuf` format):
+/// both shapes computed here, `k` eigenpairs asked for, map and confidence always, the fmap and
+/// the deformed source (target units) with `full`.
+fn response(
+    source: &PreparedShape,
+    target: &PreparedShape,
+    result: &MatchResult,
+    k: usize,
+    full: bool,
+) -> pdcmatch::server::work::MatchResponse {
+    let c = &result.fmap_source_from_target;
+    pdcmatch::server::work::MatchResponse {
+        target_from_source: Some(result.target_from_source.clone()),
+        confidence: Some(result.confidence.clone()),
+        fmap: full.then(|| {
+            (0..c.nrows())
+                .map(|r| (0..c.ncols()).map(|q| c[(r, q)]).collect())
+                .collect()
+        }),
+        deformed_source: if full {
+            result.deformed_source.as_ref().map(|d| {
+                d.iter()
+                    .map(|&p| target.normalization.to_caller(p))
+                    .collect()
+            })
+        } else {
+            None
+        },
+        timings_ms: all_timings(source, target, result),
+        method: result.method.clone(),
+        model: result.model.clone(),
+        k,
+        n_source: source.n_input_vertices(),
+        n_target: target.n_input_vertices(),
+        quality: result.quality,
+        components: result.components,
+        source_report: source.report.clone(),
+        target_report: target.report.clone(),
+        cache: pdcmatch::server::work::CacheReport {
+            source: "computed",
+            target: "computed",
+        },
+    }
+}
+
+/// `source,target,confidence`, then one line per source vertex.
+fn result_csv(result: &MatchResult) -> String {
+    use std::fmt::Write as _;
+    let mut s = String::with_capacity(24 * result.target_from_source.len() + 32);
+    s.push_str("source,target,confidence\n");
+    for (i, (&j, &c)) in result
+        .target_from_source
+        .iter()
+        .zip(&result.confidence)
+        .enumerate()
+    {
+        let _ = writeln!(s, "{i},{j},{:?}", c as f32);
+    }
+    s
 }
 
 /// A smooth colour per source vertex: its normalized position mapped to RGB.

@@ -6,6 +6,7 @@ pub mod bench_learned;
 pub mod bench_pair;
 pub mod bench_train;
 pub mod eval;
+pub mod example;
 pub mod heap;
 pub mod matching;
 pub mod perturb;
@@ -14,7 +15,54 @@ pub mod serve;
 pub mod spectrum;
 pub mod train;
 
+use std::path::Path;
+
 use pdcmatch::pipeline::{Matcher, MatcherOptions, Method, adapted_matcher_for, matcher_for};
+
+/// Where the benchmark data comes from: the end of every error about a missing data folder or
+/// set.
+pub const DATA_SOURCE: &str = "The benchmark sets (FAUST_r, FAUST_a, SCAPE, SCAPE_a, SMAL_r) come \
+from the shared research data folder and are not redistributed with pdcmatch; they are expected \
+at ../shared/data, one folder per set with off/ (meshes) and corres/ (ground truth)";
+
+/// Checks that `data/set` is a benchmark set (it has `off/`); otherwise the error says what is
+/// missing, where the data comes from and how to point at it (`--data`, or `env` when the
+/// flag has one).
+pub fn check_set_dir(data: &Path, set: &str, env: Option<&str>) -> anyhow::Result<()> {
+    let dir = data.join(set);
+    if dir.join("off").is_dir() {
+        return Ok(());
+    }
+    let what = if !data.is_dir() {
+        format!("data folder {} not found", data.display())
+    } else if !dir.is_dir() {
+        let mut sets: Vec<String> = std::fs::read_dir(data)
+            .map(|entries| {
+                entries
+                    .filter_map(Result::ok)
+                    .filter(|e| e.path().join("off").is_dir())
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .collect()
+            })
+            .unwrap_or_default();
+        sets.sort();
+        let found = match sets.is_empty() {
+            true => "no sets there".to_string(),
+            false => format!("sets there: {}", sets.join(", ")),
+        };
+        format!("set {set} not found in {} ({found})", data.display())
+    } else {
+        format!("{} has no off/ folder of meshes", dir.display())
+    };
+    let flag = match env {
+        Some(var) => format!("--data DIR (or {var}=DIR)"),
+        None => "--data DIR".to_string(),
+    };
+    anyhow::bail!(
+        "{what}. {DATA_SOURCE}. Pass {flag} to point at the folder that holds the sets. Without \
+         the data, `pdcmatch example --out examples/` writes a pair to try `pdcmatch match` on."
+    )
+}
 
 /// `--X` / `--no-X` (mutually exclusive) as an on/off choice; neither: the method's default.
 pub fn on_off_flag(on: bool, off: bool) -> Option<bool> {
@@ -88,5 +136,34 @@ mod tests {
         assert_eq!(super::on_off_flag(false, false), None);
         assert_eq!(super::on_off_flag(true, false), Some(true));
         assert_eq!(super::on_off_flag(false, true), Some(false));
+    }
+
+    #[test]
+    fn a_missing_set_says_where_the_data_comes_from() {
+        let root = std::env::temp_dir().join(format!("pdcmatch-data-hint-{}", std::process::id()));
+        std::fs::create_dir_all(root.join("FAUST_r/off")).unwrap();
+        let missing_dir =
+            super::check_set_dir(&root.join("nope"), "FAUST_r", Some("PDCMATCH_DATA"))
+                .unwrap_err()
+                .to_string();
+        assert!(
+            missing_dir.contains("data folder") && missing_dir.contains("nope"),
+            "{missing_dir}"
+        );
+        assert!(
+            missing_dir.contains("../shared/data")
+                && missing_dir.contains("--data DIR (or PDCMATCH_DATA=DIR)"),
+            "{missing_dir}"
+        );
+        let missing_set = super::check_set_dir(&root, "SCAPE", None)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            missing_set.contains("set SCAPE not found")
+                && missing_set.contains("sets there: FAUST_r"),
+            "{missing_set}"
+        );
+        assert!(super::check_set_dir(&root, "FAUST_r", None).is_ok());
+        std::fs::remove_dir_all(&root).ok();
     }
 }

@@ -70,6 +70,7 @@ struct Manifest<'a> {
 }
 
 pub fn run(args: &PerturbArgs) -> anyhow::Result<()> {
+    super::check_set_dir(&args.data, &args.set, None)?;
     let source_dir = args.data.join(&args.set);
     let set = BenchmarkSet::open(&source_dir, Some(&args.set))
         .with_context(|| format!("opening {}", source_dir.display()))?;

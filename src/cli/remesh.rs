@@ -121,6 +121,7 @@ pub fn run(args: &RemeshArgs) -> anyhow::Result<()> {
     if !(0.0..=1.0).contains(&args.split) {
         bail!("--split is a quantile in [0, 1], got {}", args.split);
     }
+    super::check_set_dir(&args.data, &args.set, None)?;
     let set = BenchmarkSet::open(&args.data.join(&args.set), Some(&args.set))?;
     for dir in ["off", "corres"] {
         std::fs::create_dir_all(args.out.join(dir))

@@ -41,7 +41,8 @@ pub enum DeformArg {
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// Folder holding the sets (e.g. ../shared/data).
+    /// Folder holding the benchmark sets, one folder per set (e.g. ../shared/data; the data is
+    /// not shipped with pdcmatch).
     #[arg(long, env = "PDCMATCH_DATA")]
     data: PathBuf,
     /// Comma-separated training sets (their train splits), e.g. FAUST_r,SCAPE.
@@ -65,18 +66,22 @@ pub struct TrainArgs {
     /// Train xyz inputs without that augmentation.
     #[arg(long)]
     no_augment: bool,
+    /// Passes over every ordered training pair.
     #[arg(long, default_value_t = 10)]
     epochs: usize,
     /// Cosine period in epochs (default: --epochs).
     #[arg(long)]
     t_max: Option<usize>,
+    /// Adam learning rate at the start of the cosine schedule.
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
     /// Steps before the deformation loss switches on.
     #[arg(long, default_value_t = 1000)]
     middle_iters: u64,
+    /// Which deformation loss (the PDC term) to train with.
     #[arg(long, value_enum, default_value_t = DeformArg::Full)]
     deform: DeformArg,
+    /// Weight of the deformation loss in the total loss, once it is on (see --middle-iters).
     #[arg(long, default_value_t = 2.0)]
     deform_weight: f64,
     /// EM pass cap (20 = at most 19 passes, as the reference; 2 = a single pass).
@@ -90,6 +95,8 @@ pub struct TrainArgs {
     /// probability), which evens out meshes of uneven density.
     #[arg(long, value_enum, default_value_t = SampleByArg::Uniform)]
     sample_by: SampleByArg,
+    /// Seed of the initialization, the pair order, the vertex samples and the augmentation
+    /// (a run is reproducible from it; --resume continues its streams).
     #[arg(long, default_value_t = 1234)]
     seed: u64,
     /// Held-out shapes per set (the last ones of its train split) for model selection.
@@ -105,26 +112,53 @@ pub struct TrainArgs {
     /// Most landmarks per shape for sets matched by vertex identity (SCAPE).
     #[arg(long, default_value_t = 500)]
     val_landmarks: usize,
+    /// Validate on the held-out pairs every N steps, keeping best.safetensors when the error
+    /// improves (0 = never).
     #[arg(long, default_value_t = 500)]
     val_every: u64,
+    /// Write checkpoint.safetensors (weights, optimizer state and step, for --resume) and the
+    /// loss plot every N steps.
     #[arg(long, default_value_t = 100)]
     checkpoint_every: u64,
-    /// Stop after this many steps in total (a checkpoint is written).
+    /// Stop after this many steps in total, resumed steps included (a checkpoint is written;
+    /// default: run every epoch).
     #[arg(long)]
     max_steps: Option<u64>,
-    /// Stop after this many minutes in this process (a checkpoint is written).
+    /// Stop after this many minutes in this process (a checkpoint is written; default: no
+    /// limit).
     #[arg(long)]
     max_minutes: Option<f64>,
-    /// Only the first N training shapes of each set (quick runs).
+    /// Only the first N training shapes of each set (quick runs; default: all).
     #[arg(long)]
     limit_shapes: Option<usize>,
     /// Prepared shapes (eigenbases) and geodesic rows are cached here.
     #[arg(long, default_value = "target/pdcmatch-cache", env = "PDCMATCH_CACHE")]
     cache_dir: PathBuf,
+    /// Threads for the numerical kernels: the shapes' eigensolver, the losses, the network and
+    /// validation (0 = all cores).
+    #[arg(long, default_value_t = 0, env = "PDCMATCH_THREADS")]
+    threads: usize,
 }
 
 pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     super::heap::keep_freed_memory();
+    for set in &args.sets {
+        super::check_set_dir(&args.data, set, Some("PDCMATCH_DATA"))?;
+    }
+    if args.threads == 0 {
+        return train(args);
+    }
+    // The training kernels run on rayon's current pool (losses, EM, validation; the network's
+    // matrix products too): a pool of --threads threads bounds them all.
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.threads)
+        .thread_name(|t| format!("pdcmatch-train-{t}"))
+        .build()
+        .context("starting the --threads pool")?;
+    pool.install(|| train(args))
+}
+
+fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let mut cfg = TrainConfig {
         epochs: args.epochs,
         t_max: args.t_max.unwrap_or(args.epochs),
@@ -167,6 +201,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         cache_dir: Some(args.cache_dir.clone()),
         k: cfg.loss.k,
         k_eig: 128,
+        threads: args.threads,
     };
     let data = load(&spec, progress).context("loading training data")?;
     eprintln!(

@@ -60,6 +60,9 @@ pub struct DataSpec {
     pub cache_dir: Option<PathBuf>,
     pub k: usize,
     pub k_eig: usize,
+    /// Threads of each shape's eigensolver (0 = all of rayon's current pool; 1 = sequential).
+    /// Thread counts do not change the result, nor the cache keys.
+    pub threads: usize,
 }
 
 /// Prepares (or loads from the disk cache) the shape at `path`.
@@ -103,7 +106,8 @@ pub fn prepare_cached(
 
 /// Loads every set of `spec`.
 pub fn load(spec: &DataSpec, progress: bool) -> Result<TrainData, TrainError> {
-    let params = PrepareParams::default();
+    let mut params = PrepareParams::default();
+    params.eigen.threads = spec.threads;
     let cache = match &spec.cache_dir {
         Some(dir) => Some(
             DiskCache::open(&dir.join("shapes")).map_err(|e| TrainError::Data {

@@ -59,6 +59,12 @@ struct ValRecord {
     seconds: f64,
 }
 
+/// Steps the progress bar counts to: every epoch's pairs, or `--max-steps` when that stops the
+/// run first.
+fn progress_total(epoch_steps: u64, max_steps: Option<u64>) -> u64 {
+    max_steps.map_or(epoch_steps, |m| m.min(epoch_steps))
+}
+
 /// Runs (or resumes) training of `cfg` on `data`; `stop` ends it early with a checkpoint.
 pub fn run_training(
     cfg: TrainConfig,
@@ -105,7 +111,7 @@ pub fn run_training(
     )?;
 
     let n_pairs = data.pairs.len();
-    let total = (trainer.cfg.epochs * n_pairs) as u64;
+    let total = progress_total((trainer.cfg.epochs * n_pairs) as u64, opts.max_steps);
     let bar = if opts.progress {
         ProgressBar::new(total)
     } else {
@@ -246,4 +252,14 @@ pub fn plot_losses(log_path: &Path, png: &Path) -> Result<(), TrainError> {
         path: png.display().to_string(),
         message: e.to_string(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_progress_bar_stops_at_max_steps() {
+        assert_eq!(super::progress_total(800, None), 800);
+        assert_eq!(super::progress_total(800, Some(50)), 50);
+        assert_eq!(super::progress_total(800, Some(5000)), 800);
+    }
 }

@@ -1,8 +1,9 @@
 //! Shared helpers for integration tests: locating `../shared` and reading reference fixtures.
 //!
-//! Data-backed tests call [`shared_dir`]; when `../shared` is absent they print a visible
-//! `SKIP` line and return early, unless `PDCMATCH_REQUIRE_SHARED=1` (set by `.ci/run`), in which
-//! case a missing `../shared` is a test failure.
+//! Data-backed tests call [`shared_dir`]; when `../shared` is absent they [`skip`] (a `SKIP`
+//! line, and a record in `$PDCMATCH_SKIP_LOG` that `scripts/test.sh` counts and lists after the
+//! run) and return early, unless `PDCMATCH_REQUIRE_SHARED=1` (set by `.ci/run`), in which case a
+//! missing `../shared` is a test failure.
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
@@ -21,11 +22,32 @@ pub fn shared_dir(test: &str) -> Option<PathBuf> {
             dir.display()
         );
     }
-    eprintln!(
-        "SKIP {test}: {} not found (data-backed test)",
-        dir.display()
-    );
+    skip(test, &format!("{} not found", dir.display()));
     None
+}
+
+/// Records that data-backed test `test` returned early for `reason`: a `SKIP` line on stderr
+/// (libtest shows a passing test's output only with `--nocapture`) and, when
+/// `PDCMATCH_SKIP_LOG` names a file (`scripts/test.sh` sets it), one appended line
+/// `<test crate>::<test>: <reason>`. One short `O_APPEND` write per line, so tests running in
+/// parallel do not interleave.
+pub fn skip(test: &str, reason: &str) {
+    let line = format!("{}::{test}: {reason}\n", env!("CARGO_CRATE_NAME"));
+    eprint!("SKIP {line}");
+    if let Some(path) = std::env::var_os("PDCMATCH_SKIP_LOG") {
+        use std::io::Write;
+        let written = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .and_then(|mut f| f.write_all(line.as_bytes()));
+        if let Err(e) = written {
+            eprintln!(
+                "could not record the skip in {}: {e}",
+                Path::new(&path).display()
+            );
+        }
+    }
 }
 
 /// One tensor from a safetensors file, converted to f64 (F32/F64) or i64 (I64/I32).
