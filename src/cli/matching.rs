@@ -12,9 +12,17 @@ use pdcmatch::methods::Method;
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_bytes};
 use pdcmatch::response::{Include, MatchResponse};
 
-#[derive(Clone, Copy, Debug, ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum OutputFormat {
+    /// One JSON object: `target_from_source`, `confidence`, `timings_ms`, `quality`, the mesh
+    /// reports, ... (`--full` adds the functional map and the deformed source).
     Json,
+    /// The service's binary message `pdcmatch.v1.MatchResponse` (schema:
+    /// proto/pdcmatch/v1/match.proto); `--full` fills its fmap and deformed source.
+    Protobuf,
+    /// A header line `source,target,confidence`, then one line per source vertex (0-based
+    /// vertex indices, the confidence in [0, 1]).
+    Csv,
 }
 
 #[derive(Args)]
@@ -23,6 +31,7 @@ pub struct MatchArgs {
     source: PathBuf,
     /// Target mesh.
     target: PathBuf,
+    /// Matching method.
     #[arg(long, value_enum, default_value_t = Method::default())]
     method: Method,
     /// Weights (`.safetensors` model files or `pdcmatch train` checkpoints) of the `learned`
@@ -30,7 +39,7 @@ pub struct MatchArgs {
     #[arg(long, value_delimiter = ',')]
     weights: Vec<PathBuf>,
     /// Eigenpairs per shape.
-    #[arg(long, default_value_t = 200, env = "PDCMATCH_K")]
+    #[arg(long, default_value_t = pdcmatch::spectral::eigen::DEFAULT_K, env = "PDCMATCH_K")]
     k: usize,
     #[command(flatten)]
     pipeline: super::PipelineFlags,
@@ -47,9 +56,11 @@ pub struct MatchArgs {
     /// Write the result here instead of standard output.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Output format.
     #[arg(long, value_enum, default_value_t = OutputFormat::Json)]
     format: OutputFormat,
-    /// Include the functional map and the deformed source in the output.
+    /// Include the functional map and the deformed source in the output (`json` and
+    /// `protobuf`).
     #[arg(long)]
     full: bool,
     /// Write `source.ply` and `target.ply` with vertex colours transferred through the match.
@@ -65,6 +76,11 @@ fn prepare(path: &Path, params: &PrepareParams) -> anyhow::Result<PreparedShape>
 }
 
 pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
+    if args.full && args.format == OutputFormat::Csv {
+        anyhow::bail!(
+            "--full adds the functional map and the deformed source, which CSV cannot hold: use --format json or --format protobuf"
+        );
+    }
     let matcher = super::build_matcher(
         args.method,
         &args.weights,
@@ -80,20 +96,38 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
     if let Some(dir) = &args.export_colors {
         export_colors(dir, &source, &target, &result)?;
     }
-    let response = response(&source, &target, result, args.k, args.full);
-    let text = serde_json::to_string(&response)?;
+    let bytes = match args.format {
+        OutputFormat::Csv => result_csv(&result).into_bytes(),
+        OutputFormat::Json => {
+            let response = response(&source, &target, result, args.k, args.full);
+            let mut text = serde_json::to_vec(&response)?;
+            text.push(b'\n');
+            text
+        }
+        OutputFormat::Protobuf => {
+            use prost::Message;
+            let response = response(&source, &target, result, args.k, args.full);
+            pdcmatch::server::proto::to_message(&response).encode_to_vec()
+        }
+    };
     match &args.out {
         Some(path) => {
-            std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?
+            std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))?
         }
-        None => println!("{text}"),
+        None => {
+            use std::io::Write;
+            let mut out = std::io::stdout().lock();
+            out.write_all(&bytes)
+                .and_then(|()| out.flush())
+                .context("writing the result to standard output")?
+        }
     }
     Ok(())
 }
 
-/// The result as the service returns it ([`MatchResponse`]): the map and confidences, and with
-/// `full` the functional map and the deformed source; timings include both shapes'
-/// preparation (`source_*`, `target_*`).
+/// The result as the service returns it ([`MatchResponse`], also the protobuf format's
+/// message): the map and confidences, and with `full` the functional map and the deformed
+/// source; timings include both shapes' preparation (`source_*`, `target_*`).
 fn response(
     source: &PreparedShape,
     target: &PreparedShape,
@@ -115,6 +149,22 @@ fn response(
         Include::default()
     };
     MatchResponse::new(source, target, result, include, k, timings)
+}
+
+/// `source,target,confidence`, then one line per source vertex.
+fn result_csv(result: &MatchResult) -> String {
+    use std::fmt::Write as _;
+    let mut s = String::with_capacity(24 * result.target_from_source.len() + 32);
+    s.push_str("source,target,confidence\n");
+    for (i, (&j, &c)) in result
+        .target_from_source
+        .iter()
+        .zip(&result.confidence)
+        .enumerate()
+    {
+        let _ = writeln!(s, "{i},{j},{:?}", c as f32);
+    }
+    s
 }
 
 /// A smooth colour per source vertex: its normalized position mapped to RGB.

@@ -30,7 +30,7 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = 200_000, env = "PDCMATCH_MAX_VERTICES")]
     pub max_vertices: usize,
     /// Default eigenpairs per shape when a request gives no `k`.
-    #[arg(long, default_value_t = 200, env = "PDCMATCH_K")]
+    #[arg(long, default_value_t = crate::spectral::eigen::DEFAULT_K, env = "PDCMATCH_K")]
     pub k: usize,
     /// Largest `k` a request may ask for.
     #[arg(long, default_value_t = 300, env = "PDCMATCH_MAX_K")]

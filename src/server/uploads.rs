@@ -149,11 +149,11 @@ pub struct MeshGeometry {
     pub mesh_id: String,
     /// Vertex positions `[x, y, z]` in the uploaded file's units and order: vertex `i` here is
     /// vertex `i` of `target_from_source` and `confidence`.
-    #[schema(schema_with = super::openapi::vertices_schema)]
+    #[schema(schema_with = super::schema::vertices_schema)]
     pub vertices: Vec<[f64; 3]>,
     /// Triangles as 0-based vertex indices `[a, b, c]` (polygons as the reader triangulated
     /// them).
-    #[schema(schema_with = super::openapi::faces_schema)]
+    #[schema(schema_with = super::schema::faces_schema)]
     pub faces: Vec<[u32; 3]>,
 }
 

@@ -23,7 +23,12 @@ use crate::cancel::CancelFlag;
 use crate::linalg::{add_ab, at_b};
 use faer::sparse::{SparseColMat, Triplet};
 
-/// Parameters of [`eigenbasis`]. Defaults reproduce the reference: k = 200, `eps = 1e-8`.
+/// Eigenpairs per shape unless a caller asks otherwise (the reference's k): the one default of
+/// every command, the service and the trainer.
+pub const DEFAULT_K: usize = 200;
+
+/// Parameters of [`eigenbasis`]. Defaults reproduce the reference: k = [`DEFAULT_K`],
+/// `eps = 1e-8`.
 #[derive(Clone, Debug)]
 pub struct EigenParams {
     /// Number of eigenpairs (lowest first).
@@ -50,7 +55,7 @@ pub struct EigenParams {
 impl Default for EigenParams {
     fn default() -> Self {
         Self {
-            k: 200,
+            k: DEFAULT_K,
             diag_eps: 1e-8,
             shift: 1e-2,
             block_size: 8,

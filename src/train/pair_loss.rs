@@ -215,7 +215,7 @@ pub struct PairLossConfig {
 impl Default for PairLossConfig {
     fn default() -> Self {
         Self {
-            k: 200,
+            k: crate::spectral::eigen::DEFAULT_K,
             fmap_lambda: 100.0,
             fmap_gamma: 0.5,
             tau: 0.07,
