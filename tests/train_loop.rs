@@ -15,7 +15,7 @@ use pdcmatch::prepare::{PrepareParams, prepare_mesh};
 use pdcmatch::shapes;
 use pdcmatch::train::data::{LoadedShape, TrainData};
 use pdcmatch::train::{
-    PairLossConfig, RunOptions, TrainConfig, TrainShape, Trainer, XyzAugment, pair_loss,
+    DeformMode, PairLossConfig, RunOptions, TrainConfig, TrainShape, Trainer, XyzAugment, pair_loss,
 };
 
 fn prepared(mesh: pdcmatch::TriMesh) -> pdcmatch::prepare::PreparedShape {
@@ -174,6 +174,7 @@ fn run_with(out: &Path, steps: u64, resume: bool, xyz: Option<bool>) {
         out_dir: out.to_path_buf(),
         resume,
         init: None,
+        branch_from: None,
         checkpoint_every: 100,
         val_every: 0,
         val_pairs: 0,
@@ -318,5 +319,72 @@ fn init_loads_every_parameter_of_a_checkpoint_and_rejects_partial_files() {
         fresh.load_weights(&partial),
         Err(pdcmatch::train::TrainError::Checkpoint { .. })
     ));
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+/// A branch continues another run's checkpoint with other loss settings: the same history up
+/// to the branch step, then the new loss (here the deformation loss switched off), and other
+/// changes (the seed) are refused.
+#[test]
+fn a_branch_keeps_the_history_and_changes_only_the_loss() {
+    let root = std::env::temp_dir().join(format!("pdcmatch-branch-{}", std::process::id()));
+    let (base, arm, bad) = (root.join("base"), root.join("arm"), root.join("bad"));
+    let _ = std::fs::remove_dir_all(&root);
+    run(&base, 3, false);
+    let cfg = |deform, seed| TrainConfig {
+        middle_iters: 2,
+        epochs: 2,
+        t_max: 2,
+        seed,
+        loss: PairLossConfig {
+            sample: 300,
+            deform,
+            ..PairLossConfig::default()
+        },
+        in_channels: 128,
+        ..TrainConfig::default()
+    };
+    let opts = |out: &Path| RunOptions {
+        out_dir: out.to_path_buf(),
+        resume: false,
+        init: None,
+        branch_from: Some(base.join("checkpoint.safetensors")),
+        checkpoint_every: 100,
+        val_every: 0,
+        val_pairs: 0,
+        val_landmarks: 10,
+        max_steps: Some(5),
+        max_seconds: None,
+        geodesic_cache: None,
+        progress: false,
+    };
+    let data = data();
+    let seed = TrainConfig::default().seed;
+    pdcmatch::train::run_training(
+        cfg(DeformMode::Off, seed),
+        &data,
+        &opts(&arm),
+        &CancelFlag::new(),
+    )
+    .unwrap();
+    let (parent, child) = (steps_logged(&base), steps_logged(&arm));
+    assert_eq!(child.len(), 5);
+    assert_eq!(
+        parent[..3],
+        child[..3],
+        "the branch starts from the parent's history"
+    );
+    for rec in &child[3..] {
+        assert_eq!(rec["loss"]["deform"], 0.0, "{rec}");
+    }
+    assert!(parent[2]["step"] == 3 && child[3]["step"] == 4);
+    let err = pdcmatch::train::run_training(
+        cfg(DeformMode::Off, seed + 1),
+        &data,
+        &opts(&bad),
+        &CancelFlag::new(),
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("loss settings only"), "{err}");
     let _ = std::fs::remove_dir_all(&root);
 }

@@ -58,6 +58,12 @@ pub struct TrainArgs {
     /// initialization (fresh optimizer state and schedule).
     #[arg(long)]
     init: Option<PathBuf>,
+    /// Start a new run in --out from another run's `checkpoint.safetensors` (weights, optimizer
+    /// state, step and schedule) with this command's loss flags, e.g. `--deform off` from the
+    /// step the deformation loss switches on: an ablation arm with the same history. Only loss
+    /// settings may differ from that run's.
+    #[arg(long, conflicts_with = "init")]
+    branch_from: Option<PathBuf>,
     /// Network input of a fresh model: `xyz` (3 channels, the reference's SMAL model) trains
     /// with the reference's augmentation (rotation about y by U(-90, 90) degrees, noise std
     /// 0.01 clipped to 0.05, per-axis scale U(0.9, 1.1)).
@@ -214,6 +220,7 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
         out_dir: args.out.clone(),
         resume: args.resume,
         init: args.init.clone(),
+        branch_from: args.branch_from.clone(),
         checkpoint_every: args.checkpoint_every,
         val_every: args.val_every,
         val_pairs: args.val_pairs,

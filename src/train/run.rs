@@ -27,6 +27,10 @@ pub struct RunOptions {
     /// Weights a new run starts from (a model file or another run's checkpoint) instead of
     /// the seeded initialization; ignored when resuming.
     pub init: Option<PathBuf>,
+    /// Another run's checkpoint a new run continues from with different loss settings
+    /// ([`Trainer::branch`]); its log up to the branch step is copied into this run's log.
+    /// Ignored when resuming.
+    pub branch_from: Option<PathBuf>,
     pub checkpoint_every: u64,
     pub val_every: u64,
     pub val_pairs: usize,
@@ -94,6 +98,14 @@ pub fn run_training(
             epoch = trainer.state.epoch,
             "resumed"
         );
+    } else if let Some(from) = &opts.branch_from {
+        trainer.branch(from)?;
+        let parent_log = from.with_file_name("log.jsonl");
+        let log_path = out.join("log.jsonl");
+        if parent_log.is_file() && !log_path.exists() {
+            std::fs::copy(&parent_log, &log_path).map_err(|e| io(&log_path, e))?;
+        }
+        tracing::info!(from = %from.display(), step = trainer.state.step, "branched");
     } else if let Some(init) = &opts.init {
         trainer.load_weights(init)?;
         tracing::info!(init = %init.display(), "initialized from weights");

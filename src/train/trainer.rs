@@ -322,6 +322,36 @@ impl Trainer {
         Ok(())
     }
 
+    /// Continues another run's checkpoint (weights, Adam moments, step, epoch and pair order)
+    /// under this trainer's configuration, which may differ from the saved one in the loss
+    /// settings only: the branch point of an ablation arm (e.g. the same run without the
+    /// deformation loss from the step it would switch on). Anything else that differs (the
+    /// schedule, the seed, the network) is refused, since the loop state would not fit it.
+    pub fn branch(&mut self, path: &Path) -> Result<(), TrainError> {
+        let loaded = load_checkpoint(path, &self.vars, &mut self.adam)?;
+        let strip_loss = |json: &str| -> Option<serde_json::Value> {
+            let mut v: serde_json::Value = serde_json::from_str(json).ok()?;
+            v.as_object_mut()?.remove("loss");
+            Some(v)
+        };
+        let (saved, now) = (
+            strip_loss(&loaded.config_json),
+            strip_loss(&self.config_json()),
+        );
+        if saved.is_none() || saved != now {
+            return Err(TrainError::Checkpoint {
+                path: path.display().to_string(),
+                message: format!(
+                    "a branch may change the loss settings only; saved with:\n  {}\n  now:   {}",
+                    loaded.config_json,
+                    self.config_json()
+                ),
+            });
+        }
+        self.state = loaded.state;
+        Ok(())
+    }
+
     /// Sets the parameters from a model file (plain state-dict names) or a training checkpoint
     /// (`param.<name>`), leaving the optimizer and loop state as they are: the start of a new
     /// run from another run's weights. Every parameter must be present with its shape.
