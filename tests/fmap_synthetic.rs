@@ -418,8 +418,9 @@ fn zoomout_from_a_scrambled_pointmap_recovers_the_truth() {
         step: 10,
         ..Default::default()
     };
-    let out =
-        zoomout_target_from_source(&noisy, &p.bs, &p.bt, 20, &params, &CancelFlag::new()).unwrap();
+    let out = zoomout_target_from_source(&noisy, &p.bs, &p.bt, 20, &params, &CancelFlag::new())
+        .unwrap()
+        .source_from_target;
     // Errors on the flat source: where the matched target vertex truly comes from.
     let identity: Vec<u32> = (0..truth.len() as u32).collect();
     let back = |m: &[u32]| m.iter().map(|&v| perm[v as usize]).collect::<Vec<u32>>();

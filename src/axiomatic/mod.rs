@@ -10,8 +10,8 @@ pub mod fmap_energy;
 use faer::Par;
 
 use crate::cancel::CancelFlag;
-use crate::fmap::{ZoomOutParams, zoomout};
-use crate::knn::{GraphSearchParams, VertexGraph, nearest_neighbors_on_graph};
+use crate::fmap::{ZoomOutParams, polish_source_from_target, zoomout};
+use crate::knn::{GraphSearchParams, VertexGraph};
 use crate::matcher::{MatchError, MatchResult, Matcher};
 use crate::pdc::GramPrecision;
 use crate::pdc::refine::{RefineParams, WarmStart, pdc_refine};
@@ -90,41 +90,6 @@ pub fn axiomatic_refine_params() -> RefineParams {
     params
 }
 
-/// ZoomOut's final `target_from_source` (its `source_from_target`, the shapes' roles being
-/// exchanged there) polished on the target mesh: queries are the source's spectral embedding
-/// `Phi_s[:, :k]`, points the target's transported by the final fmap, `Phi_t[:, :k] C^T`, the
-/// same two embeddings as ZoomOut's final search.
-fn polish_final_map(
-    source: &PreparedShape,
-    target: &PreparedShape,
-    zo: &crate::fmap::ZoomOutResult,
-    params: &GraphSearchParams,
-    par: Par,
-) -> Result<Vec<u32>, MatchError> {
-    let fmap = &zo.fmap_target_from_source;
-    let mut points = faer::Mat::<f64>::zeros(target.n_vertices(), fmap.nrows());
-    faer::linalg::matmul::matmul(
-        points.as_mut(),
-        faer::Accum::Replace,
-        target.basis.evecs.as_ref().subcols(0, fmap.ncols()),
-        fmap.transpose(),
-        1.0,
-        par,
-    );
-    nearest_neighbors_on_graph(
-        source.basis.evecs.as_ref().subcols(0, fmap.nrows()),
-        points.as_ref(),
-        VertexGraph::new(target.laplacian.symbolic()),
-        &zo.source_from_target,
-        params,
-        par,
-    )
-    .map_err(|e| MatchError::Numerical {
-        stage: "zoomout_polish",
-        message: e.to_string(),
-    })
-}
-
 /// WKS + oriented functional map + ZoomOut + PDC refinement.
 #[derive(Clone, Debug, Default)]
 pub struct AxiomaticMatcher {
@@ -198,9 +163,19 @@ impl Matcher for AxiomaticMatcher {
             && p.zoomout_final_sample
                 .is_some_and(|m| m < target.n_vertices())
         {
-            zo.source_from_target = timings.time("zoomout_polish", || {
-                polish_final_map(source, target, &zo, polish, par)
-            })?;
+            // The roles are exchanged in ZoomOut: its source is our target.
+            zo.source_from_target = timings
+                .time("zoomout_polish", || {
+                    polish_source_from_target(
+                        &zo,
+                        &target.basis,
+                        &source.basis,
+                        VertexGraph::new(target.laplacian.symbolic()),
+                        polish,
+                        par,
+                    )
+                })
+                .map_err(MatchError::from_fmap("zoomout_polish"))?;
         }
 
         // 3. PDC refinement (0 rounds = confidences only).

@@ -30,7 +30,9 @@ pub use solve::{
     FmapRegularizer, FmapSolveParams, laplacian_mask, regularized_fmap, resolvent_mask,
     spectral_descriptors,
 };
-pub use zoomout::{ZoomOutParams, ZoomOutResult, zoomout, zoomout_target_from_source};
+pub use zoomout::{
+    ZoomOutParams, ZoomOutResult, polish_source_from_target, zoomout, zoomout_target_from_source,
+};
 
 use crate::knn::KnnError;
 

@@ -10,6 +10,7 @@ use super::convert::{
     fmap_from_pointmap, source_from_target_from_fmap, target_from_source_by_pushforward,
 };
 use crate::cancel::CancelFlag;
+use crate::knn::{GraphSearchParams, VertexGraph, nearest_neighbors_on_graph};
 use crate::spectral::eigen::Eigenbasis;
 
 /// Parameters of [`zoomout`]. The start size is the input fmap's size.
@@ -196,12 +197,10 @@ pub fn zoomout(
     finish(fmap, source, target, params, iterations)
 }
 
-/// ZoomOut started from a point map, for callers that hold `target_from_source: [n_s]` (for
-/// each source vertex, its target vertex; e.g. a learned method's map): its induced
-/// `fmap_source_from_target = Phi_s^+ Phi_t[target_from_source]` at `k_start` is upsampled to
-/// `params.k_end` and the refined `target_from_source` returned. This is [`zoomout`] with the
-/// roles of the shapes exchanged, since that is the direction whose point map is
-/// `target_from_source`. `params.both_directions` is ignored.
+/// ZoomOut of a point map `target_from_source: [n_s]` (a method's initial map) from `k_start`
+/// eigenpairs to `params.k_end`: the roles of [`zoomout`] exchanged, so the result's
+/// `source_from_target` is the refined `target_from_source` (`[n_s]`, values `< n_t`) and its
+/// fmap is `[k_end, k_end]` from the target's coefficients to the source's.
 pub fn zoomout_target_from_source(
     target_from_source: &[u32],
     source: &Eigenbasis,
@@ -209,7 +208,7 @@ pub fn zoomout_target_from_source(
     k_start: usize,
     params: &ZoomOutParams,
     cancel: &CancelFlag,
-) -> Result<Vec<u32>, FmapError> {
+) -> Result<ZoomOutResult, FmapError> {
     let k_avail = source.evecs_t_mass.nrows().min(target.evecs.ncols());
     if k_start == 0 || k_start > k_avail.min(params.k_end) {
         return Err(FmapError::InvalidParameter(format!(
@@ -227,7 +226,43 @@ pub fn zoomout_target_from_source(
         both_directions: false,
         ..*params
     };
-    Ok(zoomout(start.as_ref(), target, source, &params, cancel)?.source_from_target)
+    zoomout(start.as_ref(), target, source, &params, cancel)
+}
+
+/// [`zoomout`]'s final `source_from_target` (made among `final_sample` source vertices)
+/// polished into a match among all source vertices: a local search on the source mesh
+/// (`source_graph`, [`nearest_neighbors_on_graph`]: rings around the sampled match, then
+/// downhill along edges) in the final search's embeddings, queries `Phi_t[:, :k_t]` and points
+/// `Phi_s[:, :k_s] C^T` (`C = zo.fmap_target_from_source`). It removes the sampling's
+/// quantization for a few dozen distances per vertex; a better match in another basin of the
+/// distance than the sampled one's is not found. `O(n_t d)` plus `O(n_s k^2)` for the points.
+pub fn polish_source_from_target(
+    zo: &ZoomOutResult,
+    source: &Eigenbasis,
+    target: &Eigenbasis,
+    source_graph: VertexGraph<'_>,
+    params: &GraphSearchParams,
+    par: Par,
+) -> Result<Vec<u32>, FmapError> {
+    let fmap = &zo.fmap_target_from_source;
+    let (k_t, k_s) = fmap.shape();
+    let mut points = Mat::<f64>::zeros(source.evecs.nrows(), k_t);
+    faer::linalg::matmul::matmul(
+        points.as_mut(),
+        faer::Accum::Replace,
+        source.evecs.as_ref().subcols(0, k_s),
+        fmap.transpose(),
+        1.0,
+        par,
+    );
+    Ok(nearest_neighbors_on_graph(
+        target.evecs.as_ref().subcols(0, k_t),
+        points.as_ref(),
+        source_graph,
+        &zo.source_from_target,
+        params,
+        par,
+    )?)
 }
 
 /// The final point map(s) of `fmap`: every target vertex, among all source vertices or the

@@ -27,7 +27,8 @@ use crate::features::{DiffusionNet, FeatureError, InputKind, ShapeInputs};
 pub use crate::fmap::reference_pair::{
     BasisRef, Branch, PairMaps, normalized_rows, reference_pair,
 };
-use crate::fmap::{ZoomOutParams, zoomout_target_from_source};
+use crate::fmap::{ZoomOutParams, polish_source_from_target, zoomout_target_from_source};
+use crate::knn::{GraphSearchParams, VertexGraph};
 use crate::matcher::{MatchError, MatchResult, Matcher};
 use crate::pdc::refine::{Descriptors, RefineParams, pdc_refine};
 use crate::prepare::PreparedShape;
@@ -57,6 +58,17 @@ pub struct LearnedParams {
     /// the fmap consistent with a point map at every size.
     pub zoomout_from: Option<usize>,
     pub zoomout_step: usize,
+    /// ZoomOut's intermediate steps on this many area-sampled vertices per shape, then one
+    /// full-resolution projection at `k_fmap` ([`ZoomOutParams::subsample`]; `None`: every
+    /// step at full resolution, `O(n_s n_t k)` each).
+    pub zoomout_subsample: Option<usize>,
+    /// ZoomOut's final point map among this many area-sampled target vertices
+    /// ([`ZoomOutParams::final_sample`]), then polished on the target mesh
+    /// (`zoomout_final_polish`); `None`: the exhaustive final search.
+    pub zoomout_final_sample: Option<usize>,
+    /// The polish of a sampled final map ([`crate::fmap::polish_source_from_target`]); `None`:
+    /// the sampled matches are kept.
+    pub zoomout_final_polish: Option<GraphSearchParams>,
     /// Run the PDC refinement from the network's map. Off: confidences are the EM posteriors
     /// of the unrefined map (`max_rounds = 0`).
     pub refine: bool,
@@ -88,6 +100,12 @@ impl Default for LearnedParams {
             // mesh046..050, 25 pairs each), not on test pairs; see the model card.
             zoomout_from: Some(100),
             zoomout_step: 20,
+            // Sampled steps and a sampled, polished final map: about 0.7 of the exhaustive
+            // ZoomOut's time at 5k vertices, less at higher resolutions (docs/experiments.md,
+            // "Sampled ZoomOut of learned maps").
+            zoomout_subsample: Some(3000),
+            zoomout_final_sample: Some(2500),
+            zoomout_final_polish: Some(GraphSearchParams::default()),
             // Off: on the maps of a well-trained model refinement moves more correct matches
             // than it repairs; it repairs weak maps, so the quality gate below runs it where
             // the map looks bad, and `--refine` always (docs/experiments.md, "Refinement of
@@ -418,12 +436,12 @@ impl Matcher for LearnedMatcher {
                     step: p.zoomout_step,
                     both_directions: false,
                     par,
-                    subsample: None,
+                    subsample: p.zoomout_subsample,
                     project_at_full: true,
                     project_sample: None,
-                    final_sample: None,
+                    final_sample: p.zoomout_final_sample,
                 };
-                timings
+                let mut zo = timings
                     .time("zoomout", || {
                         zoomout_target_from_source(
                             &maps.target_from_source,
@@ -434,7 +452,26 @@ impl Matcher for LearnedMatcher {
                             cancel,
                         )
                     })
-                    .map_err(MatchError::from_fmap("zoomout"))?
+                    .map_err(MatchError::from_fmap("zoomout"))?;
+                if let Some(polish) = &p.zoomout_final_polish
+                    && p.zoomout_final_sample
+                        .is_some_and(|m| m < target.n_vertices())
+                {
+                    // The roles are exchanged in ZoomOut: its source is our target.
+                    zo.source_from_target = timings
+                        .time("zoomout_polish", || {
+                            polish_source_from_target(
+                                &zo,
+                                &target.basis,
+                                &source.basis,
+                                VertexGraph::new(target.laplacian.symbolic()),
+                                polish,
+                                par,
+                            )
+                        })
+                        .map_err(MatchError::from_fmap("zoomout_polish"))?;
+                }
+                zo.source_from_target
             }
             _ => maps.target_from_source,
         };

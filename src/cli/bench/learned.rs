@@ -140,5 +140,86 @@ pub fn run(
         r(&["end_to_end_per_pair", "uncached_measured"])
             .map(|v| ("end_to_end_per_pair.uncached", v)),
     );
+    default_method(shared, params, repeats, threads)
+}
+
+/// The default method as the service runs it (embedded model, defaults): a new scan against a
+/// cached template (read, validate and prepare the scan, its features, matching, ZoomOut,
+/// confidences; the template prepared once and its features cached) and a whole uncached match,
+/// each next to the same run with the exhaustive full-resolution ZoomOut, and the scan's own
+/// preparation. Scans are FAUST_r tr_reg_081, 082, ... (a new shape every repeat, so no scan
+/// feature is ever cached); the template is tr_reg_080.
+fn default_method(
+    shared: &Path,
+    params: &PrepareParams,
+    repeats: usize,
+    threads: usize,
+) -> anyhow::Result<()> {
+    let dir = shared.join("data/FAUST_r/off");
+    let template_path = dir.join("tr_reg_080.off");
+    let scans: Vec<PathBuf> = (0..repeats.clamp(1, 19))
+        .map(|i| dir.join(format!("tr_reg_{:03}.off", 81 + i)))
+        .collect();
+    let sampled = LearnedParams {
+        threads,
+        ..Default::default()
+    };
+    let exhaustive = LearnedParams {
+        zoomout_subsample: None,
+        zoomout_final_sample: None,
+        ..sampled.clone()
+    };
+    println!();
+    println!(
+        "default method (embedded model), {} scans against a cached template, medians",
+        scans.len()
+    );
+    println!(
+        "{:<34} {:>10} {:>12} {:>10}",
+        "row", "ms", "exhaustive", "ratio"
+    );
+    let mut results = Vec::new();
+    for learned in [&sampled, &exhaustive] {
+        let matcher = LearnedMatcher::embedded(learned.clone())?;
+        let template = prepare(&template_path, params)?;
+        // Warm-up: caches the template's features, as a serving replica has them.
+        pdcmatch::assemble::match_inputs(&matcher, &template, &template, &CancelFlag::new())?;
+        let (mut prep, mut scan_total, mut uncached) = (Vec::new(), Vec::new(), Vec::new());
+        for scan in &scans {
+            let t = Instant::now();
+            let s = prepare(scan, params)?;
+            prep.push(t.elapsed().as_secs_f64() * 1e3);
+            pdcmatch::assemble::match_inputs(&matcher, &s, &template, &CancelFlag::new())?;
+            scan_total.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let cold = LearnedMatcher::embedded(LearnedParams {
+            feature_cache_bytes: 0,
+            ..learned.clone()
+        })?;
+        for scan in &scans {
+            let t = Instant::now();
+            let (s, x) = (prepare(scan, params)?, prepare(&template_path, params)?);
+            pdcmatch::assemble::match_inputs(&cold, &s, &x, &CancelFlag::new())?;
+            uncached.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        results.push([median(prep), median(scan_total), median(uncached)]);
+    }
+    let names = [
+        "scan_preparation",
+        "scan_vs_cached_template (<= 500)",
+        "match_uncached (<= 900)",
+    ];
+    for (i, name) in names.iter().enumerate() {
+        let (ours, before) = (results[0][i], results[1][i]);
+        println!(
+            "{name:<34} {ours:>10.1} {before:>12.1} {:>9.2}x",
+            before / ours
+        );
+    }
+    println!(
+        "scan_vs_cached_template / scan_preparation: {:.2} (exhaustive ZoomOut: {:.2})",
+        results[0][1] / results[0][0],
+        results[1][1] / results[1][0]
+    );
     Ok(())
 }
