@@ -39,6 +39,15 @@ spec:
               value: "30"
             - name: PDCMATCH_CACHE_BYTES
               value: "1073741824"
+            # Jobs, uploads and Idempotency-Keys shared by every replica (README "Several
+            # replicas"): the Secret `pdcmatch-redis` holds `url: redis://[:password@]host:6379/0`.
+            # Without it (optional) each replica keeps its own state in memory.
+            - name: PDCMATCH_REDIS_URL
+              valueFrom:
+                secretKeyRef:
+                  name: pdcmatch-redis
+                  key: url
+                  optional: true
           resources:
             requests:
               cpu: "2"

@@ -52,7 +52,7 @@ impl TriMesh {
 }
 
 /// What a reader found besides the mesh itself (kept for the [`MeshReport`]).
-#[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct ReadInfo {
     pub format: Option<MeshFormat>,
     /// Polygons with more than three corners that were fan-triangulated.

@@ -64,6 +64,19 @@ pub struct ServeArgs {
     /// method; several, comma-separated, form an ensemble (default: the embedded model).
     #[arg(long, env = "PDCMATCH_WEIGHTS", value_delimiter = ',')]
     pub weights: Vec<PathBuf>,
+    /// Redis (or Valkey) holding jobs, uploaded meshes and idempotency keys, shared by every
+    /// replica (`redis://[user:password@]host:port[/db]`); without it, state is in memory.
+    #[arg(long, env = "PDCMATCH_REDIS_URL", hide_env_values = true)]
+    pub redis_url: Option<String>,
+    /// Prefix of every Redis key (deployments sharing one Redis need different prefixes).
+    #[arg(long, default_value = "pdcmatch:", env = "PDCMATCH_REDIS_PREFIX")]
+    pub redis_prefix: String,
+    /// Bound on each Redis call in milliseconds; slower calls answer 503 backend_unavailable.
+    #[arg(long, default_value_t = 2_000, env = "PDCMATCH_REDIS_TIMEOUT_MS")]
+    pub redis_timeout_ms: u64,
+    /// Seconds a job record and its Idempotency-Key are kept in Redis after their last change.
+    #[arg(long, default_value_t = 86_400, env = "PDCMATCH_JOB_TTL_S")]
+    pub job_ttl_s: u64,
     /// Log format: `json` (one object a line) or `text`.
     #[arg(long, default_value = "json", env = "PDCMATCH_LOG_FORMAT")]
     pub log_format: String,
@@ -88,6 +101,8 @@ pub struct ServerConfig {
     /// Prepare the tangent gradient operators (the axiomatic method's orientation term and
     /// DiffusionNet both need them).
     pub gradients: bool,
+    /// The shared state backend; `None`: in memory.
+    pub redis: Option<super::backend::RedisSettings>,
 }
 
 impl Default for ServerConfig {
@@ -108,6 +123,7 @@ impl Default for ServerConfig {
             max_finished_jobs: 256,
             max_inflight: 256,
             gradients: true,
+            redis: None,
         }
     }
 }
@@ -141,6 +157,15 @@ impl ServeArgs {
             max_finished_jobs: self.max_finished_jobs,
             max_inflight: self.max_inflight.max(1),
             gradients: true,
+            redis: self
+                .redis_url
+                .as_ref()
+                .map(|url| super::backend::RedisSettings {
+                    url: url.clone(),
+                    prefix: self.redis_prefix.clone(),
+                    timeout: Duration::from_millis(self.redis_timeout_ms.max(1)),
+                    job_ttl: Duration::from_secs(self.job_ttl_s.max(1)),
+                }),
         }
     }
 }

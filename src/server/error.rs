@@ -28,7 +28,7 @@ pub struct AppError {
 }
 
 /// Every `code` a problem can carry; the OpenAPI `Problem` schema lists exactly these.
-pub const CODES: [&str; 14] = [
+pub const CODES: [&str; 15] = [
     "unsupported_format",
     "invalid_mesh",
     "mesh_too_large",
@@ -43,6 +43,7 @@ pub const CODES: [&str; 14] = [
     "invalid_input",
     "numerical_failure",
     "idempotency_key_reused",
+    "backend_unavailable",
 ];
 
 /// An RFC 9457 problem document (`application/problem+json`; also stored in failed jobs and
@@ -101,6 +102,11 @@ impl AppError {
 
     pub fn overloaded(detail: impl Into<String>) -> Self {
         Self::new(StatusCode::SERVICE_UNAVAILABLE, "overloaded", detail)
+    }
+
+    /// The shared state backend (Redis) is unreachable or too slow: 503 with `Retry-After`.
+    pub fn backend_unavailable(detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::SERVICE_UNAVAILABLE, "backend_unavailable", detail)
     }
 
     pub fn payload_too_large(detail: impl Into<String>) -> Self {
@@ -300,6 +306,7 @@ mod tests {
             AppError::bad_request(""),
             AppError::not_found(""),
             AppError::overloaded(""),
+            AppError::backend_unavailable(""),
             AppError::payload_too_large(""),
             AppError::mesh_too_large(""),
             AppError::unsupported_media_type(""),

@@ -17,7 +17,7 @@ use super::work::{MatchResponse, MatchWork, Side, run_match};
 use crate::cancel::CancelFlag;
 
 /// Looks up mesh ids, picks `k` and checks the options.
-fn resolve(state: &AppState, req: MatchRequest) -> Result<MatchWork, AppError> {
+async fn resolve(state: &AppState, req: MatchRequest) -> Result<MatchWork, AppError> {
     if let Some(m) = &req.options.method
         && m != state.matcher.name()
     {
@@ -26,15 +26,16 @@ fn resolve(state: &AppState, req: MatchRequest) -> Result<MatchWork, AppError> {
             state.matcher.name()
         )));
     }
-    let side = |input: MeshInput| match input {
+    let side = async |input: MeshInput| match input {
         MeshInput::Id(id) => state
-            .meshes
-            .get(&id)
+            .backend
+            .get_mesh(&id)
+            .await?
             .map(Side::Stored)
             .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}"))),
         other => Ok(Side::Input(other)),
     };
-    let (source, target) = (side(req.source)?, side(req.target)?);
+    let (source, target) = (side(req.source).await?, side(req.target).await?);
     let stored_k = [&source, &target].into_iter().find_map(|s| match s {
         Side::Stored(m) => Some(m.k),
         Side::Input(_) => None,
@@ -97,7 +98,8 @@ fn deadline(state: &AppState, work: &MatchWork) -> Instant {
         (status = 500, description = "`internal`: a fault of the service, never bad input",
             body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "`overloaded`: queue full, too many requests in flight, or \
-            draining", body = Problem, content_type = "application/problem+json",
+            draining; `backend_unavailable`: the shared state backend (Redis) is unreachable",
+            body = Problem, content_type = "application/problem+json",
             headers(("Retry-After" = u64, description = "Seconds to wait before retrying"))),
         (status = 504, description = "`deadline_exceeded`: `deadline_ms` or the server's \
             deadline passed", body = Problem, content_type = "application/problem+json"),
@@ -107,7 +109,7 @@ pub async fn match_sync(State(state): State<AppState>, req: Request) -> Response
     let accept = super::proto::wants_protobuf(req.headers());
     let result = async {
         state.admit()?;
-        let work = resolve(&state, input::match_request(req).await?)?;
+        let work = resolve(&state, input::match_request(req).await?).await?;
         let until = deadline(&state, &work);
         let st = state.clone();
         state
@@ -169,7 +171,8 @@ pub(super) fn retry_after(res: &mut Response) {
         (status = 422, description = "`idempotency_key_reused`: the key was used with another \
             body", body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "`overloaded`: queue full, too many requests in flight, or \
-            draining", body = Problem, content_type = "application/problem+json",
+            draining; `backend_unavailable`: the shared state backend (Redis) is unreachable",
+            body = Problem, content_type = "application/problem+json",
             headers(("Retry-After" = u64, description = "Seconds to wait before retrying"))),
     ),
 )]
@@ -196,23 +199,41 @@ pub async fn create_job(
         _ => 0,
     };
     let fp = input::cpu_inline(size, || input::fingerprint(&req, &options_debug));
-    let work = resolve(&state, req)?;
-    let (job, new) = state.jobs.create(fp, idem.as_deref())?;
+    let work = resolve(&state, req).await?;
+    let (job, new) = state.backend.create_job(fp, idem.as_deref()).await?;
     if new {
         let until = deadline(&state, &work);
-        let (st, j) = (state.clone(), job.clone());
-        let handle = state.pool.start(job.cancel.clone(), until, move |c| {
-            run_match(&st, &work, c, &|stage, p| j.set_stage(stage, p))
+        let cancel = CancelFlag::new();
+        let (st, id) = (state.clone(), job.id.clone());
+        let rt = tokio::runtime::Handle::current();
+        let handle = state.pool.start(cancel.clone(), until, move |c| {
+            let report = |stage: &'static str, p: f64| {
+                let (st, id) = (st.clone(), id.clone());
+                // Fire and forget: the backend ignores a stage that arrives after the end.
+                rt.spawn(async move {
+                    if let Err(e) = st.backend.set_job_stage(&id, stage, p).await {
+                        tracing::debug!(job = %id, detail = %e.detail, "progress not recorded");
+                    }
+                });
+            };
+            run_match(&st, &work, c, &report)
         });
         let handle = match handle {
             Ok(h) => h,
             Err(e) => {
-                state.jobs.discard(&job.id);
+                // Best effort: a record left behind is a queued job that never runs, until
+                // its TTL; the client got the 503 and retries.
+                let _ = state.backend.discard_job(&job.id, idem.as_deref()).await;
                 return Err(e);
             }
         };
-        let j = job.clone();
-        tokio::spawn(async move { j.finish(handle.await) });
+        state.running.insert(&job.id, cancel.clone());
+        tokio::spawn(super::jobrun::complete(
+            state.clone(),
+            job.id.clone(),
+            cancel,
+            handle,
+        ));
     }
     let status = if new {
         StatusCode::ACCEPTED
@@ -241,6 +262,9 @@ pub async fn create_job(
             headers(("Retry-After" = u64, description = "While the job is not finished"))),
         (status = 404, description = "`not_found`: no such job (or it was forgotten)",
             body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "`backend_unavailable`: the shared state backend (Redis) \
+            is unreachable", body = Problem, content_type = "application/problem+json",
+            headers(("Retry-After" = u64, description = "Seconds to wait before retrying"))),
     ),
 )]
 pub async fn get_job(
@@ -248,8 +272,9 @@ pub async fn get_job(
     Path(id): Path<String>,
 ) -> Result<Response, AppError> {
     let job = state
-        .jobs
-        .get(&id)
+        .backend
+        .get_job(&id)
+        .await?
         .ok_or_else(|| AppError::not_found(format!("no job with id {id}")))?;
     let view = job.view();
     let done = view.status.is_final();
@@ -273,6 +298,9 @@ pub async fn get_job(
         (status = 200, description = "The job after the request", body = JobView),
         (status = 404, description = "`not_found`: no such job",
             body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "`backend_unavailable`: the shared state backend (Redis) \
+            is unreachable", body = Problem, content_type = "application/problem+json",
+            headers(("Retry-After" = u64, description = "Seconds to wait before retrying"))),
     ),
 )]
 pub async fn cancel_job(
@@ -280,10 +308,12 @@ pub async fn cancel_job(
     Path(id): Path<String>,
 ) -> Result<Response, AppError> {
     let job = state
-        .jobs
-        .get(&id)
+        .backend
+        .cancel_job(&id)
+        .await?
         .ok_or_else(|| AppError::not_found(format!("no job with id {id}")))?;
-    job.cancel();
+    // Running here: stop it now; elsewhere its replica's watcher sees the request.
+    state.running.cancel(&id);
     Ok(Json(job.view()).into_response())
 }
 
@@ -305,14 +335,14 @@ pub async fn live_v2() -> StatusCode {
 
 /// Readiness: self-test passed and not draining (503 otherwise, empty body as in OIP v2).
 #[utoipa::path(get, path = "/health/ready", tag = "health",
-    summary = "Readiness (self-test passed, not draining)",
+    summary = "Readiness (self-test passed, not draining, state backend reachable)",
     responses(
         (status = 200, description = "Ready"),
-        (status = 503, description = "Not ready (self-test pending or failed, or draining); \
-            empty body", headers(("Retry-After" = u64, description = "Seconds to wait"))),
+        (status = 503, description = "Not ready (self-test pending or failed, draining, or the \
+            state backend unreachable); empty body", headers(("Retry-After" = u64, description = "Seconds to wait"))),
     ))]
 pub async fn ready(state: State<AppState>) -> Response {
-    readiness(&state)
+    readiness(&state).await
 }
 
 /// The Open Inference Protocol v2 alias of [`ready`].
@@ -324,11 +354,11 @@ pub async fn ready(state: State<AppState>) -> Response {
             headers(("Retry-After" = u64, description = "Seconds to wait"))),
     ))]
 pub async fn ready_v2(state: State<AppState>) -> Response {
-    readiness(&state)
+    readiness(&state).await
 }
 
-fn readiness(state: &AppState) -> Response {
-    if state.is_ready() {
+async fn readiness(state: &AppState) -> Response {
+    if state.is_ready_now().await {
         StatusCode::OK.into_response()
     } else {
         let mut res = StatusCode::SERVICE_UNAVAILABLE.into_response();

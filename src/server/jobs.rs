@@ -1,6 +1,7 @@
-//! Asynchronous match jobs (`/v1/jobs`): state, progress, timestamps, results, cancellation and
-//! `Idempotency-Key` handling. Finished jobs are kept for polling up to a bound, oldest
-//! forgotten first.
+//! Asynchronous match jobs (`/v1/jobs`): the job record (state, progress, timestamps, result,
+//! cancellation request) shared by both state backends ([`super::backend`]), and the in-memory
+//! store of the embedded backend with its `Idempotency-Key` index. In memory, finished jobs are
+//! kept for polling up to a bound, oldest forgotten first.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
@@ -10,11 +11,12 @@ use serde::Serialize;
 
 use super::error::{AppError, Problem};
 use super::time::{Timestamp, now};
-use crate::cancel::CancelFlag;
 use crate::response::MatchResponse;
 
 /// The lifecycle of a job.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, utoipa::ToSchema)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, serde::Deserialize, utoipa::ToSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum JobState {
     Queued,
@@ -43,28 +45,69 @@ impl JobState {
         }
     }
 
+    /// The state named by [`Self::label`].
+    pub fn from_label(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|j| j.label() == s)
+    }
+
     pub fn is_final(self) -> bool {
         matches!(self, Self::Succeeded | Self::Failed | Self::Cancelled)
     }
 }
 
-/// One job, shared by the store and the worker running it.
-pub struct Job {
-    pub id: String,
-    pub cancel: CancelFlag,
-    fingerprint: [u8; 32],
-    created: Timestamp,
-    inner: Mutex<JobInner>,
+/// A job's result: the response itself (in memory) or its JSON as read back from a shared
+/// backend; both serialize to the same `MatchResponse` JSON.
+#[derive(Clone, Debug, Serialize)]
+#[serde(untagged)]
+pub enum JobResult {
+    Native(Arc<MatchResponse>),
+    Json(Arc<serde_json::Value>),
 }
 
-struct JobInner {
-    state: JobState,
-    stage: Option<&'static str>,
-    progress: f64,
-    started: Option<Timestamp>,
-    finished: Option<Timestamp>,
-    result: Option<Arc<MatchResponse>>,
-    error: Option<Problem>,
+/// How a job ended, as decided by the replica that ran it.
+#[derive(Clone, Debug)]
+pub enum JobOutcome {
+    Succeeded(Arc<MatchResponse>),
+    Failed(Problem),
+    Cancelled,
+}
+
+impl JobOutcome {
+    /// A job whose cancellation was requested (its local flag set) and whose work stopped with
+    /// `cancelled` is cancelled; any other error is a failure.
+    pub fn from_result(r: Result<MatchResponse, AppError>, cancel_requested: bool) -> Self {
+        match r {
+            Ok(r) => Self::Succeeded(Arc::new(r)),
+            Err(e) if cancel_requested && e.code == "cancelled" => Self::Cancelled,
+            Err(e) => Self::Failed(e.problem()),
+        }
+    }
+
+    pub fn state(&self) -> JobState {
+        match self {
+            Self::Succeeded(_) => JobState::Succeeded,
+            Self::Failed(_) => JobState::Failed,
+            Self::Cancelled => JobState::Cancelled,
+        }
+    }
+}
+
+/// One job as a backend stores it.
+#[derive(Clone, Debug)]
+pub struct JobRecord {
+    pub id: String,
+    /// blake3 of the request (an `Idempotency-Key` retry must send the same body).
+    pub fingerprint: [u8; 32],
+    pub state: JobState,
+    pub stage: Option<String>,
+    pub progress: f64,
+    pub created: Timestamp,
+    pub started: Option<Timestamp>,
+    pub finished: Option<Timestamp>,
+    /// `DELETE /v1/jobs/{id}` was called (the running replica stops at its next check).
+    pub cancel_requested: bool,
+    pub result: Option<JobResult>,
+    pub error: Option<Problem>,
 }
 
 /// The JSON view of a job.
@@ -78,8 +121,7 @@ pub struct JobView {
     pub progress: f64,
     /// `prepare_source`, `prepare_target` or `match`, while running.
     #[serde(skip_serializing_if = "Option::is_none")]
-    #[schema(value_type = Option<String>)]
-    pub stage: Option<&'static str>,
+    pub stage: Option<String>,
     #[schema(format = DateTime)]
     pub created_at: String,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -90,85 +132,102 @@ pub struct JobView {
     pub finished_at: Option<String>,
     /// The match, once `succeeded`.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub result: Option<Arc<MatchResponse>>,
+    #[schema(value_type = Option<MatchResponse>)]
+    pub result: Option<JobResult>,
     /// Why it failed, once `failed`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<Problem>,
 }
 
-impl Job {
-    fn lock(&self) -> std::sync::MutexGuard<'_, JobInner> {
-        self.inner.lock().unwrap_or_else(|p| p.into_inner())
-    }
-
-    pub fn state(&self) -> JobState {
-        self.lock().state
-    }
-
-    /// Called by the worker at each stage; the first call marks the job running.
-    pub fn set_stage(&self, stage: &'static str, progress: f64) {
-        let mut s = self.lock();
-        if s.state == JobState::Queued {
-            s.state = JobState::Running;
-            s.started = Some(now());
-        }
-        if s.state == JobState::Running {
-            s.stage = Some(stage);
-            s.progress = progress;
+impl JobRecord {
+    /// A new queued job with a fresh id.
+    pub fn new(fingerprint: [u8; 32]) -> Self {
+        Self {
+            id: uuid::Uuid::new_v4().simple().to_string(),
+            fingerprint,
+            state: JobState::Queued,
+            stage: None,
+            progress: 0.0,
+            created: now(),
+            started: None,
+            finished: None,
+            cancel_requested: false,
+            result: None,
+            error: None,
         }
     }
 
-    /// Records the outcome; a job cancelled on request stays cancelled whatever it returned.
-    pub fn finish(&self, outcome: Result<MatchResponse, AppError>) {
-        let mut s = self.lock();
-        if s.state.is_final() {
-            return;
+    /// A worker reached `stage`; the first call marks the job running. No-op once final.
+    pub fn apply_stage(&mut self, stage: &str, progress: f64, at: Timestamp) {
+        if self.state == JobState::Queued {
+            self.state = JobState::Running;
+            self.started = Some(at);
         }
-        s.finished = Some(now());
+        if self.state == JobState::Running {
+            self.stage = Some(stage.to_string());
+            self.progress = progress;
+        }
+    }
+
+    /// Records the outcome unless the job is already final (`false` then: a second
+    /// completion, e.g. of a job cancelled while queued, changes nothing).
+    pub fn apply_finish(&mut self, outcome: JobOutcome, at: Timestamp) -> bool {
+        if self.state.is_final() {
+            return false;
+        }
+        self.state = outcome.state();
+        self.finished = Some(at);
+        self.stage = None;
         match outcome {
-            Ok(r) => {
-                s.state = JobState::Succeeded;
-                s.progress = 1.0;
-                s.result = Some(Arc::new(r));
+            JobOutcome::Succeeded(r) => {
+                self.progress = 1.0;
+                self.result = Some(JobResult::Native(r));
             }
-            Err(e) if self.cancel.is_cancelled() && e.code == "cancelled" => {
-                s.state = JobState::Cancelled;
-            }
-            Err(e) => {
-                s.state = JobState::Failed;
-                s.error = Some(e.problem());
-            }
+            JobOutcome::Failed(p) => self.error = Some(p),
+            JobOutcome::Cancelled => {}
         }
-        s.stage = None;
+        true
     }
 
-    /// Cancels the job: a queued job is cancelled at once, a running one at its next check.
-    pub fn cancel(&self) {
-        self.cancel.cancel();
-        let mut s = self.lock();
-        if s.state == JobState::Queued {
-            s.state = JobState::Cancelled;
-            s.finished = Some(now());
+    /// Requests cancellation: a queued job is cancelled at once, a running one at its next
+    /// check.
+    pub fn apply_cancel(&mut self, at: Timestamp) {
+        self.cancel_requested = true;
+        if self.state == JobState::Queued {
+            self.state = JobState::Cancelled;
+            self.finished = Some(at);
+        }
+    }
+
+    /// The same body (fingerprint) as the job of an `Idempotency-Key`, or a 422.
+    pub fn check_fingerprint(&self, fingerprint: &[u8; 32]) -> Result<(), AppError> {
+        if &self.fingerprint == fingerprint {
+            Ok(())
+        } else {
+            Err(AppError::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "idempotency_key_reused",
+                "this Idempotency-Key was used with a different request body; send a new key",
+            ))
         }
     }
 
     pub fn view(&self) -> JobView {
-        let s = self.lock();
         JobView {
             id: self.id.clone(),
-            status: s.state,
-            progress: s.progress,
-            stage: s.stage,
+            status: self.state,
+            progress: self.progress,
+            stage: self.stage.clone(),
             created_at: self.created.rfc3339(),
-            started_at: s.started.map(Timestamp::rfc3339),
-            finished_at: s.finished.map(Timestamp::rfc3339),
-            result: s.result.clone(),
-            error: s.error.clone(),
+            started_at: self.started.map(Timestamp::rfc3339),
+            finished_at: self.finished.map(Timestamp::rfc3339),
+            result: self.result.clone(),
+            error: self.error.clone(),
         }
     }
 }
 
-/// All jobs plus the idempotency-key index.
+/// The embedded backend's jobs plus the idempotency-key index.
 pub struct JobStore {
     inner: Mutex<Jobs>,
     max_finished: usize,
@@ -176,7 +235,7 @@ pub struct JobStore {
 
 #[derive(Default)]
 struct Jobs {
-    by_id: HashMap<String, Arc<Job>>,
+    by_id: HashMap<String, JobRecord>,
     by_key: HashMap<String, String>,
     order: VecDeque<String>,
 }
@@ -193,8 +252,16 @@ impl JobStore {
         self.inner.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    pub fn get(&self, id: &str) -> Option<Arc<Job>> {
+    pub fn get(&self, id: &str) -> Option<JobRecord> {
         self.lock().by_id.get(id).cloned()
+    }
+
+    /// Applies `f` to the job `id` and returns what it returned (`None`: no such job).
+    pub fn update<T>(&self, id: &str, f: impl FnOnce(&mut JobRecord) -> T) -> Option<T> {
+        let mut jobs = self.lock();
+        let out = jobs.by_id.get_mut(id).map(f);
+        self.evict(&mut jobs);
+        out
     }
 
     /// Creates a job, or returns the existing job of `idempotency_key` (`false` = not new).
@@ -203,35 +270,15 @@ impl JobStore {
         &self,
         fingerprint: [u8; 32],
         idempotency_key: Option<&str>,
-    ) -> Result<(Arc<Job>, bool), AppError> {
+    ) -> Result<(JobRecord, bool), AppError> {
         let mut jobs = self.lock();
         if let Some(key) = idempotency_key
             && let Some(existing) = jobs.by_key.get(key).and_then(|id| jobs.by_id.get(id))
         {
-            if existing.fingerprint != fingerprint {
-                return Err(AppError::new(
-                    StatusCode::UNPROCESSABLE_ENTITY,
-                    "idempotency_key_reused",
-                    "this Idempotency-Key was used with a different request body",
-                ));
-            }
+            existing.check_fingerprint(&fingerprint)?;
             return Ok((existing.clone(), false));
         }
-        let job = Arc::new(Job {
-            id: uuid::Uuid::new_v4().simple().to_string(),
-            cancel: CancelFlag::new(),
-            fingerprint,
-            created: now(),
-            inner: Mutex::new(JobInner {
-                state: JobState::Queued,
-                stage: None,
-                progress: 0.0,
-                started: None,
-                finished: None,
-                result: None,
-                error: None,
-            }),
-        });
+        let job = JobRecord::new(fingerprint);
         jobs.by_id.insert(job.id.clone(), job.clone());
         if let Some(key) = idempotency_key {
             jobs.by_key.insert(key.to_string(), job.id.clone());
@@ -251,12 +298,12 @@ impl JobStore {
 
     /// Drops the oldest finished jobs beyond the bound (unfinished ones are never dropped).
     fn evict(&self, jobs: &mut Jobs) {
-        let finished = jobs.by_id.values().filter(|j| j.state().is_final()).count();
+        let finished = jobs.by_id.values().filter(|j| j.state.is_final()).count();
         let mut excess = finished.saturating_sub(self.max_finished);
         let mut i = 0;
         while excess > 0 && i < jobs.order.len() {
             let id = jobs.order[i].clone();
-            if jobs.by_id.get(&id).is_some_and(|j| j.state().is_final()) {
+            if jobs.by_id.get(&id).is_some_and(|j| j.state.is_final()) {
                 jobs.by_id.remove(&id);
                 jobs.by_key.retain(|_, v| *v != id);
                 jobs.order.remove(i);
@@ -272,17 +319,8 @@ impl JobStore {
         let jobs = self.lock();
         let mut out = HashMap::new();
         for j in jobs.by_id.values() {
-            *out.entry(j.state()).or_insert(0) += 1;
+            *out.entry(j.state).or_insert(0) += 1;
         }
         out
-    }
-
-    /// Cancels every unfinished job (shutdown past its grace period).
-    pub fn cancel_all(&self) {
-        for j in self.lock().by_id.values() {
-            if !j.state().is_final() {
-                j.cancel();
-            }
-        }
     }
 }

@@ -1,5 +1,7 @@
 //! Uploaded meshes (`/v1/meshes`): content-addressed entries whose preparation runs in the
 //! background, so pipelines can match many scans against one template without re-sending it.
+//! [`MeshStore`] is the embedded backend's store; a shared backend rebuilds [`StoredMesh`]
+//! entries from what it read ([`StoredMesh::from_parts`]).
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -33,7 +35,8 @@ pub struct StoredMesh {
 
 struct MeshState {
     status: MeshStatus,
-    report: Option<MeshReport>,
+    /// The [`MeshReport`] as JSON (so a shared backend can store and return it as is).
+    report: Option<serde_json::Value>,
     error: Option<Problem>,
 }
 
@@ -52,13 +55,60 @@ pub struct MeshView {
     pub created_at: String,
     /// The validation report, once `ready`.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub report: Option<MeshReport>,
+    #[schema(value_type = Option<MeshReport>)]
+    pub report: Option<serde_json::Value>,
     /// Why preparation failed, when `failed`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<Problem>,
 }
 
 impl StoredMesh {
+    /// An entry as a backend read it back.
+    #[allow(clippy::too_many_arguments)]
+    pub fn from_parts(
+        id: String,
+        key: ShapeKey,
+        mesh: CanonicalMesh,
+        k: usize,
+        created: Timestamp,
+        status: MeshStatus,
+        report: Option<serde_json::Value>,
+        error: Option<Problem>,
+    ) -> Self {
+        Self {
+            id,
+            key,
+            mesh,
+            k,
+            created,
+            state: Mutex::new(MeshState {
+                status,
+                report,
+                error,
+            }),
+        }
+    }
+
+    /// A new entry, preparing.
+    pub fn preparing(key: ShapeKey, mesh: CanonicalMesh, k: usize) -> Self {
+        Self::from_parts(
+            key_hex(&key),
+            key,
+            mesh,
+            k,
+            now(),
+            MeshStatus::Preparing,
+            None,
+            None,
+        )
+    }
+
+    /// Status, report (JSON) and error now.
+    pub fn snapshot(&self) -> (MeshStatus, Option<serde_json::Value>, Option<Problem>) {
+        let s = self.lock();
+        (s.status, s.report.clone(), s.error.clone())
+    }
+
     pub fn status(&self) -> MeshStatus {
         self.lock().status
     }
@@ -74,7 +124,7 @@ impl StoredMesh {
         match outcome {
             Ok(report) => {
                 s.status = MeshStatus::Ready;
-                s.report = Some(report);
+                s.report = serde_json::to_value(&report).ok();
             }
             Err(e) => {
                 s.status = MeshStatus::Failed;
@@ -143,18 +193,7 @@ impl MeshStore {
                 self.max
             )));
         }
-        let entry = Arc::new(StoredMesh {
-            id: id.clone(),
-            key,
-            mesh,
-            k,
-            created: now(),
-            state: Mutex::new(MeshState {
-                status: MeshStatus::Preparing,
-                report: None,
-                error: None,
-            }),
-        });
+        let entry = Arc::new(StoredMesh::preparing(key, mesh, k));
         map.insert(id, entry.clone());
         Ok((entry, true))
     }

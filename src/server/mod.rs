@@ -2,10 +2,12 @@
 //! graceful shutdown. The matching method is any [`crate::matcher::Matcher`] given to
 //! [`AppState::new`]; nothing here depends on which one.
 
+pub mod backend;
 pub mod config;
 pub mod error;
 pub mod handlers;
 pub mod input;
+pub mod jobrun;
 pub mod jobs;
 pub mod meshes;
 pub mod openapi;
@@ -160,7 +162,7 @@ pub async fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     let addr = listener.local_addr()?;
     // A parseable line for scripts and tests (logs go to stderr).
     println!("pdcmatch listening on http://{addr}");
-    tracing::info!(%addr, workers = config.workers, threads_per_worker = config.threads_per_worker,
+    tracing::info!(%addr, backend = state.backend.kind(), workers = config.workers, threads_per_worker = config.threads_per_worker,
         queue = config.queue_size, method = %args.method, "listening");
     let st = state.clone();
     tokio::spawn(async move {
@@ -193,7 +195,7 @@ pub async fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     }
     if !state.pool.is_idle() {
         tracing::warn!("cancelling work still running after the grace period");
-        state.jobs.cancel_all();
+        state.running.cancel_all();
     }
     tracing::info!("drained; exiting");
     Ok(())

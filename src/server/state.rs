@@ -1,15 +1,15 @@
-//! Shared service state: configuration, the matcher, the worker pool, caches and stores, and
-//! the readiness flags.
+//! Shared service state: configuration, the matcher, the worker pool, the shape cache, the
+//! state backend (meshes and jobs), and the readiness flags.
 
 use std::ops::Deref;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use super::backend::StateBackend;
 use super::config::ServerConfig;
 use super::error::AppError;
-use super::jobs::JobStore;
-use super::meshes::MeshStore;
 use super::pool::WorkerPool;
+use crate::cancel::CancelFlag;
 use crate::matcher::Matcher;
 use crate::store::DiskCache;
 use crate::store::ShapeCache;
@@ -24,8 +24,10 @@ pub struct Inner {
     pub matcher: Arc<dyn Matcher>,
     pub pool: WorkerPool,
     pub cache: ShapeCache,
-    pub meshes: MeshStore,
-    pub jobs: JobStore,
+    /// Uploaded meshes, jobs and idempotency keys: in memory or shared (Redis).
+    pub backend: Arc<dyn StateBackend>,
+    /// The cancel flags of the jobs this replica accepted and has not finished.
+    pub running: RunningJobs,
     ready: AtomicBool,
     draining: AtomicBool,
 }
@@ -62,8 +64,8 @@ impl AppState {
                 disk,
                 crate::methods::shape_bytes_with_memos,
             ),
-            meshes: MeshStore::new(config.max_meshes),
-            jobs: JobStore::new(config.max_finished_jobs),
+            backend: super::backend::from_config(&config)?,
+            running: RunningJobs::default(),
             pool,
             matcher,
             config,
@@ -91,6 +93,20 @@ impl AppState {
         self.draining.store(true, Ordering::Relaxed);
     }
 
+    /// Ready and the state backend answers (`/health/ready`).
+    pub async fn is_ready_now(&self) -> bool {
+        if !self.is_ready() {
+            return false;
+        }
+        match self.backend.ping().await {
+            Ok(()) => true,
+            Err(e) => {
+                tracing::warn!(backend = self.backend.kind(), detail = %e.detail, "not ready: state backend unreachable");
+                false
+            }
+        }
+    }
+
     /// Refuses new work while draining.
     pub fn admit(&self) -> Result<(), AppError> {
         if self.is_draining() {
@@ -99,5 +115,38 @@ impl AppState {
             return Err(AppError::overloaded("the server is shutting down"));
         }
         Ok(())
+    }
+}
+
+/// Cancel flags of the jobs this replica runs, by job id: a cancellation requested here takes
+/// effect at once, one requested through another replica when the job's watcher sees it.
+#[derive(Default)]
+pub struct RunningJobs(std::sync::Mutex<std::collections::HashMap<String, CancelFlag>>);
+
+impl RunningJobs {
+    fn lock(&self) -> std::sync::MutexGuard<'_, std::collections::HashMap<String, CancelFlag>> {
+        self.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    pub fn insert(&self, id: &str, flag: CancelFlag) {
+        self.lock().insert(id.to_string(), flag);
+    }
+
+    pub fn remove(&self, id: &str) {
+        self.lock().remove(id);
+    }
+
+    /// Sets the flag of `id` if this replica runs it.
+    pub fn cancel(&self, id: &str) {
+        if let Some(f) = self.lock().get(id) {
+            f.cancel();
+        }
+    }
+
+    /// Cancels every job this replica runs (shutdown past its grace period).
+    pub fn cancel_all(&self) {
+        for f in self.lock().values() {
+            f.cancel();
+        }
     }
 }

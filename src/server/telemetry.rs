@@ -70,18 +70,22 @@ pub async fn track(req: Request, next: Next) -> Response {
 }
 
 /// Sets the gauges read at scrape time.
-fn refresh(state: &AppState) {
+async fn refresh(state: &AppState) {
     metrics::gauge!("pdcmatch_queue_depth").set(state.pool.queued() as f64);
     metrics::gauge!("pdcmatch_busy_workers").set(state.pool.busy() as f64);
     metrics::gauge!("pdcmatch_workers").set(state.pool.workers() as f64);
     let (bytes, entries) = state.cache.usage();
     metrics::gauge!("pdcmatch_cache_bytes").set(bytes as f64);
     metrics::gauge!("pdcmatch_cache_entries").set(entries as f64);
-    metrics::gauge!("pdcmatch_meshes").set(state.meshes.len() as f64);
-    let counts = state.jobs.counts();
-    for s in JobState::ALL {
-        metrics::gauge!("pdcmatch_jobs", "state" => s.label())
-            .set(counts.get(&s).copied().unwrap_or(0) as f64);
+    // A shared backend may be unreachable; the scrape still answers (without these gauges).
+    if let Ok(n) = state.backend.mesh_count().await {
+        metrics::gauge!("pdcmatch_meshes").set(n as f64);
+    }
+    if let Ok(Some(counts)) = state.backend.job_counts().await {
+        for s in JobState::ALL {
+            metrics::gauge!("pdcmatch_jobs", "state" => s.label())
+                .set(counts.get(&s).copied().unwrap_or(0) as f64);
+        }
     }
     metrics::gauge!("pdcmatch_ready").set(if state.is_ready() { 1.0 } else { 0.0 });
     metrics::gauge!(
@@ -99,7 +103,7 @@ fn refresh(state: &AppState) {
         `pdcmatch_queue_depth` are refreshed at each scrape)",
         content_type = "text/plain; version=0.0.4; charset=utf-8")))]
 pub async fn render(State(state): State<AppState>) -> Response {
-    refresh(&state);
+    refresh(&state).await;
     let body = handle().map(|h| h.render()).unwrap_or_default();
     let mut res = body.into_response();
     res.headers_mut().insert(

@@ -57,7 +57,8 @@ pub struct UploadQuery {
             body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "`invalid_mesh`",
             body = Problem, content_type = "application/problem+json"),
-        (status = 503, description = "`overloaded`: queue or mesh store full, or draining",
+        (status = 503, description = "`overloaded`: queue or mesh store full, or draining; \
+            `backend_unavailable`: the shared state backend (Redis) is unreachable",
             body = Problem, content_type = "application/problem+json",
             headers(("Retry-After" = u64, description = "Seconds to wait before retrying"))),
     ),
@@ -83,7 +84,7 @@ pub async fn upload_mesh(
             Ok((mesh, key))
         })
         .await?;
-    let (entry, new) = state.meshes.insert(key, mesh, k)?;
+    let (entry, new) = state.backend.insert_mesh(key, mesh, k).await?;
     if new {
         let (st, e) = (state.clone(), entry.clone());
         let handle = state.pool.start(CancelFlag::new(), until, move |c| {
@@ -94,11 +95,15 @@ pub async fn upload_mesh(
         });
         match handle {
             Ok(h) => {
-                let e = entry.clone();
-                tokio::spawn(async move { e.finish(h.await) });
+                let (st, e) = (state.clone(), entry.clone());
+                tokio::spawn(async move {
+                    if let Err(err) = st.backend.finish_mesh(&e, h.await).await {
+                        tracing::warn!(mesh = %e.id, detail = %err.detail, "mesh status not recorded");
+                    }
+                });
             }
             Err(err) => {
-                state.meshes.remove(&entry.id);
+                let _ = state.backend.remove_mesh(&entry.id).await;
                 return Err(err);
             }
         }
@@ -136,8 +141,9 @@ pub async fn get_mesh(
     Path(id): Path<String>,
 ) -> Result<Response, AppError> {
     let m = state
-        .meshes
-        .get(&id)
+        .backend
+        .get_mesh(&id)
+        .await?
         .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}")))?;
     Ok(Json(m.view()).into_response())
 }
@@ -175,8 +181,9 @@ pub async fn get_geometry(
     Path(id): Path<String>,
 ) -> Result<Response, AppError> {
     let m = state
-        .meshes
-        .get(&id)
+        .backend
+        .get_mesh(&id)
+        .await?
         .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}")))?;
     let mesh = &m.mesh.mesh;
     // About 60 bytes a vertex: serialize off the async threads when large.
@@ -215,10 +222,11 @@ pub async fn delete_mesh(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<StatusCode, AppError> {
-    let m = state
-        .meshes
-        .remove(&id)
+    let key = state
+        .backend
+        .remove_mesh(&id)
+        .await?
         .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}")))?;
-    state.cache.invalidate(&m.key);
+    state.cache.invalidate(&key);
     Ok(StatusCode::NO_CONTENT)
 }

@@ -1,0 +1,130 @@
+//! Where the service keeps its state: uploaded meshes, job records and `Idempotency-Key`s.
+//!
+//! One interface, [`StateBackend`], two implementations: [`memory::MemoryBackend`], the
+//! embedded default (one process, nothing to run beside it), and [`redis::RedisBackend`]
+//! (`--redis-url`), which several replicas share so that any of them answers for any mesh or
+//! job. Handlers talk to the trait only. Every call of the shared backend is bounded by a
+//! timeout and fails with `503 backend_unavailable` (never a hang) while Redis is unreachable.
+
+pub mod memory;
+pub mod redis;
+mod redis_meshes;
+
+use std::collections::HashMap;
+use std::pin::Pin;
+use std::sync::Arc;
+
+use super::error::AppError;
+use super::jobs::{JobOutcome, JobRecord, JobState};
+use super::meshes::StoredMesh;
+use crate::mesh::MeshReport;
+use crate::store::{CanonicalMesh, ShapeKey};
+
+/// The future every backend call returns.
+pub type BoxFut<'a, T> = Pin<Box<dyn Future<Output = Result<T, AppError>> + Send + 'a>>;
+
+/// Uploaded meshes, job records and idempotency keys, in memory or shared.
+pub trait StateBackend: Send + Sync + 'static {
+    /// `memory` or `redis` (readiness and logs report it).
+    fn kind(&self) -> &'static str;
+
+    /// Whether other replicas may see and change this state (then a running job also watches
+    /// for cancellations requested elsewhere).
+    fn shared(&self) -> bool;
+
+    /// Succeeds when the backend answers (readiness).
+    fn ping(&self) -> BoxFut<'_, ()>;
+
+    /// Stores a new mesh under its content id, or returns the existing entry (`false`: not
+    /// new); a failed entry is replaced so a retried upload prepares again. At most
+    /// `--max-meshes` entries: more are an `overloaded` error.
+    fn insert_mesh(
+        &self,
+        key: ShapeKey,
+        mesh: CanonicalMesh,
+        k: usize,
+    ) -> BoxFut<'_, (Arc<StoredMesh>, bool)>;
+
+    fn get_mesh<'a>(&'a self, id: &'a str) -> BoxFut<'a, Option<Arc<StoredMesh>>>;
+
+    /// Records the outcome of a mesh's preparation (no-op when it was deleted meanwhile).
+    fn finish_mesh<'a>(
+        &'a self,
+        entry: &'a StoredMesh,
+        outcome: Result<MeshReport, AppError>,
+    ) -> BoxFut<'a, ()>;
+
+    /// Forgets a mesh; returns its shape key when it existed.
+    fn remove_mesh<'a>(&'a self, id: &'a str) -> BoxFut<'a, Option<ShapeKey>>;
+
+    /// Uploaded meshes stored (metrics).
+    fn mesh_count(&self) -> BoxFut<'_, usize>;
+
+    /// Creates a queued job, or returns the job of `idempotency_key` (`false`: not new; a
+    /// different body under the same key is `idempotency_key_reused`).
+    fn create_job<'a>(
+        &'a self,
+        fingerprint: [u8; 32],
+        idempotency_key: Option<&'a str>,
+    ) -> BoxFut<'a, (JobRecord, bool)>;
+
+    fn get_job<'a>(&'a self, id: &'a str) -> BoxFut<'a, Option<JobRecord>>;
+
+    /// Progress of a queued or running job (no-op once final).
+    fn set_job_stage<'a>(&'a self, id: &'a str, stage: &'a str, progress: f64)
+    -> BoxFut<'a, ()>;
+
+    /// Writes the outcome unless the job is already final; `true` when this call wrote it.
+    fn finish_job<'a>(&'a self, id: &'a str, outcome: JobOutcome) -> BoxFut<'a, bool>;
+
+    /// Requests cancellation; returns the job after the request (`None`: no such job).
+    fn cancel_job<'a>(&'a self, id: &'a str) -> BoxFut<'a, Option<JobRecord>>;
+
+    /// Whether cancellation of `id` was requested (a missing job counts as cancelled).
+    fn cancel_requested<'a>(&'a self, id: &'a str) -> BoxFut<'a, bool>;
+
+    /// Forgets a job whose submission was refused (and its idempotency key).
+    fn discard_job<'a>(&'a self, id: &'a str, idempotency_key: Option<&'a str>)
+    -> BoxFut<'a, ()>;
+
+    /// Jobs per state, when the backend tracks them cheaply (metrics; `None`: not tracked).
+    fn job_counts(&self) -> BoxFut<'_, Option<HashMap<JobState, usize>>>;
+}
+
+/// Settings of the shared backend.
+#[derive(Clone)]
+pub struct RedisSettings {
+    /// `redis://[user:password@]host:port[/db]` (never logged: it may hold a password).
+    pub url: String,
+    /// Prefix of every key, so several deployments can share one Redis.
+    pub prefix: String,
+    /// Bound on each Redis call.
+    pub timeout: std::time::Duration,
+    /// Lifetime of job records and idempotency keys.
+    pub job_ttl: std::time::Duration,
+}
+
+/// Debug without the URL (it may hold a password).
+impl std::fmt::Debug for RedisSettings {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RedisSettings")
+            .field("url", &"<redacted>")
+            .field("prefix", &self.prefix)
+            .field("timeout", &self.timeout)
+            .field("job_ttl", &self.job_ttl)
+            .finish()
+    }
+}
+
+/// The backend `config` asks for.
+pub fn from_config(
+    config: &super::config::ServerConfig,
+) -> anyhow::Result<Arc<dyn StateBackend>> {
+    Ok(match &config.redis {
+        None => Arc::new(memory::MemoryBackend::new(
+            config.max_meshes,
+            config.max_finished_jobs,
+        )),
+        Some(r) => Arc::new(redis::RedisBackend::new(r.clone(), config.max_meshes)?),
+    })
+}

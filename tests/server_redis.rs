@@ -1,0 +1,285 @@
+//! Two replicas sharing one Redis (`--redis-url`): a mesh uploaded through one is matched by id
+//! through the other, a job created on one is polled and cancelled through the other, one
+//! `Idempotency-Key` through both makes one job, and a Redis outage turns readiness false and
+//! requests into `503 backend_unavailable` (not a hang) until Redis is back.
+//!
+//! Each test starts its own `redis-server` on a free port in a temporary directory. Without
+//! `redis-server` on the PATH the tests print a `SKIP` line and return, unless
+//! `PDCMATCH_REQUIRE_REDIS=1` (set by `.ci/run`).
+
+mod common;
+mod support;
+
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use pdcmatch::matcher::Matcher;
+use pdcmatch::server::ServerConfig;
+use pdcmatch::server::backend::RedisSettings;
+use serde_json::{Value, json};
+use support::*;
+
+/// A `redis-server` of this test, killed on drop.
+struct Redis {
+    child: Option<Child>,
+    port: u16,
+    dir: std::path::PathBuf,
+}
+
+impl Redis {
+    /// Starts one on a free port, or `None` (after a `SKIP` line) when there is no
+    /// `redis-server` and `PDCMATCH_REQUIRE_REDIS` is not 1.
+    fn start(test: &str) -> Option<Self> {
+        let found = Command::new("redis-server")
+            .arg("--version")
+            .stdout(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success());
+        if !found {
+            if std::env::var("PDCMATCH_REQUIRE_REDIS").as_deref() == Ok("1") {
+                panic!("{test}: PDCMATCH_REQUIRE_REDIS=1 but redis-server is not on the PATH");
+            }
+            common::skip(test, "redis-server not found (apt-get install -y redis-server)");
+            return None;
+        }
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .map(|a| a.port())
+            .expect("free port");
+        let dir = std::env::temp_dir().join(format!("pdcm-redis-{}", uuid::Uuid::new_v4()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut r = Self {
+            child: None,
+            port,
+            dir,
+        };
+        r.restart();
+        Some(r)
+    }
+
+    fn url(&self) -> String {
+        format!("redis://127.0.0.1:{}/0", self.port)
+    }
+
+    fn restart(&mut self) {
+        let child = Command::new("redis-server")
+            .args(["--port", &self.port.to_string(), "--bind", "127.0.0.1"])
+            .args(["--save", "", "--appendonly", "no"])
+            .arg("--dir")
+            .arg(&self.dir)
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("spawn redis-server");
+        self.child = Some(child);
+        let t = Instant::now();
+        while std::net::TcpStream::connect(("127.0.0.1", self.port)).is_err() {
+            assert!(t.elapsed() < Duration::from_secs(10), "redis-server did not start");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    fn kill(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+impl Drop for Redis {
+    fn drop(&mut self) {
+        self.kill();
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+fn shared_config(redis: &Redis) -> ServerConfig {
+    ServerConfig {
+        redis: Some(RedisSettings {
+            url: redis.url(),
+            prefix: "pdcmatch-test:".into(),
+            timeout: Duration::from_millis(500),
+            job_ttl: Duration::from_secs(600),
+        }),
+        ..config()
+    }
+}
+
+async fn replica(redis: &Redis, matcher: Arc<dyn Matcher>) -> String {
+    serve(ready_state(shared_config(redis), matcher).await).await
+}
+
+async fn get(client: &reqwest::Client, url: String) -> (u16, Value) {
+    let r = client.get(url).send().await.unwrap();
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
+}
+
+/// Polls `GET url` until `field` is not one of `pending`.
+async fn poll(client: &reqwest::Client, url: String, field: &str, pending: &[&str]) -> Value {
+    let t = Instant::now();
+    loop {
+        let (status, v) = get(client, url.clone()).await;
+        assert_eq!(status, 200, "{url}: {v}");
+        if !pending.contains(&v[field].as_str().unwrap_or("")) {
+            return v;
+        }
+        assert!(t.elapsed() < Duration::from_secs(120), "{url} stuck at {v}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_replicas_share_meshes_jobs_and_idempotency_keys() {
+    let Some(redis) = Redis::start("two_replicas_share_meshes_jobs_and_idempotency_keys") else {
+        return;
+    };
+    let slow_a = SlowMatcher::new(Duration::from_secs(60));
+    let slow_b = SlowMatcher::new(Duration::from_millis(10));
+    let a = replica(&redis, slow_a.clone()).await;
+    let b = replica(&redis, slow_b.clone()).await;
+    slow_a.arm();
+    slow_b.arm();
+    let client = reqwest::Client::new();
+
+    // Upload through A; B sees it, its preparation status, and matches it by id.
+    let (src, tgt) = (shape(16, 8, 0.2), shape(16, 8, 0.5));
+    let mut ids = Vec::new();
+    for m in [&src, &tgt] {
+        let r = client
+            .post(format!("{a}/v1/meshes"))
+            .header("content-type", "application/octet-stream")
+            .body(off(m))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 202);
+        let v: Value = r.json().await.unwrap();
+        ids.push(v["mesh_id"].as_str().unwrap().to_string());
+    }
+    for id in &ids {
+        let v = poll(&client, format!("{b}/v1/meshes/{id}"), "status", &["preparing"]).await;
+        assert_eq!(v["status"], "ready", "{v}");
+        assert_eq!(v["n_vertices"], 128);
+    }
+    let (status, geo) = get(&client, format!("{b}/v1/meshes/{}/geometry", ids[0])).await;
+    assert_eq!(status, 200);
+    assert_eq!(geo["vertices"].as_array().map(Vec::len), Some(128));
+    let body = json!({"source": {"mesh_id": ids[0]}, "target": {"mesh_id": ids[1]}});
+    let r = client.post(format!("{b}/v1/match")).json(&body).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    let m: Value = r.json().await.unwrap();
+    assert_eq!(m["target_from_source"].as_array().map(Vec::len), Some(128));
+    assert_eq!(slow_b.started.load(Ordering::SeqCst), 1);
+
+    // One Idempotency-Key through B then A: one job (run on B), polled through A.
+    let send = |base: &str, body: &Value| {
+        client
+            .post(format!("{base}/v1/jobs"))
+            .header("idempotency-key", "scan-0042")
+            .json(body)
+            .send()
+    };
+    let r = send(&b, &body).await.unwrap();
+    assert_eq!(r.status(), 202);
+    let job: Value = r.json().await.unwrap();
+    let id = job["id"].as_str().unwrap().to_string();
+    let r = send(&a, &body).await.unwrap();
+    assert_eq!(r.status(), 200, "the same key through another replica is the same job");
+    let again: Value = r.json().await.unwrap();
+    assert_eq!(again["id"], id.as_str());
+    let other = json!({"source": {"mesh_id": ids[1]}, "target": {"mesh_id": ids[0]}});
+    let r = send(&a, &other).await.unwrap();
+    assert_eq!(r.status(), 422);
+    let p: Value = r.json().await.unwrap();
+    assert_eq!(p["code"], "idempotency_key_reused");
+    let done = poll(&client, format!("{a}/v1/jobs/{id}"), "status", &["queued", "running"]).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    assert_eq!(done["result"]["target_from_source"], m["target_from_source"]);
+    assert_eq!(slow_b.started.load(Ordering::SeqCst), 2, "B ran the job once");
+    assert_eq!(slow_a.started.load(Ordering::SeqCst), 0, "A ran nothing");
+
+    // A job created on A (60 s of work) is seen running and cancelled through B.
+    let r = client.post(format!("{a}/v1/jobs")).json(&body).send().await.unwrap();
+    assert_eq!(r.status(), 202);
+    let job: Value = r.json().await.unwrap();
+    let id = job["id"].as_str().unwrap().to_string();
+    let v = poll(&client, format!("{b}/v1/jobs/{id}"), "status", &["queued"]).await;
+    assert_eq!(v["status"], "running", "{v}");
+    let t = Instant::now();
+    let r = client.delete(format!("{b}/v1/jobs/{id}")).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    let v = poll(&client, format!("{b}/v1/jobs/{id}"), "status", &["running"]).await;
+    assert_eq!(v["status"], "cancelled", "{v}");
+    assert!(t.elapsed() < Duration::from_secs(10), "cancel took {:?}", t.elapsed());
+    assert!(eventually(Duration::from_secs(5), || slow_a.cancelled.load(Ordering::SeqCst) == 1).await);
+
+    // Deleting through B forgets the mesh for A too.
+    let r = client.delete(format!("{b}/v1/meshes/{}", ids[0])).send().await.unwrap();
+    assert_eq!(r.status(), 204);
+    let (status, _) = get(&client, format!("{a}/v1/meshes/{}", ids[0])).await;
+    assert_eq!(status, 404);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn redis_outage_is_503_backend_unavailable_and_recovers() {
+    let Some(mut redis) = Redis::start("redis_outage_is_503_backend_unavailable_and_recovers")
+    else {
+        return;
+    };
+    let a = replica(&redis, default_method()).await;
+    let client = reqwest::Client::new();
+    let ready = async |client: &reqwest::Client| {
+        client
+            .get(format!("{a}/health/ready"))
+            .send()
+            .await
+            .unwrap()
+            .status()
+            .as_u16()
+    };
+    assert_eq!(ready(&client).await, 200);
+    let upload = async |client: &reqwest::Client| {
+        client
+            .post(format!("{a}/v1/meshes"))
+            .header("content-type", "application/octet-stream")
+            .body(off(&shape(12, 6, 0.3)))
+            .send()
+            .await
+            .unwrap()
+    };
+    assert_eq!(upload(&client).await.status(), 202);
+
+    redis.kill();
+    let t = Instant::now();
+    assert_eq!(ready(&client).await, 503);
+    let r = client
+        .get(format!("{a}/v1/jobs/0123"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 503);
+    assert_eq!(r.headers()["retry-after"], "1");
+    let p: Value = r.json().await.unwrap();
+    assert_eq!(p["code"], "backend_unavailable", "{p}");
+    let r = upload(&client).await;
+    assert_eq!(r.status(), 503);
+    assert!(t.elapsed() < Duration::from_secs(5), "an outage must not hang: {:?}", t.elapsed());
+    // Inline matches need no shared state.
+    let m = json!({"source": json_mesh(&shape(12, 6, 0.3)), "target": json_mesh(&shape(12, 6, 0.5))});
+    let r = client.post(format!("{a}/v1/match")).json(&m).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+
+    redis.restart();
+    let t = Instant::now();
+    while ready(&client).await != 200 {
+        assert!(t.elapsed() < Duration::from_secs(20), "no recovery after Redis came back");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // The restarted Redis is empty (no persistence here): the upload is new again.
+    assert_eq!(upload(&client).await.status(), 202);
+    let (status, v) = get(&client, format!("{a}/v1/jobs/0123")).await;
+    assert_eq!(status, 404, "{v}");
+}
