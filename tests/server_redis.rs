@@ -41,7 +41,10 @@ impl Redis {
             if std::env::var("PDCMATCH_REQUIRE_REDIS").as_deref() == Ok("1") {
                 panic!("{test}: PDCMATCH_REQUIRE_REDIS=1 but redis-server is not on the PATH");
             }
-            common::skip(test, "redis-server not found (apt-get install -y redis-server)");
+            common::skip(
+                test,
+                "redis-server not found (apt-get install -y redis-server)",
+            );
             return None;
         }
         let port = std::net::TcpListener::bind("127.0.0.1:0")
@@ -75,7 +78,10 @@ impl Redis {
         self.child = Some(child);
         let t = Instant::now();
         while std::net::TcpStream::connect(("127.0.0.1", self.port)).is_err() {
-            assert!(t.elapsed() < Duration::from_secs(10), "redis-server did not start");
+            assert!(
+                t.elapsed() < Duration::from_secs(10),
+                "redis-server did not start"
+            );
             std::thread::sleep(Duration::from_millis(20));
         }
     }
@@ -160,7 +166,13 @@ async fn two_replicas_share_meshes_jobs_and_idempotency_keys() {
         ids.push(v["mesh_id"].as_str().unwrap().to_string());
     }
     for id in &ids {
-        let v = poll(&client, format!("{b}/v1/meshes/{id}"), "status", &["preparing"]).await;
+        let v = poll(
+            &client,
+            format!("{b}/v1/meshes/{id}"),
+            "status",
+            &["preparing"],
+        )
+        .await;
         assert_eq!(v["status"], "ready", "{v}");
         assert_eq!(v["n_vertices"], 128);
     }
@@ -168,7 +180,12 @@ async fn two_replicas_share_meshes_jobs_and_idempotency_keys() {
     assert_eq!(status, 200);
     assert_eq!(geo["vertices"].as_array().map(Vec::len), Some(128));
     let body = json!({"source": {"mesh_id": ids[0]}, "target": {"mesh_id": ids[1]}});
-    let r = client.post(format!("{b}/v1/match")).json(&body).send().await.unwrap();
+    let r = client
+        .post(format!("{b}/v1/match"))
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 200);
     let m: Value = r.json().await.unwrap();
     assert_eq!(m["target_from_source"].as_array().map(Vec::len), Some(128));
@@ -187,7 +204,11 @@ async fn two_replicas_share_meshes_jobs_and_idempotency_keys() {
     let job: Value = r.json().await.unwrap();
     let id = job["id"].as_str().unwrap().to_string();
     let r = send(&a, &body).await.unwrap();
-    assert_eq!(r.status(), 200, "the same key through another replica is the same job");
+    assert_eq!(
+        r.status(),
+        200,
+        "the same key through another replica is the same job"
+    );
     let again: Value = r.json().await.unwrap();
     assert_eq!(again["id"], id.as_str());
     let other = json!({"source": {"mesh_id": ids[1]}, "target": {"mesh_id": ids[0]}});
@@ -195,29 +216,65 @@ async fn two_replicas_share_meshes_jobs_and_idempotency_keys() {
     assert_eq!(r.status(), 422);
     let p: Value = r.json().await.unwrap();
     assert_eq!(p["code"], "idempotency_key_reused");
-    let done = poll(&client, format!("{a}/v1/jobs/{id}"), "status", &["queued", "running"]).await;
+    let done = poll(
+        &client,
+        format!("{a}/v1/jobs/{id}"),
+        "status",
+        &["queued", "running"],
+    )
+    .await;
     assert_eq!(done["status"], "succeeded", "{done}");
-    assert_eq!(done["result"]["target_from_source"], m["target_from_source"]);
-    assert_eq!(slow_b.started.load(Ordering::SeqCst), 2, "B ran the job once");
+    assert_eq!(
+        done["result"]["target_from_source"],
+        m["target_from_source"]
+    );
+    assert_eq!(
+        slow_b.started.load(Ordering::SeqCst),
+        2,
+        "B ran the job once"
+    );
     assert_eq!(slow_a.started.load(Ordering::SeqCst), 0, "A ran nothing");
 
     // A job created on A (60 s of work) is seen running and cancelled through B.
-    let r = client.post(format!("{a}/v1/jobs")).json(&body).send().await.unwrap();
+    let r = client
+        .post(format!("{a}/v1/jobs"))
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 202);
     let job: Value = r.json().await.unwrap();
     let id = job["id"].as_str().unwrap().to_string();
     let v = poll(&client, format!("{b}/v1/jobs/{id}"), "status", &["queued"]).await;
     assert_eq!(v["status"], "running", "{v}");
     let t = Instant::now();
-    let r = client.delete(format!("{b}/v1/jobs/{id}")).send().await.unwrap();
+    let r = client
+        .delete(format!("{b}/v1/jobs/{id}"))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 200);
     let v = poll(&client, format!("{b}/v1/jobs/{id}"), "status", &["running"]).await;
     assert_eq!(v["status"], "cancelled", "{v}");
-    assert!(t.elapsed() < Duration::from_secs(10), "cancel took {:?}", t.elapsed());
-    assert!(eventually(Duration::from_secs(5), || slow_a.cancelled.load(Ordering::SeqCst) == 1).await);
+    assert!(
+        t.elapsed() < Duration::from_secs(10),
+        "cancel took {:?}",
+        t.elapsed()
+    );
+    assert!(
+        eventually(Duration::from_secs(5), || slow_a
+            .cancelled
+            .load(Ordering::SeqCst)
+            == 1)
+        .await
+    );
 
     // Deleting through B forgets the mesh for A too.
-    let r = client.delete(format!("{b}/v1/meshes/{}", ids[0])).send().await.unwrap();
+    let r = client
+        .delete(format!("{b}/v1/meshes/{}", ids[0]))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 204);
     let (status, _) = get(&client, format!("{a}/v1/meshes/{}", ids[0])).await;
     assert_eq!(status, 404);
@@ -266,16 +323,29 @@ async fn redis_outage_is_503_backend_unavailable_and_recovers() {
     assert_eq!(p["code"], "backend_unavailable", "{p}");
     let r = upload(&client).await;
     assert_eq!(r.status(), 503);
-    assert!(t.elapsed() < Duration::from_secs(5), "an outage must not hang: {:?}", t.elapsed());
+    assert!(
+        t.elapsed() < Duration::from_secs(5),
+        "an outage must not hang: {:?}",
+        t.elapsed()
+    );
     // Inline matches need no shared state.
-    let m = json!({"source": json_mesh(&shape(12, 6, 0.3)), "target": json_mesh(&shape(12, 6, 0.5))});
-    let r = client.post(format!("{a}/v1/match")).json(&m).send().await.unwrap();
+    let m =
+        json!({"source": json_mesh(&shape(12, 6, 0.3)), "target": json_mesh(&shape(12, 6, 0.5))});
+    let r = client
+        .post(format!("{a}/v1/match"))
+        .json(&m)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status(), 200);
 
     redis.restart();
     let t = Instant::now();
     while ready(&client).await != 200 {
-        assert!(t.elapsed() < Duration::from_secs(20), "no recovery after Redis came back");
+        assert!(
+            t.elapsed() < Duration::from_secs(20),
+            "no recovery after Redis came back"
+        );
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
     // The restarted Redis is empty (no persistence here): the upload is new again.

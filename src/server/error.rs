@@ -106,7 +106,11 @@ impl AppError {
 
     /// The shared state backend (Redis) is unreachable or too slow: 503 with `Retry-After`.
     pub fn backend_unavailable(detail: impl Into<String>) -> Self {
-        Self::new(StatusCode::SERVICE_UNAVAILABLE, "backend_unavailable", detail)
+        Self::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "backend_unavailable",
+            detail,
+        )
     }
 
     pub fn payload_too_large(detail: impl Into<String>) -> Self {

@@ -26,16 +26,10 @@ async fn resolve(state: &AppState, req: MatchRequest) -> Result<MatchWork, AppEr
             state.matcher.name()
         )));
     }
-    let side = async |input: MeshInput| match input {
-        MeshInput::Id(id) => state
-            .backend
-            .get_mesh(&id)
-            .await?
-            .map(Side::Stored)
-            .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}"))),
-        other => Ok(Side::Input(other)),
-    };
-    let (source, target) = (side(req.source).await?, side(req.target).await?);
+    let (source, target) = (
+        side(state, req.source).await?,
+        side(state, req.target).await?,
+    );
     let stored_k = [&source, &target].into_iter().find_map(|s| match s {
         Side::Stored(m) => Some(m.k),
         Side::Input(_) => None,
@@ -48,6 +42,19 @@ async fn resolve(state: &AppState, req: MatchRequest) -> Result<MatchWork, AppEr
         options: req.options,
         k,
     })
+}
+
+/// A side of a request, its mesh id looked up in the backend.
+async fn side(state: &AppState, input: MeshInput) -> Result<Side, AppError> {
+    match input {
+        MeshInput::Id(id) => state
+            .backend
+            .get_mesh(&id)
+            .await?
+            .map(Side::Stored)
+            .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}"))),
+        other => Ok(Side::Input(other)),
+    }
 }
 
 fn deadline(state: &AppState, work: &MatchWork) -> Instant {

@@ -37,8 +37,7 @@ impl CanonicalMesh {
     /// The byte form (see the module docs).
     pub fn encode(&self) -> EncodedMesh {
         let m = &self.mesh;
-        let mut out =
-            Vec::with_capacity(24 + m.positions.len() * 24 + m.faces.len() * 12);
+        let mut out = Vec::with_capacity(24 + m.positions.len() * 24 + m.faces.len() * 12);
         out.extend_from_slice(MAGIC);
         out.extend_from_slice(&(m.positions.len() as u64).to_le_bytes());
         out.extend_from_slice(&(m.faces.len() as u64).to_le_bytes());
@@ -89,7 +88,8 @@ impl CanonicalMesh {
             ));
         }
         let (pos, faces) = data.split_at(n * 24);
-        let f64_at = |c: &[u8]| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]);
+        let f64_at =
+            |c: &[u8]| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]);
         let u32_at = |c: &[u8]| u32::from_le_bytes([c[0], c[1], c[2], c[3]]);
         let positions = pos
             .chunks_exact(24)

@@ -86,12 +86,7 @@ impl StateBackend for MemoryBackend {
         ready(Ok(self.jobs.get(id)))
     }
 
-    fn set_job_stage<'a>(
-        &'a self,
-        id: &'a str,
-        stage: &'a str,
-        progress: f64,
-    ) -> BoxFut<'a, ()> {
+    fn set_job_stage<'a>(&'a self, id: &'a str, stage: &'a str, progress: f64) -> BoxFut<'a, ()> {
         self.jobs
             .update(id, |j| j.apply_stage(stage, progress, now()));
         ready(Ok(()))

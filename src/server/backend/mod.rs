@@ -71,8 +71,7 @@ pub trait StateBackend: Send + Sync + 'static {
     fn get_job<'a>(&'a self, id: &'a str) -> BoxFut<'a, Option<JobRecord>>;
 
     /// Progress of a queued or running job (no-op once final).
-    fn set_job_stage<'a>(&'a self, id: &'a str, stage: &'a str, progress: f64)
-    -> BoxFut<'a, ()>;
+    fn set_job_stage<'a>(&'a self, id: &'a str, stage: &'a str, progress: f64) -> BoxFut<'a, ()>;
 
     /// Writes the outcome unless the job is already final; `true` when this call wrote it.
     fn finish_job<'a>(&'a self, id: &'a str, outcome: JobOutcome) -> BoxFut<'a, bool>;
@@ -84,8 +83,7 @@ pub trait StateBackend: Send + Sync + 'static {
     fn cancel_requested<'a>(&'a self, id: &'a str) -> BoxFut<'a, bool>;
 
     /// Forgets a job whose submission was refused (and its idempotency key).
-    fn discard_job<'a>(&'a self, id: &'a str, idempotency_key: Option<&'a str>)
-    -> BoxFut<'a, ()>;
+    fn discard_job<'a>(&'a self, id: &'a str, idempotency_key: Option<&'a str>) -> BoxFut<'a, ()>;
 
     /// Jobs per state, when the backend tracks them cheaply (metrics; `None`: not tracked).
     fn job_counts(&self) -> BoxFut<'_, Option<HashMap<JobState, usize>>>;
@@ -117,9 +115,7 @@ impl std::fmt::Debug for RedisSettings {
 }
 
 /// The backend `config` asks for.
-pub fn from_config(
-    config: &super::config::ServerConfig,
-) -> anyhow::Result<Arc<dyn StateBackend>> {
+pub fn from_config(config: &super::config::ServerConfig) -> anyhow::Result<Arc<dyn StateBackend>> {
     Ok(match &config.redis {
         None => Arc::new(memory::MemoryBackend::new(
             config.max_meshes,

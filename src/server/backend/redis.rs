@@ -163,7 +163,7 @@ impl RedisBackend {
         }
     }
 
-    pub(super) async fn script<T: FromRedisValue>(
+    pub(super) async fn script<T: FromRedisValue + Send>(
         &self,
         what: &str,
         src: &str,
@@ -229,8 +229,9 @@ impl RedisBackend {
                 return Ok((job, true));
             };
             let keys = [self.idem_key(key), jk];
-            let existing: Option<String> =
-                self.script("create job", CREATE_WITH_KEY, &keys, &args).await?;
+            let existing: Option<String> = self
+                .script("create job", CREATE_WITH_KEY, &keys, &args)
+                .await?;
             let Some(existing) = existing else {
                 return Ok((job, true));
             };
@@ -240,7 +241,12 @@ impl RedisBackend {
             }
             // The key outlived its job (expired or discarded): free it and try again.
             let _: i64 = self
-                .script("create job", UNLINK_KEY, &keys[..1], &[existing.into_bytes()])
+                .script(
+                    "create job",
+                    UNLINK_KEY,
+                    &keys[..1],
+                    &[existing.into_bytes()],
+                )
                 .await?;
         }
         Err(AppError::backend_unavailable(
@@ -276,7 +282,10 @@ fn encode_job(j: &JobRecord) -> Vec<Vec<u8>> {
         ("created", j.created.0.to_string()),
         ("started", opt(j.started)),
         ("finished", opt(j.finished)),
-        ("cancel", if j.cancel_requested { "1" } else { "0" }.to_string()),
+        (
+            "cancel",
+            if j.cancel_requested { "1" } else { "0" }.to_string(),
+        ),
     ]
     .into_iter()
     .flat_map(|(k, v)| [k.as_bytes().to_vec(), v.into_bytes()])
@@ -374,14 +383,13 @@ impl StateBackend for RedisBackend {
         Box::pin(self.job(id))
     }
 
-    fn set_job_stage<'a>(
-        &'a self,
-        id: &'a str,
-        stage: &'a str,
-        progress: f64,
-    ) -> BoxFut<'a, ()> {
+    fn set_job_stage<'a>(&'a self, id: &'a str, stage: &'a str, progress: f64) -> BoxFut<'a, ()> {
         Box::pin(async move {
-            let args = [stage.into(), progress.to_string().into(), now().0.to_string().into()];
+            let args: [Vec<u8>; 3] = [
+                stage.into(),
+                progress.to_string().into(),
+                now().0.to_string().into(),
+            ];
             let _: i64 = self
                 .script("job stage", STAGE, &[self.key("job", id)], &args)
                 .await?;

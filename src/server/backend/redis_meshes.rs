@@ -121,7 +121,11 @@ impl RedisBackend {
         }
         let bad = |why: &str| damaged("mesh", id, why);
         let field = |f: &str| h.get(f).map(Vec::as_slice).unwrap_or_default();
-        let text = |f: &str| std::str::from_utf8(field(f)).unwrap_or_default().to_string();
+        let text = |f: &str| {
+            std::str::from_utf8(field(f))
+                .unwrap_or_default()
+                .to_string()
+        };
         let mesh = CanonicalMesh::decode(field("mesh"), field("info"), &text("sum"))
             .map_err(|e| bad(&e))?;
         let k: usize = text("k").parse().map_err(|_| bad("no valid k"))?;
