@@ -5,6 +5,13 @@
 //! (`--redis-url`), which several replicas share so that any of them answers for any mesh or
 //! job. Handlers talk to the trait only. Every call of the shared backend is bounded by a
 //! timeout and fails with `503 backend_unavailable` (never a hang) while Redis is unreachable.
+//!
+//! Not here yet (the remaining parts): the work queue (today a job runs on the replica
+//! that accepted it, so a replica that dies leaves its jobs `queued`/`running` until their TTL;
+//! the plan is XADD on accept, XREADGROUP per replica, XACK after the conditional `FINISH`
+//! script, XAUTOCLAIM past a visibility timeout, which needs the request, meshes included, to
+//! be serializable into the stream entry), the shared prepared-shape cache (reuse
+//! `store::disk`'s checksummed safetensors encoding), API keys and tenants.
 
 pub mod memory;
 pub mod redis;
