@@ -64,7 +64,11 @@ impl AppState {
                 disk,
                 crate::methods::shape_bytes_with_memos,
             ),
-            backend: super::backend::from_config(&config)?,
+            backend: super::backend::open(
+                config.redis.as_ref(),
+                config.max_meshes,
+                config.max_finished_jobs,
+            )?,
             running: RunningJobs::default(),
             pool,
             matcher,

@@ -121,13 +121,15 @@ impl std::fmt::Debug for RedisSettings {
     }
 }
 
-/// The backend `config` asks for.
-pub fn from_config(config: &super::config::ServerConfig) -> anyhow::Result<Arc<dyn StateBackend>> {
-    Ok(match &config.redis {
-        None => Arc::new(memory::MemoryBackend::new(
-            config.max_meshes,
-            config.max_finished_jobs,
-        )),
-        Some(r) => Arc::new(redis::RedisBackend::new(r.clone(), config.max_meshes)?),
+/// The shared backend when `redis` is set, else the in-memory one; `max_meshes` bounds the
+/// stored uploads, `max_finished_jobs` the in-memory job records.
+pub fn open(
+    redis: Option<&RedisSettings>,
+    max_meshes: usize,
+    max_finished_jobs: usize,
+) -> anyhow::Result<Arc<dyn StateBackend>> {
+    Ok(match redis {
+        None => Arc::new(memory::MemoryBackend::new(max_meshes, max_finished_jobs)),
+        Some(r) => Arc::new(redis::RedisBackend::new(r.clone(), max_meshes)?),
     })
 }
