@@ -113,6 +113,31 @@ pub struct ComponentsMatched {
     pub target_other_vertices: usize,
 }
 
+/// A method's ZoomOut result with the roles exchanged (ZoomOut's source is our `target`, so
+/// its `source_from_target` is our `target_from_source`), its sampled final map polished on
+/// the target mesh ([`crate::fmap::polish_source_from_target`]); timed as `zoomout_polish`.
+pub fn polish_target_from_source(
+    zo: &crate::fmap::ZoomOutResult,
+    source: &PreparedShape,
+    target: &PreparedShape,
+    polish: &crate::knn::GraphSearchParams,
+    par: faer::Par,
+    timings: &mut Timings,
+) -> Result<Vec<u32>, MatchError> {
+    timings
+        .time("zoomout_polish", || {
+            crate::fmap::polish_source_from_target(
+                zo,
+                &target.basis,
+                &source.basis,
+                crate::knn::VertexGraph::new(target.laplacian.symbolic()),
+                polish,
+                par,
+            )
+        })
+        .map_err(MatchError::from_fmap("zoomout_polish"))
+}
+
 /// The result's functional map in [`finish_match`]: on the first `k` eigenpairs, its GEMM with
 /// `par`.
 #[derive(Clone, Copy, Debug)]

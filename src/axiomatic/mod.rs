@@ -10,9 +10,9 @@ pub mod fmap_energy;
 use faer::Par;
 
 use crate::cancel::CancelFlag;
-use crate::fmap::{ZoomOutParams, polish_source_from_target, zoomout};
-use crate::knn::{GraphSearchParams, VertexGraph};
-use crate::matcher::{MatchError, MatchResult, Matcher};
+use crate::fmap::{ZoomOutParams, zoomout};
+use crate::knn::GraphSearchParams;
+use crate::matcher::{MatchError, MatchResult, Matcher, polish_target_from_source};
 use crate::pdc::GramPrecision;
 use crate::pdc::refine::{RefineParams, WarmStart, pdc_refine};
 use crate::prepare::PreparedShape;
@@ -163,19 +163,8 @@ impl Matcher for AxiomaticMatcher {
             && p.zoomout_final_sample
                 .is_some_and(|m| m < target.n_vertices())
         {
-            // The roles are exchanged in ZoomOut: its source is our target.
-            zo.source_from_target = timings
-                .time("zoomout_polish", || {
-                    polish_source_from_target(
-                        &zo,
-                        &target.basis,
-                        &source.basis,
-                        VertexGraph::new(target.laplacian.symbolic()),
-                        polish,
-                        par,
-                    )
-                })
-                .map_err(MatchError::from_fmap("zoomout_polish"))?;
+            zo.source_from_target =
+                polish_target_from_source(&zo, source, target, polish, par, &mut timings)?;
         }
 
         // 3. PDC refinement (0 rounds = confidences only).

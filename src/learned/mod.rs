@@ -27,9 +27,9 @@ use crate::features::{DiffusionNet, FeatureError, InputKind, ShapeInputs};
 pub use crate::fmap::reference_pair::{
     BasisRef, Branch, PairMaps, normalized_rows, reference_pair,
 };
-use crate::fmap::{ZoomOutParams, polish_source_from_target, zoomout_target_from_source};
-use crate::knn::{GraphSearchParams, VertexGraph};
-use crate::matcher::{MatchError, MatchResult, Matcher};
+use crate::fmap::{ZoomOutParams, zoomout_target_from_source};
+use crate::knn::GraphSearchParams;
+use crate::matcher::{MatchError, MatchResult, Matcher, polish_target_from_source};
 use crate::pdc::refine::{Descriptors, RefineParams, pdc_refine};
 use crate::prepare::PreparedShape;
 use crate::spectral::eigen::par_for;
@@ -100,11 +100,11 @@ impl Default for LearnedParams {
             // mesh046..050, 25 pairs each), not on test pairs; see the model card.
             zoomout_from: Some(100),
             zoomout_step: 20,
-            // Sampled steps and a sampled, polished final map: about 0.7 of the exhaustive
-            // ZoomOut's time at 5k vertices, less at higher resolutions (docs/experiments.md,
-            // "Sampled ZoomOut of learned maps").
-            zoomout_subsample: Some(3000),
-            zoomout_final_sample: Some(2500),
+            // Exhaustive: the sampled variant (3000 samples, final map among 2500) takes 0.7
+            // of the time at 5k vertices but costs FAUST_a 2.8 % (docs/experiments.md, "Sampled
+            // ZoomOut of learned maps").
+            zoomout_subsample: None,
+            zoomout_final_sample: None,
             zoomout_final_polish: Some(GraphSearchParams::default()),
             // Off: on the maps of a well-trained model refinement moves more correct matches
             // than it repairs; it repairs weak maps, so the quality gate below runs it where
@@ -457,19 +457,8 @@ impl Matcher for LearnedMatcher {
                     && p.zoomout_final_sample
                         .is_some_and(|m| m < target.n_vertices())
                 {
-                    // The roles are exchanged in ZoomOut: its source is our target.
-                    zo.source_from_target = timings
-                        .time("zoomout_polish", || {
-                            polish_source_from_target(
-                                &zo,
-                                &target.basis,
-                                &source.basis,
-                                VertexGraph::new(target.laplacian.symbolic()),
-                                polish,
-                                par,
-                            )
-                        })
-                        .map_err(MatchError::from_fmap("zoomout_polish"))?;
+                    zo.source_from_target =
+                        polish_target_from_source(&zo, source, target, polish, par, &mut timings)?;
                 }
                 zo.source_from_target
             }

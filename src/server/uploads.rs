@@ -123,6 +123,18 @@ pub async fn upload_mesh(
     Ok(res)
 }
 
+/// The stored mesh `id`, or `not_found`.
+async fn stored_mesh(
+    state: &AppState,
+    id: &str,
+) -> Result<std::sync::Arc<super::meshes::StoredMesh>, AppError> {
+    state
+        .backend
+        .get_mesh(id)
+        .await?
+        .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}")))
+}
+
 /// `GET /v1/meshes/{id}`.
 #[utoipa::path(
     get,
@@ -140,11 +152,7 @@ pub async fn get_mesh(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, AppError> {
-    let m = state
-        .backend
-        .get_mesh(&id)
-        .await?
-        .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}")))?;
+    let m = stored_mesh(&state, &id).await?;
     Ok(Json(m.view()).into_response())
 }
 
@@ -180,11 +188,7 @@ pub async fn get_geometry(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, AppError> {
-    let m = state
-        .backend
-        .get_mesh(&id)
-        .await?
-        .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}")))?;
+    let m = stored_mesh(&state, &id).await?;
     let mesh = &m.mesh.mesh;
     // About 60 bytes a vertex: serialize off the async threads when large.
     let body = input::cpu_inline(mesh.n_vertices() * 60, || {

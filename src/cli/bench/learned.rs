@@ -146,8 +146,8 @@ pub fn run(
 /// The default method as the service runs it (embedded model, defaults): a new scan against a
 /// cached template (read, validate and prepare the scan, its features, matching, ZoomOut,
 /// confidences; the template prepared once and its features cached) and a whole uncached match,
-/// each next to the same run with the exhaustive full-resolution ZoomOut, and the scan's own
-/// preparation. Scans are FAUST_r tr_reg_081, 082, ... (a new shape every repeat, so no scan
+/// each next to the same run with the sampled ZoomOut variant (ratio = default / sampled), and
+/// the scan's own preparation. Scans are FAUST_r tr_reg_081, 082, ... (a new shape every repeat, so no scan
 /// feature is ever cached); the template is tr_reg_080.
 fn default_method(
     shared: &Path,
@@ -160,14 +160,15 @@ fn default_method(
     let scans: Vec<PathBuf> = (0..repeats.clamp(1, 19))
         .map(|i| dir.join(format!("tr_reg_{:03}.off", 81 + i)))
         .collect();
-    let sampled = LearnedParams {
+    let default = LearnedParams {
         threads,
         ..Default::default()
     };
-    let exhaustive = LearnedParams {
-        zoomout_subsample: None,
-        zoomout_final_sample: None,
-        ..sampled.clone()
+    // The sampled ZoomOut variant (not the default: docs/experiments.md) in the same run.
+    let sampled = LearnedParams {
+        zoomout_subsample: Some(3000),
+        zoomout_final_sample: Some(2500),
+        ..default.clone()
     };
     println!();
     println!(
@@ -176,10 +177,10 @@ fn default_method(
     );
     println!(
         "{:<34} {:>10} {:>12} {:>10}",
-        "row", "ms", "exhaustive", "ratio"
+        "row", "ms", "sampled ZO", "ratio"
     );
     let mut results = Vec::new();
-    for learned in [&sampled, &exhaustive] {
+    for learned in [&default, &sampled] {
         let matcher = LearnedMatcher::embedded(learned.clone())?;
         let template = prepare(&template_path, params)?;
         // Warm-up: caches the template's features, as a serving replica has them.
