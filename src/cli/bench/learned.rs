@@ -146,7 +146,7 @@ pub fn run(
 /// The default method as the service runs it (embedded model, defaults): a new scan against a
 /// cached template (read, validate and prepare the scan, its features, matching, ZoomOut,
 /// confidences; the template prepared once and its features cached) and a whole uncached match,
-/// each next to the same run with the sampled ZoomOut variant (ratio = default / sampled), and
+/// each next to the same run with the sampled ZoomOut variant (ratio = sampled / default), and
 /// the scan's own preparation. Scans are FAUST_r tr_reg_081, 082, ... (a new shape every repeat, so no scan
 /// feature is ever cached); the template is tr_reg_080.
 fn default_method(
@@ -211,14 +211,14 @@ fn default_method(
         "match_uncached (<= 900)",
     ];
     for (i, name) in names.iter().enumerate() {
-        let (ours, before) = (results[0][i], results[1][i]);
+        let (ours, sampled) = (results[0][i], results[1][i]);
         println!(
-            "{name:<34} {ours:>10.1} {before:>12.1} {:>9.2}x",
-            before / ours
+            "{name:<34} {ours:>10.1} {sampled:>12.1} {:>9.2}x",
+            sampled / ours
         );
     }
     println!(
-        "scan_vs_cached_template / scan_preparation: {:.2} (exhaustive ZoomOut: {:.2})",
+        "scan_vs_cached_template / scan_preparation: {:.2} (sampled ZoomOut: {:.2})",
         results[0][1] / results[0][0],
         results[1][1] / results[1][0]
     );
