@@ -13,11 +13,14 @@ RUN cargo build --release --locked --bin pdcmatch \
  && strip target/release/pdcmatch
 
 FROM debian:bookworm-slim
-# curl only for the HEALTHCHECK below.
+# curl only for the HEALTHCHECK below. The cache directory is created and owned by the user,
+# so a named volume mounted on it comes up writable (an empty volume takes the ownership of
+# the image's directory).
 RUN apt-get update \
  && apt-get install -y --no-install-recommends curl ca-certificates \
  && rm -rf /var/lib/apt/lists/* \
- && useradd --system --uid 10001 --home-dir /var/lib/pdcmatch --create-home pdcmatch
+ && useradd --system --uid 10001 --user-group --home-dir /var/lib/pdcmatch --create-home pdcmatch \
+ && install -d -o pdcmatch -g pdcmatch -m 0750 /var/lib/pdcmatch/cache
 COPY --from=builder /src/target/release/pdcmatch /usr/local/bin/pdcmatch
 USER 10001
 ENV PDCMATCH_BIND=0.0.0.0:8080 \

@@ -4,4 +4,4 @@ scrape_configs:
   - job_name: pdcmatch
     metrics_path: /metrics
     static_configs:
-      - targets: ["pdcmatch:8080"]
+      - targets: ["pdcmatch-a:8080", "pdcmatch-b:8080"]

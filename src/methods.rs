@@ -95,6 +95,10 @@ pub struct MatcherOptions {
     pub zoomout_from: Option<usize>,
     /// Threads of the per-pair kernels (1 = sequential, 0 = all cores / the caller's pool).
     pub threads: usize,
+    /// Bytes of per-shape network features the learned method keeps across pairs (`None`:
+    /// [`crate::learned::LearnedParams::feature_cache_bytes`]); the service carves it out of
+    /// `--cache-bytes` so one flag bounds both caches.
+    pub feature_cache_bytes: Option<u64>,
 }
 
 /// The matcher for `method` (`weights`: the weights files of a learned method, one model or,
@@ -182,6 +186,9 @@ fn learned_params(options: &MatcherOptions) -> crate::learned::LearnedParams {
         params.zoomout_from = Some(k_start);
     }
     params.refine_params.em.threads = options.threads;
+    if let Some(bytes) = options.feature_cache_bytes {
+        params.feature_cache_bytes = bytes;
+    }
     params
 }
 

@@ -18,6 +18,7 @@ const ONE_THREAD: MatcherOptions = MatcherOptions {
     zoomout: None,
     zoomout_from: None,
     threads: 1,
+    feature_cache_bytes: None,
 };
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_mesh};
 use pdcmatch::shapes;

@@ -104,20 +104,152 @@ async fn manifests_point_at_real_routes_and_ports() {
     assert_eq!(pdb["kind"], Value::from("PodDisruptionBudget"));
     assert_eq!(s(&pdb, &["spec", "selector", "matchLabels"]), &labels);
 
-    // Compose: healthcheck route and Prometheus scraping the service's /metrics.
-    let compose = yaml("deploy/compose.yaml");
-    let svc = &compose["services"]["pdcmatch"];
-    assert_eq!(svc["ports"][0].as_str(), Some("8080:8080"));
-    let test = svc["healthcheck"]["test"].as_sequence().unwrap();
-    let url = test.last().unwrap().as_str().unwrap();
-    routed(url.split("8080").nth(1).unwrap().to_string()).await;
+    // Compose: Redis, two replicas sharing it behind nginx, Prometheus scraping both.
+    let mut compose = yaml("deploy/compose.yaml");
+    compose.apply_merge().expect("compose merge keys");
+    let services = &compose["services"];
+    let replicas: Vec<&str> = ["pdcmatch-a", "pdcmatch-b"].to_vec();
+    let redis_url = "redis://redis:6379/0";
+    assert!(
+        services["redis"]["image"]
+            .as_str()
+            .unwrap()
+            .starts_with("redis:")
+    );
+    for name in &replicas {
+        let svc = &services[*name];
+        assert_eq!(svc["image"].as_str(), Some("pdcmatch:latest"), "{name}");
+        let env = &svc["environment"];
+        assert_eq!(
+            env["PDCMATCH_REDIS_URL"].as_str(),
+            Some(redis_url),
+            "{name}"
+        );
+        assert_eq!(
+            env["PDCMATCH_BIND"].as_str(),
+            Some("0.0.0.0:8080"),
+            "{name}"
+        );
+        let test = svc["healthcheck"]["test"].as_sequence().unwrap();
+        let url = test.last().unwrap().as_str().unwrap();
+        routed(url.split("8080").nth(1).unwrap().to_string()).await;
+        // Each replica has its own cache volume, on the directory the image creates for it.
+        let cache = env["PDCMATCH_CACHE_DIR"].as_str().unwrap();
+        let vol = svc["volumes"][0].as_str().unwrap();
+        assert_eq!(vol.split(':').nth(1), Some(cache), "{name}");
+        assert!(docker.contains(&format!(
+            "install -d -o pdcmatch -g pdcmatch -m 0750 {cache}"
+        )));
+        let grace: u64 = svc["stop_grace_period"]
+            .as_str()
+            .unwrap()
+            .trim_end_matches('s')
+            .parse()
+            .unwrap();
+        let drain: u64 = env["PDCMATCH_DRAIN_TIMEOUT_S"]
+            .as_str()
+            .unwrap()
+            .parse()
+            .unwrap();
+        assert!(
+            grace > drain,
+            "{name}: stop_grace_period {grace} s <= drain {drain} s"
+        );
+    }
+    let volumes: Vec<&str> = replicas
+        .iter()
+        .map(|n| {
+            services[*n]["volumes"][0]
+                .as_str()
+                .unwrap()
+                .split(':')
+                .next()
+                .unwrap()
+        })
+        .collect();
+    assert_ne!(
+        volumes[0], volumes[1],
+        "replicas must not share a cache volume"
+    );
+    let proxy = &services["proxy"];
+    assert_eq!(proxy["ports"][0].as_str(), Some("8080:8080"));
+    assert!(
+        proxy["volumes"][0]
+            .as_str()
+            .unwrap()
+            .starts_with("./nginx.conf:"),
+        "the proxy mounts deploy/nginx.conf"
+    );
+    let nginx = std::fs::read_to_string(root().join("deploy/nginx.conf")).unwrap();
+    for name in &replicas {
+        assert!(
+            nginx.contains(&format!("server {name}:8080")),
+            "nginx upstream lacks {name}"
+        );
+    }
+    assert!(nginx.contains("listen 8080;"));
     let prom = yaml("deploy/prometheus.yml");
     let job = &prom["scrape_configs"][0];
     routed(job["metrics_path"].as_str().unwrap().to_string()).await;
-    assert_eq!(
-        job["static_configs"][0]["targets"][0].as_str(),
-        Some("pdcmatch:8080")
+    let targets: Vec<&str> = job["static_configs"][0]["targets"]
+        .as_sequence()
+        .unwrap()
+        .iter()
+        .filter_map(Value::as_str)
+        .collect();
+    assert_eq!(targets, ["pdcmatch-a:8080", "pdcmatch-b:8080"]);
+
+    // Kubernetes: an in-cluster Redis (or a managed one) and the API keys as a Secret.
+    let text = std::fs::read_to_string(root().join("deploy/k8s/redis.yaml")).unwrap();
+    let docs: Vec<Value> = serde_norway::Deserializer::from_str(&text)
+        .map(|d| serde::Deserialize::deserialize(d).unwrap())
+        .collect();
+    let kinds: Vec<&str> = docs.iter().filter_map(|d| d["kind"].as_str()).collect();
+    assert_eq!(kinds, ["StatefulSet", "Service"]);
+    let redis_svc = docs[1]["metadata"]["name"].as_str().unwrap();
+    assert!(
+        text.contains(&format!("redis://{redis_svc}:6379/0")),
+        "the redis.yaml note names another host"
     );
+    let env = c["env"].as_sequence().unwrap();
+    let by_name = |n: &str| {
+        env.iter()
+            .find(|e| e["name"].as_str() == Some(n))
+            .unwrap_or_else(|| panic!("{n}"))
+    };
+    assert_eq!(
+        by_name("PDCMATCH_REDIS_URL")["valueFrom"]["secretKeyRef"]["name"].as_str(),
+        Some("pdcmatch-redis")
+    );
+    let keys_file = by_name("PDCMATCH_API_KEYS_FILE")["value"].as_str().unwrap();
+    let drain: u64 = by_name("PDCMATCH_DRAIN_TIMEOUT_S")["value"]
+        .as_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(grace.as_u64().unwrap() > drain);
+    let secret = yaml("deploy/k8s/api-keys-secret.yaml");
+    assert_eq!(secret["kind"], Value::from("Secret"));
+    let secret_name = secret["metadata"]["name"].as_str().unwrap();
+    let pod = s(&dep, &["spec", "template", "spec"]);
+    let vol = pod["volumes"]
+        .as_sequence()
+        .unwrap()
+        .iter()
+        .find(|v| v["secret"]["secretName"].as_str() == Some(secret_name))
+        .expect("a volume of the API keys Secret");
+    let mount = c["volumeMounts"]
+        .as_sequence()
+        .unwrap()
+        .iter()
+        .find(|m| m["name"] == vol["name"])
+        .expect("the API keys volume is mounted");
+    let (dir, file) = keys_file.rsplit_once('/').unwrap();
+    assert_eq!(mount["mountPath"].as_str(), Some(dir));
+    let example = secret["stringData"][file]
+        .as_str()
+        .expect("the Secret's key is the file name");
+    pdcmatch::server::auth::KeyTable::parse(example).expect("the example keys file parses");
 }
 
 /// True when `text` names the metric `name` itself (not a longer name it is a prefix of).
@@ -229,4 +361,117 @@ async fn hpa_scales_on_a_gauge_the_service_exports_through_the_adapter_rule() {
         "pdcmatch_queue_depth_total",
         "pdcmatch_queue_depth"
     ));
+}
+
+/// The sources of the builder stage's `COPY` lines (paths in the build context).
+fn docker_copies(docker: &str) -> Vec<String> {
+    let builder = docker.split("\nFROM ").nth(1).expect("a builder stage");
+    let mut copied = Vec::new();
+    for line in builder.lines().map(str::trim) {
+        let Some(rest) = line.strip_prefix("COPY ") else {
+            continue;
+        };
+        let words: Vec<&str> = rest
+            .split_whitespace()
+            .filter(|w| !w.starts_with("--"))
+            .collect();
+        if let Some((_dest, sources)) = words.split_last() {
+            copied.extend(
+                sources
+                    .iter()
+                    .map(|s| s.trim_start_matches("./").trim_end_matches('/').to_string()),
+            );
+        }
+    }
+    copied
+}
+
+/// Every `include_bytes!` / `include_str!` target under `dir`, relative to the repository.
+fn included_files(dir: &Path, out: &mut Vec<String>) {
+    for entry in std::fs::read_dir(dir).unwrap().map(Result::unwrap) {
+        let path = entry.path();
+        if path.is_dir() {
+            included_files(&path, out);
+            continue;
+        }
+        if path.extension().is_none_or(|e| e != "rs") {
+            continue;
+        }
+        let text = std::fs::read_to_string(&path).unwrap();
+        for mac in ["include_bytes!(", "include_str!("] {
+            for (i, _) in text.match_indices(mac) {
+                let args = &text[i + mac.len()..];
+                let args = &args[..args.find(')').unwrap_or(args.len())];
+                let lit = args
+                    .split('"')
+                    .nth(1)
+                    .unwrap_or_else(|| panic!("{}: {mac} without a literal", path.display()));
+                let target = if args.contains("CARGO_MANIFEST_DIR") {
+                    root().join(lit.trim_start_matches('/'))
+                } else {
+                    path.parent().unwrap().join(lit)
+                };
+                let target = target
+                    .canonicalize()
+                    .unwrap_or_else(|e| panic!("{}: {lit}: {e}", path.display()));
+                let rel = target.strip_prefix(root().canonicalize().unwrap()).unwrap();
+                out.push(rel.to_string_lossy().into_owned());
+            }
+        }
+    }
+}
+
+#[test]
+fn the_image_build_copies_every_file_the_build_reads() {
+    let docker = std::fs::read_to_string(root().join("Dockerfile")).unwrap();
+    let copied = docker_copies(&docker);
+    let ignored: Vec<String> = std::fs::read_to_string(root().join(".dockerignore"))
+        .unwrap_or_default()
+        .lines()
+        .map(|l| {
+            l.trim()
+                .trim_start_matches('/')
+                .trim_end_matches('/')
+                .to_string()
+        })
+        .filter(|l| !l.is_empty() && !l.starts_with('#'))
+        .collect();
+    let under =
+        |file: &str, prefix: &str| file == prefix || file.starts_with(&format!("{prefix}/"));
+
+    let mut needed = vec![
+        "Cargo.toml".to_string(),
+        "Cargo.lock".to_string(),
+        "build.rs".to_string(),
+    ];
+    needed.push("src/main.rs".into());
+    included_files(&root().join("src"), &mut needed);
+    // build.rs inputs: every string literal of build.rs that names a path in the repository.
+    let build = std::fs::read_to_string(root().join("build.rs")).unwrap();
+    let mut inputs = 0;
+    for lit in build.split('"').skip(1).step_by(2) {
+        let lit = lit.trim_start_matches("cargo:rerun-if-changed=");
+        if !lit.is_empty() && root().join(lit).exists() {
+            needed.push(lit.to_string());
+            inputs += 1;
+        }
+    }
+    assert!(
+        inputs > 0,
+        "no build.rs input found: has build.rs changed how it names them?"
+    );
+    assert!(
+        needed.iter().any(|f| f.starts_with("assets/models/")),
+        "the embedded model is not found by the scan"
+    );
+    for file in &needed {
+        assert!(
+            copied.iter().any(|c| under(file, c)),
+            "the Dockerfile's builder stage does not COPY {file} (copies {copied:?})"
+        );
+        assert!(
+            !ignored.iter().any(|i| under(file, i)),
+            ".dockerignore excludes {file}, which the build reads"
+        );
+    }
 }

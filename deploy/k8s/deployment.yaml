@@ -18,7 +18,7 @@ spec:
         prometheus.io/path: /metrics
         prometheus.io/port: "8080"
     spec:
-      # Longer than PDCMATCH_SHUTDOWN_GRACE_S so in-flight work drains before SIGKILL.
+      # Longer than PDCMATCH_DRAIN_TIMEOUT_S so in-flight work drains before SIGKILL.
       terminationGracePeriodSeconds: 45
       securityContext:
         runAsNonRoot: true
@@ -35,19 +35,23 @@ spec:
               value: "2"
             - name: PDCMATCH_QUEUE_SIZE
               value: "16"
-            - name: PDCMATCH_SHUTDOWN_GRACE_S
+            - name: PDCMATCH_DRAIN_TIMEOUT_S
               value: "30"
             - name: PDCMATCH_CACHE_BYTES
               value: "1073741824"
             # Jobs, uploads and Idempotency-Keys shared by every replica (README "Several
-            # replicas"): the Secret `pdcmatch-redis` holds `url: redis://[:password@]host:6379/0`.
-            # Without it (optional) each replica keeps its own state in memory.
+            # replicas"): the Secret `pdcmatch-redis` holds `url: redis://[:password@]host:6379/0`
+            # (redis.yaml runs one in the cluster, or use a managed Redis). Without it
+            # (optional) each replica keeps its own state in memory.
             - name: PDCMATCH_REDIS_URL
               valueFrom:
                 secretKeyRef:
                   name: pdcmatch-redis
                   key: url
                   optional: true
+            # API keys and tenants, from the Secret `pdcmatch-api-keys` (api-keys-secret.yaml).
+            - name: PDCMATCH_API_KEYS_FILE
+              value: /etc/pdcmatch/keys/api-keys
           resources:
             requests:
               cpu: "2"
@@ -79,7 +83,13 @@ spec:
           volumeMounts:
             - name: cache
               mountPath: /var/lib/pdcmatch/cache
+            - name: api-keys
+              mountPath: /etc/pdcmatch/keys
+              readOnly: true
       volumes:
         - name: cache
           emptyDir:
             sizeLimit: 4Gi
+        - name: api-keys
+          secret:
+            secretName: pdcmatch-api-keys

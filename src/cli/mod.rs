@@ -99,6 +99,7 @@ impl PipelineFlags {
             zoomout: on_off_flag(self.zoomout, self.no_zoomout),
             zoomout_from: self.zoomout_from.map(usize::from),
             threads,
+            feature_cache_bytes: None,
         }
     }
 }

@@ -38,7 +38,8 @@ pub struct ServeArgs {
     /// Default and maximum deadline of one request, in milliseconds.
     #[arg(long, default_value_t = 120_000, env = "PDCMATCH_DEADLINE_MS")]
     pub deadline_ms: u64,
-    /// Bytes of prepared shapes kept in memory (LRU by size).
+    /// Bytes of prepared shapes kept in memory (LRU by size), the learned method's cache of
+    /// network features included (a quarter of it).
     #[arg(long, default_value_t = 1 << 30, env = "PDCMATCH_CACHE_BYTES")]
     pub cache_bytes: u64,
     /// Directory for the on-disk cache of prepared shapes (off when not given).
@@ -53,9 +54,26 @@ pub struct ServeArgs {
     /// Requests handled at once (all routes) before new ones are shed with 503.
     #[arg(long, default_value_t = 1024, env = "PDCMATCH_MAX_INFLIGHT")]
     pub max_inflight: usize,
-    /// Seconds to let in-flight work finish after SIGTERM before it is cancelled.
-    #[arg(long, default_value_t = 30, env = "PDCMATCH_SHUTDOWN_GRACE_S")]
-    pub shutdown_grace_s: u64,
+    /// Seconds the drain after SIGTERM may take: health and job reads are still answered
+    /// (readiness false, new work 503) while in-flight work finishes; work still running then
+    /// is cancelled.
+    #[arg(
+        long,
+        default_value_t = 30,
+        env = "PDCMATCH_DRAIN_TIMEOUT_S",
+        alias = "shutdown-grace-s"
+    )]
+    pub drain_timeout_s: u64,
+    /// Seconds a client has to send a request's head (request line and headers) once it has
+    /// started; slower connections are closed.
+    #[arg(long, default_value_t = 5, env = "PDCMATCH_HEADER_TIMEOUT_S")]
+    pub header_timeout_s: u64,
+    /// Seconds a keep-alive connection may idle between requests before it is closed.
+    #[arg(long, default_value_t = 60, env = "PDCMATCH_IDLE_TIMEOUT_S")]
+    pub idle_timeout_s: u64,
+    /// Open client connections at once; more are answered 503 and closed.
+    #[arg(long, default_value_t = 1024, env = "PDCMATCH_MAX_CONNECTIONS")]
+    pub max_connections: usize,
     /// Matching method (`learned`: DiffusionNet features of the embedded model or `--weights`;
     /// `axiomatic`: weight-free WKS, oriented functional map, ZoomOut, PDC refinement).
     #[arg(long, default_value = "learned", env = "PDCMATCH_METHOD")]
@@ -77,6 +95,11 @@ pub struct ServeArgs {
     /// Seconds a job record and its Idempotency-Key are kept in Redis after their last change.
     #[arg(long, default_value_t = 86_400, env = "PDCMATCH_JOB_TTL_S")]
     pub job_ttl_s: u64,
+    /// API keys and their tenants (format: `docs/internals.md`, "API keys and tenants"): every
+    /// `/v1/` request then needs a key, and mesh ids, jobs and idempotency keys are per tenant.
+    /// Reloaded on SIGHUP and when the file changes. Without it there is one anonymous tenant.
+    #[arg(long, env = "PDCMATCH_API_KEYS_FILE")]
+    pub api_keys_file: Option<PathBuf>,
     /// Log format: `json` (one object a line) or `text`.
     #[arg(long, default_value = "json", env = "PDCMATCH_LOG_FORMAT")]
     pub log_format: String,
@@ -93,7 +116,10 @@ pub struct ServerConfig {
     pub k: usize,
     pub max_k: usize,
     pub deadline: Duration,
+    /// The shape cache's share of `--cache-bytes`.
     pub cache_bytes: u64,
+    /// The learned method's feature cache's share (0 for other methods).
+    pub feature_cache_bytes: u64,
     pub cache_dir: Option<PathBuf>,
     pub max_meshes: usize,
     pub max_finished_jobs: usize,
@@ -103,6 +129,8 @@ pub struct ServerConfig {
     pub gradients: bool,
     /// The shared state backend; `None`: in memory.
     pub redis: Option<super::backend::RedisSettings>,
+    /// The API keys file; `None`: no keys, one anonymous tenant.
+    pub api_keys_file: Option<PathBuf>,
 }
 
 impl Default for ServerConfig {
@@ -118,17 +146,28 @@ impl Default for ServerConfig {
             max_k: 100,
             deadline: Duration::from_secs(60),
             cache_bytes: 256 << 20,
+            feature_cache_bytes: 0,
             cache_dir: None,
             max_meshes: 256,
             max_finished_jobs: 256,
             max_inflight: 256,
             gradients: true,
             redis: None,
+            api_keys_file: None,
         }
     }
 }
 
 impl ServeArgs {
+    /// The connection bounds of the listener.
+    pub fn conn_limits(&self) -> super::listen::ConnLimits {
+        super::listen::ConnLimits {
+            header_timeout: Duration::from_secs(self.header_timeout_s.max(1)),
+            idle_timeout: Duration::from_secs(self.idle_timeout_s.max(1)),
+            max_connections: self.max_connections.max(1),
+        }
+    }
+
     /// Resolves the `0 = automatic` values against the machine's core count.
     pub fn to_config(&self) -> ServerConfig {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -142,6 +181,10 @@ impl ServeArgs {
         } else {
             self.threads_per_worker
         };
+        // One flag bounds both caches: the learned method's features get a quarter.
+        let learned =
+            parse_method(&self.method).is_ok_and(|m| m == crate::methods::Method::Learned);
+        let feature_cache_bytes = if learned { self.cache_bytes / 4 } else { 0 };
         ServerConfig {
             workers,
             threads_per_worker,
@@ -151,7 +194,8 @@ impl ServeArgs {
             k: self.k,
             max_k: self.max_k.max(self.k),
             deadline: Duration::from_millis(self.deadline_ms.max(1)),
-            cache_bytes: self.cache_bytes,
+            cache_bytes: self.cache_bytes - feature_cache_bytes,
+            feature_cache_bytes,
             cache_dir: self.cache_dir.clone(),
             max_meshes: self.max_meshes,
             max_finished_jobs: self.max_finished_jobs,
@@ -166,6 +210,14 @@ impl ServeArgs {
                     timeout: Duration::from_millis(self.redis_timeout_ms.max(1)),
                     job_ttl: Duration::from_secs(self.job_ttl_s.max(1)),
                 }),
+            api_keys_file: self.api_keys_file.clone(),
         }
     }
+}
+
+/// The method named by `--method`.
+pub fn parse_method(name: &str) -> anyhow::Result<crate::methods::Method> {
+    use clap::ValueEnum;
+    crate::methods::Method::from_str(name, true)
+        .map_err(|e| anyhow::anyhow!("unknown --method {name:?}: {e}"))
 }

@@ -16,6 +16,10 @@ use crate::spectral::SpectralError;
 /// Seconds a client should wait before retrying after a 503.
 pub const RETRY_AFTER_S: u64 = 1;
 
+/// The longest `detail` a problem carries, in characters: enough for any message of ours,
+/// short enough that echoed client input (an unknown field name, a part name) stays small.
+pub const MAX_DETAIL_CHARS: usize = 400;
+
 /// HTTP 499 (client closed request): used for work cancelled on purpose.
 const CANCELLED_STATUS: u16 = 499;
 
@@ -28,7 +32,7 @@ pub struct AppError {
 }
 
 /// Every `code` a problem can carry; the OpenAPI `Problem` schema lists exactly these.
-pub const CODES: [&str; 15] = [
+pub const CODES: [&str; 18] = [
     "unsupported_format",
     "invalid_mesh",
     "mesh_too_large",
@@ -44,6 +48,9 @@ pub const CODES: [&str; 15] = [
     "numerical_failure",
     "idempotency_key_reused",
     "backend_unavailable",
+    "method_not_allowed",
+    "unauthorized",
+    "rate_limited",
 ];
 
 /// An RFC 9457 problem document (`application/problem+json`; also stored in failed jobs and
@@ -88,7 +95,7 @@ impl AppError {
         Self {
             status,
             code,
-            detail: detail.into(),
+            detail: client_safe(&detail.into()),
         }
     }
 
@@ -156,6 +163,70 @@ impl AppError {
             detail: self.detail.clone(),
         }
     }
+}
+
+/// What of an error message may reach a client: the message lines before any backtrace (a
+/// library error's `Display` can append one when `RUST_BACKTRACE` is set), joined on one line,
+/// with file-system paths replaced by `<path>`, at most [`MAX_DETAIL_CHARS`] characters.
+pub fn client_safe(message: &str) -> String {
+    let mut out = String::new();
+    for line in message.lines().map(str::trim).filter(|l| !l.is_empty()) {
+        if is_backtrace_line(line) {
+            break;
+        }
+        if !out.is_empty() {
+            out.push_str("; ");
+        }
+        out.push_str(line);
+    }
+    let redacted: Vec<String> = out
+        .split(' ')
+        .map(|w| {
+            if looks_like_path(w) {
+                "<path>".to_string()
+            } else {
+                w.to_string()
+            }
+        })
+        .collect();
+    let out = redacted.join(" ");
+    match out.char_indices().nth(MAX_DETAIL_CHARS) {
+        Some((cut, _)) => format!("{}…", &out[..cut]),
+        None => out,
+    }
+}
+
+/// A line that starts a backtrace or a list of causes (`stack backtrace:`, `   0: frame`,
+/// `at src/x.rs:1:2`, anyhow's `Caused by:`).
+fn is_backtrace_line(line: &str) -> bool {
+    let lower = line.to_ascii_lowercase();
+    lower.starts_with("stack backtrace")
+        || lower.starts_with("backtrace")
+        || lower.starts_with("caused by")
+        || lower.starts_with("at ")
+        || line
+            .split_once(':')
+            .is_some_and(|(n, _)| !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()))
+}
+
+/// An absolute or relative file path (`/home/x/.cargo/...`, `src/a.rs:3:4`, `C:\x`); the
+/// service's own routes (`/v1/...`) are not paths.
+fn looks_like_path(word: &str) -> bool {
+    let w = word.trim_matches(|c: char| "`'\"()[]{},;".contains(c));
+    let route = [
+        "/v1/",
+        "/v2/",
+        "/health/",
+        "/metrics",
+        "/openapi.json",
+        "/viewer",
+    ]
+    .iter()
+    .any(|r| w.starts_with(r));
+    let absolute = w.starts_with('/') && w[1..].contains('/') && !route;
+    let source = w.contains(".rs:") || w.ends_with(".rs");
+    let windows = w.len() > 2 && w.as_bytes()[1] == b':' && w.contains('\\');
+    absolute || source || windows || w.starts_with("~/")
 }
 
 impl std::fmt::Display for AppError {
@@ -333,6 +404,17 @@ mod tests {
             "idempotency_key_reused",
             "",
         ));
+        errors.push(AppError::new(
+            StatusCode::METHOD_NOT_ALLOWED,
+            "method_not_allowed",
+            "",
+        ));
+        errors.push(AppError::new(StatusCode::UNAUTHORIZED, "unauthorized", ""));
+        errors.push(AppError::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            "rate_limited",
+            "",
+        ));
         for e in &errors {
             assert!(CODES.contains(&e.code), "{} is not in CODES", e.code);
         }
@@ -342,6 +424,31 @@ mod tests {
             CODES.len(),
             "CODES lists a code nothing produces"
         );
+    }
+
+    #[test]
+    fn details_drop_backtraces_and_paths_and_are_capped() {
+        let raw = "learned pair: shape mismatch in matmul, lhs: [2, 3], rhs: [4, 5]\n   0: \
+            candle_core::error::Error::bt\n             at /root/.cargo/registry/src/index/\
+            candle-core-0.11.0/src/error.rs:270:23\n   1: std::rt::lang_start";
+        let e = AppError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_input", raw);
+        assert_eq!(
+            e.detail,
+            "learned pair: shape mismatch in matmul, lhs: [2, 3], rhs: [4, 5]"
+        );
+        let e = AppError::internal("cache dir /var/lib/pdcmatch/cache: permission denied");
+        assert_eq!(e.detail, "cache dir <path> permission denied");
+        let e = AppError::internal("failed at src/server/work.rs:12:5 stack backtrace");
+        assert!(!e.detail.contains("work.rs"), "{}", e.detail);
+        // Routes and media types are not paths.
+        let e = AppError::not_found("poll /v1/jobs/abc; content type application/json");
+        assert_eq!(e.detail, "poll /v1/jobs/abc; content type application/json");
+        let echoed = AppError::bad_request(format!("unknown field `{}`", "x".repeat(10_000)));
+        assert_eq!(echoed.detail.chars().count(), MAX_DETAIL_CHARS + 1);
+        assert!(echoed.detail.ends_with('…'));
+        // Multi-byte characters are cut on a boundary.
+        let wide = AppError::bad_request("é".repeat(MAX_DETAIL_CHARS * 2));
+        assert_eq!(wide.detail.chars().count(), MAX_DETAIL_CHARS + 1);
     }
 
     #[test]

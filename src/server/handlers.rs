@@ -8,6 +8,7 @@ use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use tokio::time::Instant;
 
+use super::auth::Tenant;
 use super::error::{AppError, Problem, RETRY_AFTER_S};
 use super::input::{self, JsonMatch, MatchMultipart, MatchRequest, MeshInput};
 use super::jobs::JobView;
@@ -17,7 +18,17 @@ use super::work::{MatchResponse, MatchWork, Side, run_match};
 use crate::cancel::CancelFlag;
 
 /// Looks up mesh ids, picks `k` and checks the options.
-async fn resolve(state: &AppState, req: MatchRequest) -> Result<MatchWork, AppError> {
+async fn resolve(
+    state: &AppState,
+    tenant: &Tenant,
+    req: MatchRequest,
+) -> Result<MatchWork, AppError> {
+    if req.options.deadline_ms == Some(0) {
+        return Err(AppError::bad_request(
+            "options.deadline_ms = 0: give at least 1 (milliseconds), or leave it out for the \
+             server's deadline",
+        ));
+    }
     if let Some(m) = &req.options.method
         && m != state.matcher.name()
     {
@@ -27,8 +38,8 @@ async fn resolve(state: &AppState, req: MatchRequest) -> Result<MatchWork, AppEr
         )));
     }
     let (source, target) = (
-        side(state, req.source).await?,
-        side(state, req.target).await?,
+        side(state, tenant, req.source).await?,
+        side(state, tenant, req.target).await?,
     );
     let stored_k = [&source, &target].into_iter().find_map(|s| match s {
         Side::Stored(m) => Some(m.k),
@@ -44,17 +55,33 @@ async fn resolve(state: &AppState, req: MatchRequest) -> Result<MatchWork, AppEr
     })
 }
 
-/// A side of a request, its mesh id looked up in the backend.
-async fn side(state: &AppState, input: MeshInput) -> Result<Side, AppError> {
+/// A side of a request, its mesh id looked up in the backend (among the tenant's meshes).
+async fn side(state: &AppState, tenant: &Tenant, input: MeshInput) -> Result<Side, AppError> {
     match input {
-        MeshInput::Id(id) => state
-            .backend
-            .get_mesh(&id)
-            .await?
-            .map(Side::Stored)
-            .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}"))),
+        MeshInput::Id(id) => {
+            let stored = match super::scope::mesh_backend_id(tenant, &id) {
+                Some(backend_id) => state.backend.get_mesh(&backend_id).await?,
+                None => None,
+            };
+            stored
+                .map(Side::Stored)
+                .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}")))
+        }
         other => Ok(Side::Input(other)),
     }
+}
+
+/// The backend id of the job `id` of `tenant`, or `not_found`.
+fn job_id(tenant: &Tenant, id: &str) -> Result<String, AppError> {
+    super::scope::job_backend_id(tenant, id)
+        .ok_or_else(|| AppError::not_found(format!("no job with id {id}")))
+}
+
+/// A job as its tenant sees it.
+fn job_view(tenant: &Tenant, job: &super::jobs::JobRecord) -> JobView {
+    let mut view = job.view();
+    view.id = super::scope::job_client_id(tenant, &job.id);
+    view
 }
 
 fn deadline(state: &AppState, work: &MatchWork) -> Instant {
@@ -112,11 +139,11 @@ fn deadline(state: &AppState, work: &MatchWork) -> Instant {
             deadline passed", body = Problem, content_type = "application/problem+json"),
     ),
 )]
-pub async fn match_sync(State(state): State<AppState>, req: Request) -> Response {
+pub async fn match_sync(State(state): State<AppState>, tenant: Tenant, req: Request) -> Response {
     let accept = super::proto::wants_protobuf(req.headers());
     let result = async {
         state.admit()?;
-        let work = resolve(&state, input::match_request(req).await?).await?;
+        let work = resolve(&state, &tenant, input::match_request(req).await?).await?;
         let until = deadline(&state, &work);
         let st = state.clone();
         state
@@ -185,6 +212,7 @@ pub(super) fn retry_after(res: &mut Response) {
 )]
 pub async fn create_job(
     State(state): State<AppState>,
+    tenant: Tenant,
     headers: HeaderMap,
     req: Request,
 ) -> Result<Response, AppError> {
@@ -194,8 +222,10 @@ pub async fn create_job(
             v.to_str()
                 .ok()
                 .filter(|s| !s.is_empty() && s.len() <= 256)
-                .ok_or_else(|| AppError::bad_request("Idempotency-Key must be 1-256 ASCII chars"))?
-                .to_string(),
+                .map(|k| super::scope::idempotency_key(&tenant, k))
+                .ok_or_else(|| {
+                    AppError::bad_request("Idempotency-Key must be 1-256 ASCII chars")
+                })?,
         ),
         None => None,
     };
@@ -206,7 +236,7 @@ pub async fn create_job(
         _ => 0,
     };
     let fp = input::cpu_inline(size, || input::fingerprint(&req, &options_debug));
-    let work = resolve(&state, req).await?;
+    let work = resolve(&state, &tenant, req).await?;
     let (job, new) = state.backend.create_job(fp, idem.as_deref()).await?;
     if new {
         let until = deadline(&state, &work);
@@ -247,8 +277,9 @@ pub async fn create_job(
     } else {
         StatusCode::OK
     };
-    let mut res = (status, Json(job.view())).into_response();
-    let loc = format!("/v1/jobs/{}", job.id);
+    let view = job_view(&tenant, &job);
+    let loc = format!("/v1/jobs/{}", view.id);
+    let mut res = (status, Json(view)).into_response();
     if let Ok(v) = HeaderValue::from_str(&loc) {
         res.headers_mut().insert(header::LOCATION, v);
     }
@@ -276,14 +307,15 @@ pub async fn create_job(
 )]
 pub async fn get_job(
     State(state): State<AppState>,
+    tenant: Tenant,
     Path(id): Path<String>,
 ) -> Result<Response, AppError> {
     let job = state
         .backend
-        .get_job(&id)
+        .get_job(&job_id(&tenant, &id)?)
         .await?
         .ok_or_else(|| AppError::not_found(format!("no job with id {id}")))?;
-    let view = job.view();
+    let view = job_view(&tenant, &job);
     let done = view.status.is_final();
     let mut res = Json(view).into_response();
     if !done {
@@ -312,16 +344,18 @@ pub async fn get_job(
 )]
 pub async fn cancel_job(
     State(state): State<AppState>,
+    tenant: Tenant,
     Path(id): Path<String>,
 ) -> Result<Response, AppError> {
+    let backend_id = job_id(&tenant, &id)?;
     let job = state
         .backend
-        .cancel_job(&id)
+        .cancel_job(&backend_id)
         .await?
         .ok_or_else(|| AppError::not_found(format!("no job with id {id}")))?;
     // Running here: stop it now; elsewhere its replica's watcher sees the request.
-    state.running.cancel(&id);
-    Ok(Json(job.view()).into_response())
+    state.running.cancel(&backend_id);
+    Ok(Json(job_view(&tenant, &job)).into_response())
 }
 
 /// Liveness: the process answers.
@@ -377,4 +411,38 @@ async fn readiness(state: &AppState) -> Response {
 /// Unknown routes.
 pub async fn fallback() -> AppError {
     AppError::not_found("no such route")
+}
+
+/// A known route with a method it does not serve (axum adds the `Allow` header).
+pub async fn method_not_allowed(method: axum::http::Method, uri: axum::http::Uri) -> AppError {
+    AppError::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        format!(
+            "{method} is not served on {}; see /openapi.json for its methods",
+            uri.path()
+        ),
+    )
+}
+
+/// Refuses a body whose declared `Content-Length` exceeds the body limit before reading any
+/// of it (413).
+pub async fn refuse_oversized(
+    State(limit): State<usize>,
+    req: Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let declared = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok());
+    match declared {
+        Some(n) if n > limit as u64 => AppError::payload_too_large(format!(
+            "Content-Length {n} exceeds the server's body limit of {limit} bytes \
+             (--body-limit); send a smaller mesh or raise the limit"
+        ))
+        .into_response(),
+        _ => next.run(req).await,
+    }
 }

@@ -2,6 +2,7 @@
 //! graceful shutdown. The matching method is any [`crate::matcher::Matcher`] given to
 //! [`AppState::new`]; nothing here depends on which one.
 
+pub mod auth;
 pub mod backend;
 pub mod config;
 pub mod error;
@@ -9,11 +10,13 @@ pub mod handlers;
 pub mod input;
 pub mod jobrun;
 pub mod jobs;
+pub mod listen;
 pub mod meshes;
 pub mod openapi;
 pub mod pool;
 pub mod proto;
 pub mod schema;
+pub mod scope;
 pub mod state;
 pub mod telemetry;
 pub mod time;
@@ -48,6 +51,7 @@ const REQUEST_ID: HeaderName = HeaderName::from_static("x-request-id");
 pub fn app(state: AppState) -> Router {
     let body_limit = state.config.body_limit;
     let max_inflight = state.config.max_inflight;
+    let auth = state.auth.clone();
     let routes = Router::new()
         .route("/v1/match", post(handlers::match_sync))
         .route("/v1/meshes", post(uploads::upload_mesh))
@@ -72,6 +76,12 @@ pub fn app(state: AppState) -> Router {
         .route("/viewer/render.js", get(viewer::renderer))
         .route("/viewer/viewer.css", get(viewer::style))
         .fallback(handlers::fallback)
+        .method_not_allowed_fallback(handlers::method_not_allowed)
+        // Keys are checked after routing (unknown routes stay 404) and before any handler.
+        .route_layer(axum::middleware::from_fn_with_state(
+            auth,
+            auth::require_key,
+        ))
         .route_layer(axum::middleware::from_fn(telemetry::track))
         // axum's own 2 MiB default would refuse real meshes; the configured limit replaces it
         // and its rejections are mapped to `payload_too_large` problems in `input`.
@@ -97,6 +107,10 @@ pub fn app(state: AppState) -> Router {
             .layer(CatchPanicLayer::custom(|_| {
                 AppError::internal("the handler panicked").into_response()
             }))
+            .layer(axum::middleware::from_fn_with_state(
+                body_limit,
+                handlers::refuse_oversized,
+            ))
             .layer(CompressionLayer::new())
             // Backpressure for everything, including cheap routes: past `max_inflight`
             // concurrent requests, shed with 503 instead of queueing connections.
@@ -112,22 +126,24 @@ pub fn app(state: AppState) -> Router {
 
 /// The weight-free matcher named on the command line.
 pub fn matcher_by_name(name: &str) -> anyhow::Result<Arc<dyn Matcher>> {
-    matcher_by_name_with_weights(name, &[])
+    matcher_by_name_with_weights(name, &[], None)
 }
 
-/// The matcher named on the command line, with the weights of a learned method.
+/// The matcher named on the command line, with the weights of a learned method and the bytes
+/// its feature cache may hold (`None`: the method's default).
 pub fn matcher_by_name_with_weights(
     name: &str,
     weights: &[std::path::PathBuf],
+    feature_cache_bytes: Option<u64>,
 ) -> anyhow::Result<Arc<dyn Matcher>> {
-    use clap::ValueEnum;
-    let method = crate::methods::Method::from_str(name, true)
-        .map_err(|e| anyhow::anyhow!("unknown --method {name:?}: {e}"))?;
+    let method = config::parse_method(name)?;
     // threads 0: the kernels use the worker's own rayon pool.
+    let options = crate::methods::MatcherOptions {
+        feature_cache_bytes,
+        ..Default::default()
+    };
     Ok(Arc::from(crate::methods::matcher_for(
-        method,
-        weights,
-        &crate::methods::MatcherOptions::default(),
+        method, weights, &options,
     )?))
 }
 
@@ -150,13 +166,26 @@ async fn shutdown_signal() {
     tokio::select! { _ = ctrl_c => {}, _ = term => {} }
 }
 
-/// Runs the service until SIGTERM/Ctrl-C, then drains: readiness goes false, the listener
-/// closes, in-flight requests and queued jobs get `shutdown_grace_s` to finish, after which
-/// remaining work is cancelled.
+/// After the drain, a replica with in-memory state keeps answering for this long (bounded by
+/// the drain timeout) so clients polling with `Retry-After: 1` collect the last results before
+/// they vanish with the process; with a shared backend they are in Redis and it exits at once.
+const RESULT_LINGER: Duration = Duration::from_secs(3);
+
+/// How long open connections get to finish their last response once the listener closes.
+const CLOSE_GRACE: Duration = Duration::from_secs(5);
+
+/// Runs the service until SIGTERM/Ctrl-C, then drains as Kubernetes expects: readiness goes
+/// false and new work gets `503 overloaded` while health, metrics and job reads are still
+/// answered; in-flight requests and accepted jobs get `--drain-timeout-s` to finish (then
+/// they are cancelled); the listener closes last.
 pub async fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     telemetry::init_logging(&args.log_format);
     let config = args.to_config();
-    let matcher = matcher_by_name_with_weights(&args.method, &args.weights)?;
+    let matcher = matcher_by_name_with_weights(
+        &args.method,
+        &args.weights,
+        Some(config.feature_cache_bytes),
+    )?;
     let state = AppState::new(config.clone(), matcher)?;
     let listener = tokio::net::TcpListener::bind(args.bind).await?;
     let addr = listener.local_addr()?;
@@ -164,6 +193,9 @@ pub async fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     println!("pdcmatch listening on http://{addr}");
     tracing::info!(%addr, backend = state.backend.kind(), workers = config.workers, threads_per_worker = config.threads_per_worker,
         queue = config.queue_size, method = %args.method, "listening");
+    if let Some(auth) = &state.auth {
+        auth.spawn_watcher(Duration::from_secs(2));
+    }
     let st = state.clone();
     tokio::spawn(async move {
         if let Err(e) = st.self_test().await {
@@ -171,31 +203,36 @@ pub async fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         }
     });
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = axum::serve(listener, app(state.clone()))
-        .with_graceful_shutdown(async move {
+    let server = tokio::spawn(listen::serve(
+        listener,
+        app(state.clone()),
+        args.conn_limits(),
+        async move {
             let _ = stop_rx.await;
-        })
-        .into_future();
-    tokio::pin!(server);
-    tokio::select! {
-        r = &mut server => return r.map_err(Into::into),
-        _ = shutdown_signal() => {}
-    }
+        },
+        CLOSE_GRACE,
+    ));
+    shutdown_signal().await;
     tracing::info!("shutdown signal: draining");
     state.begin_drain();
-    let _ = stop_tx.send(());
-    let grace = Duration::from_secs(args.shutdown_grace_s);
-    let until = tokio::time::Instant::now() + grace;
-    if tokio::time::timeout_at(until, &mut server).await.is_err() {
-        tracing::warn!("connections still open after the grace period");
-    }
-    // Background jobs have no connection; wait for the pool too.
-    while !state.pool.is_idle() && tokio::time::Instant::now() < until {
+    let until = tokio::time::Instant::now() + Duration::from_secs(args.drain_timeout_s);
+    while !state.is_idle() && tokio::time::Instant::now() < until {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    if !state.pool.is_idle() {
-        tracing::warn!("cancelling work still running after the grace period");
+    if !state.is_idle() {
+        tracing::warn!("cancelling work still running after the drain timeout");
         state.running.cancel_all();
+        // Cancelled jobs record their outcome within a check or two.
+        let t = tokio::time::Instant::now() + Duration::from_secs(2);
+        while !state.is_idle() && tokio::time::Instant::now() < t {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    } else if !state.backend.shared() {
+        tokio::time::sleep_until(until.min(tokio::time::Instant::now() + RESULT_LINGER)).await;
+    }
+    let _ = stop_tx.send(());
+    if let Err(e) = server.await {
+        tracing::warn!(error = %e, "the listener task failed");
     }
     tracing::info!("drained; exiting");
     Ok(())

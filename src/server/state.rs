@@ -28,6 +28,11 @@ pub struct Inner {
     pub backend: Arc<dyn StateBackend>,
     /// The cancel flags of the jobs this replica accepted and has not finished.
     pub running: RunningJobs,
+    /// The API keys in force (`--api-keys-file`); `None`: one anonymous tenant.
+    pub auth: Option<Arc<super::auth::Auth>>,
+    /// Fires once when shutdown begins (SIGTERM): whatever pulls new work (a shared queue's
+    /// consumer) stops taking it; work already taken finishes.
+    pub shutdown: Shutdown,
     ready: AtomicBool,
     draining: AtomicBool,
 }
@@ -57,6 +62,12 @@ impl AppState {
             ),
             None => None,
         };
+        let auth = match &config.api_keys_file {
+            Some(path) => Some(Arc::new(super::auth::Auth::open(path).map_err(|e| {
+                anyhow::anyhow!("--api-keys-file / PDCMATCH_API_KEYS_FILE: {e}")
+            })?)),
+            None => None,
+        };
         let pool = WorkerPool::new(config.workers, config.threads_per_worker, config.queue_size);
         Ok(Self(Arc::new(Inner {
             cache: ShapeCache::new(
@@ -70,6 +81,8 @@ impl AppState {
                 config.max_finished_jobs,
             )?,
             running: RunningJobs::default(),
+            shutdown: Shutdown::default(),
+            auth,
             pool,
             matcher,
             config,
@@ -78,12 +91,12 @@ impl AppState {
         })))
     }
 
-    /// Ready: the self-test passed and the server is not draining.
     /// Marks the server ready (after its self-test passed).
     pub(crate) fn mark_ready(&self) {
         self.ready.store(true, Ordering::Relaxed);
     }
 
+    /// Ready: the self-test passed and the server is not draining.
     pub fn is_ready(&self) -> bool {
         self.ready.load(Ordering::Relaxed) && !self.is_draining()
     }
@@ -92,9 +105,17 @@ impl AppState {
         self.draining.load(Ordering::Relaxed)
     }
 
-    /// Marks the server as shutting down: readiness goes false, new work gets 503.
+    /// Marks the server as shutting down: readiness goes false, new work gets 503, and
+    /// [`Inner::shutdown`] fires.
     pub fn begin_drain(&self) {
         self.draining.store(true, Ordering::Relaxed);
+        self.shutdown.trigger();
+    }
+
+    /// No work is queued or running on this replica and every accepted job has recorded its
+    /// outcome (the drain waits for this).
+    pub fn is_idle(&self) -> bool {
+        self.pool.is_idle() && self.running.is_empty()
     }
 
     /// Ready and the state backend answers (`/health/ready`).
@@ -140,6 +161,11 @@ impl RunningJobs {
         self.lock().remove(id);
     }
 
+    /// No accepted job is still running or recording its outcome.
+    pub fn is_empty(&self) -> bool {
+        self.lock().is_empty()
+    }
+
     /// Sets the flag of `id` if this replica runs it.
     pub fn cancel(&self, id: &str) {
         if let Some(f) = self.lock().get(id) {
@@ -152,5 +178,31 @@ impl RunningJobs {
         for f in self.lock().values() {
             f.cancel();
         }
+    }
+}
+
+/// The one place shutdown begins, for every part of the service that must react to it.
+pub struct Shutdown(tokio::sync::watch::Sender<bool>);
+
+impl Default for Shutdown {
+    fn default() -> Self {
+        Self(tokio::sync::watch::Sender::new(false))
+    }
+}
+
+impl Shutdown {
+    /// Begins shutdown (idempotent).
+    pub fn trigger(&self) {
+        self.0.send_replace(true);
+    }
+
+    pub fn is_triggered(&self) -> bool {
+        *self.0.borrow()
+    }
+
+    /// Resolves once shutdown has begun (at once if it already has).
+    pub async fn triggered(&self) {
+        let mut rx = self.0.subscribe();
+        let _ = rx.wait_for(|v| *v).await;
     }
 }

@@ -7,6 +7,7 @@ use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use tokio::time::Instant;
 
+use super::auth::Tenant;
 use super::error::{AppError, Problem};
 use super::handlers::retry_after;
 use super::input::{self, JsonMesh, MeshMultipart};
@@ -65,6 +66,7 @@ pub struct UploadQuery {
 )]
 pub async fn upload_mesh(
     State(state): State<AppState>,
+    tenant: Tenant,
     axum::extract::Query(q): axum::extract::Query<UploadQuery>,
     req: Request,
 ) -> Result<Response, AppError> {
@@ -84,12 +86,15 @@ pub async fn upload_mesh(
             Ok((mesh, key))
         })
         .await?;
-    let (entry, new) = state.backend.insert_mesh(key, mesh, k).await?;
+    // The backend entry is the tenant's; the prepared shape is shared by content.
+    let backend_key = super::scope::mesh_key(&tenant, &key);
+    let (entry, new) = state.backend.insert_mesh(backend_key, mesh, k).await?;
+    let client_id = crate::store::key_hex(&key);
     if new {
         let (st, e) = (state.clone(), entry.clone());
         let handle = state.pool.start(CancelFlag::new(), until, move |c| {
             st.cache
-                .get_or_prepare(e.key, &e.mesh, &params, c)
+                .get_or_prepare(key, &e.mesh, &params, c)
                 .map(|(s, _)| s.report.clone())
                 .map_err(AppError::from)
         });
@@ -108,13 +113,14 @@ pub async fn upload_mesh(
             }
         }
     }
-    let view = entry.view();
+    let mut view = entry.view();
+    view.mesh_id = client_id.clone();
     let status = match (new, view.status) {
         (true, _) | (false, MeshStatus::Preparing) => StatusCode::ACCEPTED,
         _ => StatusCode::OK,
     };
     let mut res = (status, Json(view)).into_response();
-    if let Ok(v) = HeaderValue::from_str(&format!("/v1/meshes/{}", entry.id)) {
+    if let Ok(v) = HeaderValue::from_str(&format!("/v1/meshes/{client_id}")) {
         res.headers_mut().insert(header::LOCATION, v);
     }
     if status == StatusCode::ACCEPTED {
@@ -123,16 +129,17 @@ pub async fn upload_mesh(
     Ok(res)
 }
 
-/// The stored mesh `id`, or `not_found`.
+/// The stored mesh `id` of `tenant`, or `not_found`.
 async fn stored_mesh(
     state: &AppState,
+    tenant: &Tenant,
     id: &str,
 ) -> Result<std::sync::Arc<super::meshes::StoredMesh>, AppError> {
-    state
-        .backend
-        .get_mesh(id)
-        .await?
-        .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}")))
+    let stored = match super::scope::mesh_backend_id(tenant, id) {
+        Some(backend_id) => state.backend.get_mesh(&backend_id).await?,
+        None => None,
+    };
+    stored.ok_or_else(|| AppError::not_found(format!("no mesh with id {id}")))
 }
 
 /// `GET /v1/meshes/{id}`.
@@ -150,10 +157,13 @@ async fn stored_mesh(
 )]
 pub async fn get_mesh(
     State(state): State<AppState>,
+    tenant: Tenant,
     Path(id): Path<String>,
 ) -> Result<Response, AppError> {
-    let m = stored_mesh(&state, &id).await?;
-    Ok(Json(m.view()).into_response())
+    let m = stored_mesh(&state, &tenant, &id).await?;
+    let mut view = m.view();
+    view.mesh_id = id;
+    Ok(Json(view).into_response())
 }
 
 /// The positions and faces of an uploaded mesh, in the vertex order matches index.
@@ -186,14 +196,15 @@ pub struct MeshGeometry {
 )]
 pub async fn get_geometry(
     State(state): State<AppState>,
+    tenant: Tenant,
     Path(id): Path<String>,
 ) -> Result<Response, AppError> {
-    let m = stored_mesh(&state, &id).await?;
+    let m = stored_mesh(&state, &tenant, &id).await?;
     let mesh = &m.mesh.mesh;
     // About 60 bytes a vertex: serialize off the async threads when large.
     let body = input::cpu_inline(mesh.n_vertices() * 60, || {
         serde_json::to_vec(&MeshGeometry {
-            mesh_id: m.id.clone(),
+            mesh_id: id.clone(),
             vertices: mesh.positions.clone(),
             faces: mesh.faces.clone(),
         })
@@ -224,13 +235,16 @@ pub async fn get_geometry(
 )]
 pub async fn delete_mesh(
     State(state): State<AppState>,
+    tenant: Tenant,
     Path(id): Path<String>,
 ) -> Result<StatusCode, AppError> {
-    let key = state
-        .backend
-        .remove_mesh(&id)
-        .await?
-        .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}")))?;
-    state.cache.invalidate(&key);
+    let removed = match super::scope::mesh_backend_id(&tenant, &id) {
+        Some(backend_id) => state.backend.remove_mesh(&backend_id).await?,
+        None => None,
+    };
+    let key = removed.ok_or_else(|| AppError::not_found(format!("no mesh with id {id}")))?;
+    // Without tenants the backend key is the content key; with them, the id is.
+    let content = super::scope::mesh_content_key(&id).unwrap_or(key);
+    state.cache.invalidate(&content);
     Ok(StatusCode::NO_CONTENT)
 }

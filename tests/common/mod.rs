@@ -6,6 +6,8 @@
 //! missing `../shared` is a test failure.
 #![allow(dead_code)]
 
+pub mod redis;
+
 use std::path::{Path, PathBuf};
 
 /// `../shared` (or `$PDCMATCH_SHARED`), if present.
