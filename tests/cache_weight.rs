@@ -9,7 +9,6 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicIsize, Ordering};
 
 use pdcmatch::CancelFlag;
-use pdcmatch::matcher::Matcher;
 use pdcmatch::mesh::ReadInfo;
 use pdcmatch::prepare::{PrepareParams, prepare_mesh};
 
@@ -58,8 +57,9 @@ fn the_cache_weight_of_a_shape_is_its_real_size() {
     params.gradients = true;
     let cancel = CancelFlag::new();
     let info = ReadInfo::default();
-    // Warm-up: one-time allocations (thread pools, lazies) do not count against the shape.
-    let warm = prepare_mesh(support::shape(60, 30, 0.1), &info, &params, &cancel).unwrap();
+    // Warm-up on a shape of the same size: one-time allocations (thread pools, lazies,
+    // scratch buffers sized by the shape) do not count against the measured shape.
+    let warm = prepare_mesh(support::shape(100, 50, 0.1), &info, &params, &cancel).unwrap();
     let _ = matcher.match_shapes(&warm, &warm, &cancel).unwrap();
     drop(warm);
 
