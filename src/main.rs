@@ -1,5 +1,5 @@
 //! The `pdcmatch` command line: `spectrum`, `match`, `eval`, `bench`, `serve`, `train`,
-//! `remesh`, `perturb`, `example`.
+//! `remesh`, `perturb`, `example`, `models`.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -37,6 +37,8 @@ enum Command {
     Remesh(cli::remesh::RemeshArgs),
     /// Perturbed copies of a set's shapes (holes, noise, clutter, ...), with their ground truth.
     Perturb(cli::perturb::PerturbArgs),
+    /// List the shipped models (or print one model's card).
+    Models(cli::models::ModelsArgs),
     /// Write an example pair to match (a procedural creature in two poses): template.off,
     /// scan.ply.
     Example(cli::example::ExampleArgs),
@@ -69,6 +71,7 @@ fn main() -> ExitCode {
         Command::Remesh(a) => cli::remesh::run(&a),
         Command::Perturb(a) => cli::perturb::run(&a),
         Command::Example(a) => cli::example::run(&a),
+        Command::Models(a) => cli::models::run(&a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -76,11 +76,32 @@ pub struct MatchResult {
     /// Method name (`axiomatic`, `learned`, ...) and the model identifier if weights are used.
     pub method: String,
     pub model: Option<String>,
+    /// With `model: auto`: every model that was run and the pair quality of its map, in run
+    /// order (`model` is the one kept). Empty otherwise.
+    pub model_candidates: Vec<ModelCandidate>,
+}
+
+/// The model name that runs every shipped model per pair and keeps the best-scoring map.
+pub const AUTO_MODEL: &str = "auto";
+
+/// One model `model: auto` ran, and how its map scored.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
+pub struct ModelCandidate {
+    /// The model id (as `model` reports it).
+    pub model: String,
+    /// The pair quality score of its map, in `[0, 1]`.
+    pub quality: f64,
 }
 
 /// A matching method. Implementations must check `cancel` inside long loops.
 pub trait Matcher: Send + Sync {
     fn name(&self) -> &str;
+
+    /// The id of the model this matcher runs (`MatchResult::model`), `None` for weight-free
+    /// methods and for matchers that choose among models per pair.
+    fn model_id(&self) -> Option<String> {
+        None
+    }
 
     /// The fewest eigenpairs per shape this method runs with (the learned method diffuses with
     /// `k_eig` of them).
@@ -187,5 +208,6 @@ pub fn finish_match(
         components: None,
         method: method.into(),
         model,
+        model_candidates: Vec::new(),
     })
 }

@@ -6,6 +6,11 @@ use std::path::PathBuf;
 
 use thiserror::Error;
 
+use std::sync::Arc;
+
+use crate::learned::LearnedMatcher;
+use crate::learned::orient::{Orientation, PrincipalFrames};
+use crate::learned::registry::{MODELS, ModelChoice};
 use crate::matcher::Matcher;
 use crate::prepare::{PrepareParams, PreparedShape};
 
@@ -38,6 +43,10 @@ pub enum MatcherError {
     UnexpectedWeights(String),
     #[error("{option} applies to the learned method only")]
     NotApplicable { option: &'static str },
+    #[error(
+        "--model names a shipped model and --weights a file: give one of them (got both)"
+    )]
+    ModelAndWeights,
     #[error(
         "method {method} needs at least {needed} eigenpairs per shape, got k = {k}: raise k \
          (--k, PDCMATCH_K or the request's k)"
@@ -95,6 +104,11 @@ pub struct MatcherOptions {
     pub zoomout_from: Option<usize>,
     /// Threads of the per-pair kernels (1 = sequential, 0 = all cores / the caller's pool).
     pub threads: usize,
+    /// Which shipped model the learned method runs (`--model`; not with `--weights`).
+    pub model: ModelChoice,
+    /// How xyz-input models see the inputs' orientation (`--orientation`; WKS models are
+    /// intrinsic and ignore it). `None`: as given.
+    pub orientation: Option<Orientation>,
 }
 
 /// The matcher for `method` (`weights`: the weights files of a learned method, one model or,
@@ -110,6 +124,11 @@ pub fn matcher_for(
             Err(MatcherError::UnexpectedWeights(w.display().to_string()))
         }
         (Method::Axiomatic, []) => {
+            if options.model != ModelChoice::Default {
+                return Err(MatcherError::NotApplicable {
+                    option: "--model (the axiomatic method has no model)",
+                });
+            }
             if options.zoomout.is_some() || options.zoomout_from.is_some() {
                 // Axiomatic always runs ZoomOut: it is how its small fmap becomes a point map.
                 return Err(MatcherError::NotApplicable {
@@ -125,12 +144,40 @@ pub fn matcher_for(
         }
         (Method::Learned, weights) => {
             let params = learned_params(options);
-            let matcher = match weights {
-                [] => crate::learned::LearnedMatcher::embedded(params)?,
-                files => crate::learned::LearnedMatcher::from_safetensors_files(files, params)?,
-            };
-            Ok(Box::new(matcher))
+            let orient = |m: LearnedMatcher| oriented(m, options.orientation);
+            Ok(match (weights, options.model) {
+                ([], ModelChoice::Default) => orient(LearnedMatcher::embedded(params)?),
+                ([], ModelChoice::Named(m)) => orient(LearnedMatcher::registered(m, params)?),
+                ([], ModelChoice::Auto) => {
+                    let members = MODELS
+                        .iter()
+                        .map(|m| {
+                            LearnedMatcher::registered(m, params.clone())
+                                .map(|m| Arc::from(orient(m)))
+                        })
+                        .collect::<Result<Vec<Arc<dyn Matcher>>, _>>()?;
+                    Box::new(crate::learned::auto::AutoMatcher::new(
+                        members,
+                        crate::learned::auto::AutoParams::default(),
+                    )?)
+                }
+                (files, ModelChoice::Default) => {
+                    orient(LearnedMatcher::from_safetensors_files(files, params)?)
+                }
+                (_, _) => return Err(MatcherError::ModelAndWeights),
+            })
         }
+    }
+}
+
+/// `matcher`, in the principal frames of both shapes when it takes xyz input and
+/// `orientation` asks for it.
+fn oriented(matcher: LearnedMatcher, orientation: Option<Orientation>) -> Box<dyn Matcher> {
+    match (matcher.input(), orientation.unwrap_or_default()) {
+        (crate::features::InputKind::Xyz, Orientation::Principal) => {
+            Box::new(PrincipalFrames::new(Arc::new(matcher)))
+        }
+        _ => Box::new(matcher),
     }
 }
 
@@ -142,9 +189,13 @@ pub fn adapted_matcher_for(
     options: &MatcherOptions,
     adapt: crate::learned::AdaptParams,
 ) -> Result<Box<dyn Matcher>, MatcherError> {
-    use crate::learned::embedded::{MODEL_BYTES, MODEL_NAME, ORIGIN, model_id};
+    use crate::learned::registry::{RegisteredModel, default_model};
     let params = learned_params(options);
+    let shipped = |m: &RegisteredModel| (m.bytes.into(), m.origin(), m.id());
     let (bytes, origin, model): (std::sync::Arc<[u8]>, String, String) = match weights {
+        [_, ..] if options.model != ModelChoice::Default => {
+            return Err(MatcherError::ModelAndWeights);
+        }
         [w] => {
             let (bytes, model) = crate::learned::read_weights(w)?;
             (bytes.into(), w.display().to_string(), model)
@@ -154,11 +205,15 @@ pub fn adapted_matcher_for(
                 option: "test-time adaptation of an ensemble (--adapt with several --weights)",
             });
         }
-        [] => (
-            MODEL_BYTES.into(),
-            ORIGIN.to_string(),
-            model_id(MODEL_NAME, MODEL_BYTES),
-        ),
+        [] => match options.model {
+            ModelChoice::Default => shipped(default_model()),
+            ModelChoice::Named(m) => shipped(m),
+            ModelChoice::Auto => {
+                return Err(MatcherError::NotApplicable {
+                    option: "test-time adaptation with --model auto (adapt one named model)",
+                });
+            }
+        },
     };
     Ok(Box::new(crate::learned::AdaptedMatcher::new(
         bytes, &origin, &model, params, adapt,

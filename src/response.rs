@@ -76,6 +76,10 @@ pub struct MatchResponse {
     /// The learned method's weights, `null` for weight-free methods (always present).
     #[schema(required = true)]
     pub model: Option<String>,
+    /// With `model: auto`: each model run and the quality score of its map (`model` is the
+    /// kept one); absent otherwise.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub model_candidates: Vec<crate::matcher::ModelCandidate>,
     /// Eigenpairs per shape.
     pub k: usize,
     pub n_source: usize,
@@ -173,6 +177,7 @@ impl MatchResponse {
             timings_ms: timings,
             method: result.method,
             model: result.model,
+            model_candidates: result.model_candidates,
             k,
             n_source: source.n_input_vertices(),
             n_target: target.n_input_vertices(),

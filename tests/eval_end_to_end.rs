@@ -59,6 +59,7 @@ impl Matcher for IndexMatcher {
             components: None,
             method: "index".into(),
             model: None,
+            model_candidates: Vec::new(),
         })
     }
 }
@@ -86,6 +87,7 @@ impl Matcher for ConstantMatcher {
             components: None,
             method: "constant".into(),
             model: None,
+            model_candidates: Vec::new(),
         })
     }
 }

@@ -6,7 +6,7 @@
 use std::sync::Arc;
 
 use pdcmatch::CancelFlag;
-use pdcmatch::learned::embedded::MODEL_BYTES;
+use pdcmatch::learned::registry::default_model;
 use pdcmatch::learned::{AdaptParams, AdaptedMatcher, LearnedMatcher, LearnedParams};
 use pdcmatch::matcher::{MatchError, Matcher};
 use pdcmatch::mesh::ReadInfo;
@@ -33,7 +33,7 @@ fn torus(bend: f64) -> PreparedShape {
 
 fn adapted(steps: usize) -> AdaptedMatcher {
     AdaptedMatcher::new(
-        Arc::from(MODEL_BYTES),
+        Arc::from(default_model().bytes),
         "<embedded>",
         "embedded",
         LearnedParams::default(),
@@ -42,6 +42,7 @@ fn adapted(steps: usize) -> AdaptedMatcher {
             lr: 1e-3,
             sample: 0,
             seed: 7,
+            w_dirichlet: 0.0,
         },
     )
     .expect("adapted matcher")

@@ -18,6 +18,8 @@ const ONE_THREAD: MatcherOptions = MatcherOptions {
     zoomout: None,
     zoomout_from: None,
     threads: 1,
+    model: pdcmatch::learned::registry::ModelChoice::Default,
+    orientation: None,
 };
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_mesh};
 use pdcmatch::shapes;

@@ -267,3 +267,81 @@ fn fixture_pair_losses_match_the_reference() {
         "the fixture pair runs the maximum 19 passes"
     );
 }
+
+/// The Dirichlet term of the pair loss is `w (E_x(Pxy Y) + E_y(Pyx X))` with the soft maps
+/// formed densely here, independently of the blockwise soft-map op; its gradient in the
+/// features matches central differences; and it refuses sampled soft maps.
+#[test]
+fn dirichlet_term_is_the_energy_of_both_soft_maps() {
+    use pdcmatch::CancelFlag;
+    use pdcmatch::features::InputKind;
+    use pdcmatch::mesh::ReadInfo;
+    use pdcmatch::prepare::{PrepareParams, prepare_mesh};
+    use pdcmatch::train::dirichlet::{dirichlet_energy, stiffness_of};
+    let prepared = |bend: f64| {
+        let mut params = PrepareParams::default();
+        params.eigen.k = 12;
+        params.k_descriptor = 12;
+        let mesh = pdcmatch::shapes::bend(&pdcmatch::shapes::torus(10, 6, 1.0, 0.4), bend);
+        prepare_mesh(mesh, &ReadInfo::default(), &params, &CancelFlag::new()).unwrap()
+    };
+    let (px, py) = (prepared(0.2), prepared(0.5));
+    let shape = |name: &str, p| {
+        TrainShape::from_prepared_input(name, p, 10, 10, InputKind::Xyz, DType::F64).unwrap()
+    };
+    let (x, y) = (shape("x", &px), shape("y", &py));
+    let (nx, ny) = (x.n_vertices(), y.n_vertices());
+    let mut rng = Lcg(11);
+    let fx = t64(rng.vec(nx * 8, -1.0, 1.0), (nx, 8));
+    let fy = t64(rng.vec(ny * 8, -1.0, 1.0), (ny, 8));
+    let all = |n: usize| (0..n as u32).collect::<Vec<_>>();
+    let cfg = |w: f64| PairLossConfig {
+        k: 10,
+        w_dirichlet: w,
+        ..PairLossConfig::default()
+    };
+    let loss = |fx: &Tensor, w: f64| {
+        pair_loss(fx, &fy, &x, &y, &all(nx), &all(ny), &cfg(w), false).unwrap()
+    };
+    let (off, on) = (loss(&fx, 0.0), loss(&fx, 5.0));
+
+    // Dense soft maps: rows L2-normalized, scores / tau, row softmax each way.
+    let normalize = |f: &Tensor| {
+        let norm = f.sqr().unwrap().sum_keepdim(1).unwrap().sqrt().unwrap();
+        f.broadcast_div(&norm).unwrap()
+    };
+    let s = (normalize(&fx).matmul(&normalize(&fy).t().unwrap()).unwrap() / 0.07).unwrap();
+    let softmax = |s: &Tensor| candle_nn_free_softmax(s);
+    let f_x = softmax(&s).matmul(&y.verts).unwrap();
+    let f_y = softmax(&s.t().unwrap().contiguous().unwrap()).matmul(&x.verts).unwrap();
+    let energy = |f: &Tensor, p| {
+        let l = stiffness_of(p).unwrap().to_dense(DType::F64, &Device::Cpu).unwrap();
+        scalar(&(f * l.matmul(f).unwrap()).unwrap().sum_all().unwrap()) / 3.0
+    };
+    let want = 5.0 * (energy(&f_x, &px) + energy(&f_y, &py));
+    assert!(want > 0.0);
+    let got = on.values.total - off.values.total;
+    assert!((got - want).abs() < 1e-9 * want, "{got} vs {want}");
+    assert!((on.values.dirichlet - want).abs() < 1e-9 * want);
+    // The sparse energy equals the dense one.
+    let sparse = scalar(&dirichlet_energy(&f_x, &stiffness_of(&px).unwrap()).unwrap());
+    assert!((sparse - energy(&f_x, &px)).abs() < 1e-10 * sparse.abs().max(1e-30));
+
+    // Gradient in the source features through the soft maps.
+    let var = Var::from_tensor(&fx).unwrap();
+    let worst = gradcheck(&var, &|f| loss(f, 5.0).total, 12, 1e-6);
+    assert!(worst < 1e-5, "worst relative gradient error {worst}");
+
+    // Sampled soft maps cannot carry a whole-mesh energy.
+    let sampled: Vec<u32> = (0..nx as u32).step_by(2).collect();
+    let e = pair_loss(&fx, &fy, &x, &y, &sampled, &all(ny), &cfg(5.0), false).unwrap_err();
+    assert!(e.to_string().contains("set sample to 0"), "{e}");
+}
+
+/// Row softmax of a dense f64 matrix, written out (max-shifted).
+fn candle_nn_free_softmax(s: &Tensor) -> Tensor {
+    let max = s.max_keepdim(1).unwrap();
+    let e = s.broadcast_sub(&max).unwrap().exp().unwrap();
+    let sum = e.sum_keepdim(1).unwrap();
+    e.broadcast_div(&sum).unwrap()
+}

@@ -86,8 +86,9 @@ pub struct EvalArgs {
     adapt: Option<usize>,
     /// `plain`: every pair matched as the service matches it. `reference`: the reference's test
     /// configuration for the set (SPEC section 8): 12 adaptation steps per pair on FAUST_a and
-    /// SCAPE_a (the paper's protocol for its numbers there), none on FAUST_r and SCAPE;
-    /// settings it cannot reproduce (SMAL_r's Dirichlet loss) and unknown sets are refused.
+    /// SCAPE_a (the paper's protocol for its numbers there), 15 with the Dirichlet term on
+    /// SMAL_r, none on FAUST_r and SCAPE; settings it cannot reproduce (DT4D) and unknown sets
+    /// are refused.
     #[arg(long, value_enum, default_value_t = Protocol::Plain)]
     protocol: Protocol,
     /// Eigenpairs per shape.
@@ -121,6 +122,8 @@ struct ProtocolReport<'a> {
     protocol: Protocol,
     /// Test-time adaptation steps per pair (0: none).
     adapt_steps: usize,
+    /// Weight of the Dirichlet term in the adaptation (0: off).
+    adapt_w_dirichlet: f64,
     #[serde(flatten)]
     report: &'a pdcmatch::eval::EvalReport,
 }
@@ -151,7 +154,8 @@ fn reference_curve(path: &std::path::Path, set: &str) -> anyhow::Result<Option<R
 
 pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     // Before the set is read: a protocol that cannot run fails fast.
-    let adapt_steps = args.protocol.adapt_steps(&args.set, args.adapt)?;
+    let adaptation = args.protocol.adaptation(&args.set, args.adapt)?;
+    let adapt_steps = adaptation.steps;
     if args.protocol == Protocol::Reference {
         if adapt_steps > 0 && args.method != Method::Learned {
             anyhow::bail!(
@@ -159,8 +163,12 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
                 args.set
             );
         }
+        let dirichlet = match adaptation.w_dirichlet {
+            0.0 => String::new(),
+            w => format!(" with the Dirichlet term at weight {w}"),
+        };
         eprintln!(
-            "protocol reference for {}: {adapt_steps} test-time adaptation steps per pair",
+            "protocol reference for {}: {adapt_steps} test-time adaptation steps per pair{dirichlet}",
             args.set
         );
     }
@@ -173,7 +181,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         args.method,
         &args.weights,
         &args.pipeline.options(args.threads),
-        adapt_steps,
+        adaptation,
     )?;
     let params = PrepareParams::for_method(matcher.as_ref(), args.k, args.threads)?;
     let cache = DistanceCache::new(Some(args.cache_dir.clone()));
@@ -196,6 +204,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         let with_protocol = ProtocolReport {
             protocol: args.protocol,
             adapt_steps,
+            adapt_w_dirichlet: adaptation.w_dirichlet,
             report: &report,
         };
         std::fs::write(path, serde_json::to_string_pretty(&with_protocol)?)

@@ -85,7 +85,10 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
         args.method,
         &args.weights,
         &args.pipeline.options(args.threads),
-        args.adapt,
+        pdcmatch::eval::protocol::Adaptation {
+            steps: args.adapt,
+            w_dirichlet: 0.0,
+        },
     )?;
     let params = PrepareParams::for_method(matcher.as_ref(), args.k, args.threads)?;
     let source = prepare(&args.source, &params)?;

@@ -5,6 +5,7 @@ pub mod eval;
 pub mod example;
 pub mod heap;
 pub mod matching;
+pub mod models;
 pub mod perturb;
 pub mod remesh;
 pub mod serve;
@@ -13,6 +14,7 @@ pub mod train;
 
 use std::path::Path;
 
+use pdcmatch::learned::registry::ModelChoice;
 use pdcmatch::matcher::Matcher;
 use pdcmatch::methods::{MatcherOptions, Method, adapted_matcher_for, matcher_for};
 
@@ -90,6 +92,21 @@ pub struct PipelineFlags {
     /// `learned` only: the ZoomOut's start size (default 100; at most 200).
     #[arg(long, conflicts_with = "no_zoomout", value_parser = clap::value_parser!(u16).range(1..))]
     zoomout_from: Option<u16>,
+    /// `learned` only: the shipped model to run (`pdcmatch models` lists them), or `auto`: run
+    /// each and keep the map with the higher pair quality. Default: pdcmatch_faust_scape.
+    /// Not with --weights.
+    #[arg(long, value_name = "NAME", value_parser = parse_model)]
+    model: Option<ModelChoice>,
+    /// `learned` with an xyz model (pdcmatch_smal): `as-given` (the default) feeds positions in
+    /// the caller's frame (the model expects y up); `principal` matches in both shapes'
+    /// principal frames, trying four source orientations and keeping the best-scoring map.
+    #[arg(long, value_enum)]
+    orientation: Option<pdcmatch::learned::orient::Orientation>,
+}
+
+/// `--model`: a shipped model's name or `auto`.
+fn parse_model(name: &str) -> Result<ModelChoice, String> {
+    name.parse().map_err(|e: pdcmatch::learned::LearnedError| e.to_string())
 }
 
 impl PipelineFlags {
@@ -99,19 +116,21 @@ impl PipelineFlags {
             zoomout: on_off_flag(self.zoomout, self.no_zoomout),
             zoomout_from: self.zoomout_from.map(usize::from),
             threads,
+            model: self.model.unwrap_or_default(),
+            orientation: self.orientation,
         }
     }
 }
 
-/// The matcher the `match` and `eval` flags ask for: [`matcher_for`], or with `adapt > 0` the
-/// learned method with that many test-time adaptation steps per pair.
+/// The matcher the `match` and `eval` flags ask for: [`matcher_for`], or with
+/// `adaptation.steps > 0` the learned method with that test-time adaptation per pair.
 pub fn build_matcher(
     method: Method,
     weights: &[std::path::PathBuf],
     options: &MatcherOptions,
-    adapt: usize,
+    adaptation: pdcmatch::eval::protocol::Adaptation,
 ) -> anyhow::Result<Box<dyn Matcher>> {
-    if adapt == 0 {
+    if adaptation.steps == 0 {
         return Ok(matcher_for(method, weights, options)?);
     }
     if method != Method::Learned {
@@ -120,7 +139,8 @@ pub fn build_matcher(
         );
     }
     let params = pdcmatch::learned::AdaptParams {
-        steps: adapt,
+        steps: adaptation.steps,
+        w_dirichlet: adaptation.w_dirichlet,
         ..Default::default()
     };
     Ok(adapted_matcher_for(weights, options, params)?)

@@ -5,10 +5,10 @@
 //! the "PDC test yaml" table): FAUST_a and SCAPE_a run 12 steps of test-time adaptation per pair
 //! with the unsupervised spectral losses before matching it (the deformation loss is inactive
 //! there in the reference as well), FAUST_r and SCAPE none. The paper's FAUST_a and SCAPE_a
-//! numbers were measured this way (SPEC discrepancy 7). Settings whose reference protocol needs
-//! what pdcmatch's adaptation does not have (SMAL_r, TOPKIDS and DT4D inter-class add a
-//! Dirichlet loss; SMAL_r and DT4D also take the non-isometric branch) are refused rather than
-//! approximated.
+//! numbers were measured this way (SPEC discrepancy 7). SMAL_r runs 15 steps and TOPKIDS 16
+//! with the Dirichlet term at weight 5 ([`crate::train::dirichlet`]); SMAL_r's non-isometric
+//! branch is the xyz model's default path. DT4D inter-class (the non-isometric branch with a WKS
+//! model) is refused rather than approximated.
 
 use serde::Serialize;
 
@@ -44,46 +44,69 @@ pub enum ProtocolError {
     },
 }
 
-/// Test-time adaptation steps per pair the reference's test configuration uses for `set`
-/// (matched case-insensitively on the set's name).
-pub fn reference_adapt_steps(set: &str) -> Result<usize, ProtocolError> {
-    let unsupported = |what| {
-        Err(ProtocolError::Unsupported {
-            set: set.to_string(),
-            what,
-        })
-    };
+/// The per-pair test-time adaptation a protocol runs: `steps` Adam steps of the unsupervised
+/// losses, with the Dirichlet term at weight `w_dirichlet` (0: off).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct Adaptation {
+    pub steps: usize,
+    pub w_dirichlet: f64,
+}
+
+/// The adaptation the reference's test configuration runs for `set` (matched
+/// case-insensitively on the set's name; SPEC section 8).
+pub fn reference_adaptation(set: &str) -> Result<Adaptation, ProtocolError> {
+    let steps = |steps, w_dirichlet| Ok(Adaptation { steps, w_dirichlet });
     match set.to_ascii_lowercase().as_str() {
-        "faust" | "faust_r" | "scape" | "scape_r" => Ok(0),
-        "faust_a" | "scape_a" | "shrec19" | "shrec19_r" => Ok(12),
-        "smal" | "smal_r" => unsupported("15 steps with a Dirichlet loss, non-isometric branch"),
-        "topkids" => unsupported("16 steps with a Dirichlet loss"),
-        "dt4d" | "dt4d_r" => unsupported("15 inter-class steps with a Dirichlet loss"),
+        "faust" | "faust_r" | "scape" | "scape_r" => steps(0, 0.0),
+        "faust_a" | "scape_a" | "shrec19" | "shrec19_r" => steps(12, 0.0),
+        // The non-isometric branch is the xyz model's own default inference path.
+        "smal" | "smal_r" => steps(15, 5.0),
+        "topkids" => steps(16, 5.0),
+        "dt4d" | "dt4d_r" => Err(ProtocolError::Unsupported {
+            set: set.to_string(),
+            what: "15 inter-class steps with a Dirichlet loss on the non-isometric branch of \
+                   a WKS model",
+        }),
         _ => Err(ProtocolError::UnknownSet {
             set: set.to_string(),
         }),
     }
 }
 
+/// Test-time adaptation steps per pair of the reference's configuration for `set`.
+pub fn reference_adapt_steps(set: &str) -> Result<usize, ProtocolError> {
+    reference_adaptation(set).map(|a| a.steps)
+}
+
 impl Protocol {
-    /// Adaptation steps per pair for `set` under this protocol, given the `--adapt` the user
-    /// asked for (`requested`; only [`Protocol::Plain`] honours it, the reference protocol fixes
-    /// the steps itself and refuses a different explicit request).
-    pub fn adapt_steps(self, set: &str, requested: Option<usize>) -> Result<usize, ProtocolError> {
+    /// The adaptation for `set` under this protocol, given the `--adapt` steps the user asked
+    /// for (`requested`; only [`Protocol::Plain`] honours it, without the Dirichlet term; the
+    /// reference protocol fixes the steps itself and refuses a different explicit request).
+    pub fn adaptation(self, set: &str, requested: Option<usize>) -> Result<Adaptation, ProtocolError> {
         match self {
-            Protocol::Plain => Ok(requested.unwrap_or(0)),
+            Protocol::Plain => Ok(Adaptation {
+                steps: requested.unwrap_or(0),
+                w_dirichlet: 0.0,
+            }),
             Protocol::Reference => {
-                let steps = reference_adapt_steps(set)?;
+                let adaptation = reference_adaptation(set)?;
                 match requested {
-                    Some(requested) if requested != steps => Err(ProtocolError::AdaptConflict {
-                        set: set.to_string(),
-                        steps,
-                        requested,
-                    }),
-                    _ => Ok(steps),
+                    Some(requested) if requested != adaptation.steps => {
+                        Err(ProtocolError::AdaptConflict {
+                            set: set.to_string(),
+                            steps: adaptation.steps,
+                            requested,
+                        })
+                    }
+                    _ => Ok(adaptation),
                 }
             }
         }
+    }
+
+    /// [`Self::adaptation`]'s steps.
+    pub fn adapt_steps(self, set: &str, requested: Option<usize>) -> Result<usize, ProtocolError> {
+        self.adaptation(set, requested).map(|a| a.steps)
     }
 }
 
@@ -97,8 +120,15 @@ mod tests {
         assert_eq!(reference_adapt_steps("scape_a"), Ok(12));
         assert_eq!(reference_adapt_steps("FAUST_r"), Ok(0));
         assert_eq!(reference_adapt_steps("SCAPE"), Ok(0));
+        assert_eq!(
+            reference_adaptation("SMAL_r"),
+            Ok(Adaptation {
+                steps: 15,
+                w_dirichlet: 5.0
+            })
+        );
         assert!(matches!(
-            reference_adapt_steps("SMAL_r"),
+            reference_adapt_steps("DT4D_r"),
             Err(ProtocolError::Unsupported { .. })
         ));
         let unknown = reference_adapt_steps("my_scans").unwrap_err();

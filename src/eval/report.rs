@@ -133,6 +133,11 @@ pub struct MatcherScores {
     /// finite.
     #[serde(default)]
     pub quality: Option<crate::quality::PairQuality>,
+    /// With `--model auto`: the model kept for this pair and each model run with its quality.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub model_candidates: Vec<crate::matcher::ModelCandidate>,
 }
 
 impl MatcherScores {
@@ -157,6 +162,10 @@ impl MatcherScores {
                 .iter()
                 .all(|v| v.is_finite())
             }),
+            model: (!result.model_candidates.is_empty())
+                .then(|| result.model.clone())
+                .flatten(),
+            model_candidates: result.model_candidates.clone(),
         }
     }
 }
@@ -396,7 +405,11 @@ pub fn run_pair_list(
             )));
         }
         method = result.method.clone();
-        model = result.model.clone();
+        model = match result.model_candidates.is_empty() {
+            true => result.model.clone(),
+            // `auto`: the model is chosen per pair (in each pair's report).
+            false => Some(crate::matcher::AUTO_MODEL.to_string()),
+        };
 
         let entry = set
             .shape(source)

@@ -34,6 +34,9 @@ pub struct AdaptParams {
     pub sample: usize,
     /// Seed of the vertex samples.
     pub seed: u64,
+    /// Weight of the Dirichlet term ([`crate::train::dirichlet`]; the reference's SMAL_r and
+    /// TOPKIDS protocol: 5). 0: off. On, the soft maps use every vertex (`sample` is ignored).
+    pub w_dirichlet: f64,
 }
 
 impl Default for AdaptParams {
@@ -43,6 +46,7 @@ impl Default for AdaptParams {
             lr: 1e-3,
             sample: 2000,
             seed: 1234,
+            w_dirichlet: 0.0,
         }
     }
 }
@@ -62,13 +66,14 @@ pub struct AdaptedMatcher {
     origin: String,
     model: String,
     in_channels: usize,
+    input: InputKind,
     pub params: LearnedParams,
     pub adapt: AdaptParams,
 }
 
 impl AdaptedMatcher {
-    /// From the bytes of a WKS-input safetensors model (`origin` labels errors; `model` is the
-    /// id of the unadapted weights, reported with `+adapt<steps>`).
+    /// From the bytes of a safetensors model, WKS or xyz input (`origin` labels errors; `model`
+    /// is the id of the unadapted weights, reported with `+adapt<steps>`).
     pub fn new(
         weights: Arc<[u8]>,
         origin: &str,
@@ -76,7 +81,7 @@ impl AdaptedMatcher {
         params: LearnedParams,
         adapt: AdaptParams,
     ) -> Result<Self, LearnedError> {
-        // Validate once: the weights load and take WKS input (the training shapes' input).
+        // Validate once: the weights load and fit the learned method's parameters.
         let net = crate::features::DiffusionNet::from_safetensors_bytes(
             &weights,
             origin,
@@ -84,18 +89,13 @@ impl AdaptedMatcher {
         )?;
         let in_channels = net.config().in_channels;
         let probe = LearnedMatcher::from_net(net, model.into(), Path::new(origin), params.clone())?;
-        if probe.input() != InputKind::Wks {
-            return Err(LearnedError::InputMismatch {
-                path: origin.into(),
-                in_channels,
-                input: InputKind::Wks,
-            });
-        }
+        let input = probe.input();
         Ok(Self {
             weights,
             origin: origin.into(),
             model: format!("{model}+adapt{}", adapt.steps),
             in_channels,
+            input,
             params,
             adapt,
         })
@@ -126,7 +126,12 @@ impl AdaptedMatcher {
         cfg.adam.lr = self.adapt.lr;
         cfg.eta_min = self.adapt.lr;
         cfg.loss.deform = DeformMode::Off;
-        cfg.loss.sample = self.adapt.sample;
+        cfg.loss.w_dirichlet = self.adapt.w_dirichlet;
+        // The Dirichlet term is an energy over the whole mesh: every vertex in the soft maps.
+        cfg.loss.sample = match self.adapt.w_dirichlet {
+            0.0 => self.adapt.sample,
+            _ => 0,
+        };
         cfg.loss.k = cfg.loss.k.min(source.basis.k()).min(target.basis.k());
         let k_eig = self
             .params
@@ -134,9 +139,15 @@ impl AdaptedMatcher {
             .min(source.basis.k())
             .min(target.basis.k());
         let shape = |name: &str, s: &PreparedShape| -> Result<LoadedShape, MatchError> {
-            let train =
-                TrainShape::from_prepared(name, s, cfg.loss.k, k_eig, candle_core::DType::F32)
-                    .map_err(|e| MatchError::InvalidInput(format!("adapt: {e}")))?;
+            let train = TrainShape::from_prepared_input(
+                name,
+                s,
+                cfg.loss.k,
+                k_eig,
+                self.input,
+                candle_core::DType::F32,
+            )
+            .map_err(|e| MatchError::InvalidInput(format!("adapt: {e}")))?;
             Ok(LoadedShape {
                 set: String::new(),
                 train,

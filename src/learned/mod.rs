@@ -13,8 +13,10 @@
 //! across calls in a bounded cache (`LearnedParams::feature_cache_bytes`, 0 = off).
 
 pub mod adapt;
-pub mod embedded;
+pub mod auto;
 mod feature_cache;
+pub mod orient;
+pub mod registry;
 
 use std::path::Path;
 use std::sync::Arc;
@@ -144,6 +146,8 @@ pub enum LearnedError {
     },
     #[error("an ensemble needs at least one network")]
     EmptyEnsemble,
+    #[error("unknown model {name:?}: the shipped models are {known} (`pdcmatch models` lists them)")]
+    UnknownModel { name: String, known: String },
     #[error("weights {path} take {in_channels} input channels, which does not fit {input:?} input")]
     InputMismatch {
         path: String,
@@ -163,7 +167,7 @@ pub fn read_weights(path: &Path) -> Result<(Vec<u8>, String), LearnedError> {
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| "weights".into());
-    let model = embedded::model_id(&stem, &bytes);
+    let model = registry::model_id(&stem, &bytes);
     Ok((bytes, model))
 }
 
@@ -408,6 +412,10 @@ impl LearnedMatcher {
 impl Matcher for LearnedMatcher {
     fn name(&self) -> &str {
         "learned"
+    }
+
+    fn model_id(&self) -> Option<String> {
+        Some(self.model.clone())
     }
 
     fn min_eigenpairs(&self) -> usize {

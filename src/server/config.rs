@@ -64,6 +64,10 @@ pub struct ServeArgs {
     /// method; several, comma-separated, form an ensemble (default: the embedded model).
     #[arg(long, env = "PDCMATCH_WEIGHTS", value_delimiter = ',')]
     pub weights: Vec<PathBuf>,
+    /// The shipped model a request without `"model"` runs (`learned` without `--weights`;
+    /// `pdcmatch models` lists them), or `auto`. Requests may name any shipped model or `auto`.
+    #[arg(long, env = "PDCMATCH_MODEL", value_name = "NAME")]
+    pub model: Option<String>,
     /// Redis (or Valkey) holding jobs, uploaded meshes and idempotency keys, shared by every
     /// replica (`redis://[user:password@]host:port[/db]`); without it, state is in memory.
     #[arg(long, env = "PDCMATCH_REDIS_URL", hide_env_values = true)]

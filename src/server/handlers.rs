@@ -26,6 +26,7 @@ async fn resolve(state: &AppState, req: MatchRequest) -> Result<MatchWork, AppEr
             state.matcher.name()
         )));
     }
+    let matcher = state.models.resolve(req.options.model.as_deref())?;
     let (source, target) = (
         side(state, req.source).await?,
         side(state, req.target).await?,
@@ -35,7 +36,7 @@ async fn resolve(state: &AppState, req: MatchRequest) -> Result<MatchWork, AppEr
         Side::Input(_) => None,
     });
     let k = req.options.k.or(stored_k).unwrap_or(state.config.k);
-    super::work::prepare_params(state, k)?;
+    super::work::prepare_params(state, matcher.as_ref(), k)?;
     Ok(MatchWork {
         source,
         target,

@@ -37,6 +37,11 @@ pub enum ReturnField {
 pub struct MatchOptions {
     /// Method name; must equal the server's method when given.
     pub method: Option<String>,
+    /// The model of the learned method: a shipped model's name (`GET /v1/models`), or `auto`
+    /// (run each model, keep the map with the higher pair quality). Default: the server's
+    /// `--model`.
+    #[schema(example = "pdcmatch_smal")]
+    pub model: Option<String>,
     /// Eigenpairs per shape (the functional map is `k x k`); default: the mesh id's `k`, else
     /// the server's `--k`; at most `--max-k`.
     #[schema(minimum = 2)]

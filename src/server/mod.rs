@@ -10,6 +10,7 @@ pub mod input;
 pub mod jobrun;
 pub mod jobs;
 pub mod meshes;
+pub mod models;
 pub mod openapi;
 pub mod pool;
 pub mod proto;
@@ -56,6 +57,7 @@ pub fn app(state: AppState) -> Router {
             get(uploads::get_mesh).delete(uploads::delete_mesh),
         )
         .route("/v1/meshes/{id}/geometry", get(uploads::get_geometry))
+        .route("/v1/models", get(models::list_models))
         .route("/v1/jobs", post(handlers::create_job))
         .route(
             "/v1/jobs/{id}",
@@ -131,6 +133,33 @@ pub fn matcher_by_name_with_weights(
     )?))
 }
 
+/// The matchers `serve` runs: with the learned method and no `--weights`, every shipped model
+/// and `auto` (default `--model`); otherwise the one matcher named on the command line.
+pub fn served_models(args: &ServeArgs) -> anyhow::Result<models::ServedModels> {
+    use clap::ValueEnum;
+    let method = crate::methods::Method::from_str(&args.method, true)
+        .map_err(|e| anyhow::anyhow!("unknown --method {:?}: {e}", args.method))?;
+    let choice = match &args.model {
+        Some(name) => name
+            .parse::<crate::learned::registry::ModelChoice>()
+            .map_err(|e| anyhow::anyhow!("--model / PDCMATCH_MODEL: {e}"))?,
+        None => Default::default(),
+    };
+    if method == crate::methods::Method::Learned && args.weights.is_empty() {
+        // threads 0: the kernels use the worker's own rayon pool.
+        return models::ServedModels::shipped(choice, &Default::default());
+    }
+    if args.model.is_some() {
+        anyhow::bail!(
+            "--model picks a shipped model of the learned method; with --weights or \
+             --method {} leave it out",
+            args.method
+        );
+    }
+    let matcher = matcher_by_name_with_weights(&args.method, &args.weights)?;
+    Ok(models::ServedModels::single(matcher))
+}
+
 /// Resolves on SIGTERM or Ctrl-C.
 async fn shutdown_signal() {
     let ctrl_c = async {
@@ -156,8 +185,7 @@ async fn shutdown_signal() {
 pub async fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     telemetry::init_logging(&args.log_format);
     let config = args.to_config();
-    let matcher = matcher_by_name_with_weights(&args.method, &args.weights)?;
-    let state = AppState::new(config.clone(), matcher)?;
+    let state = AppState::with_models(config.clone(), served_models(args)?)?;
     let listener = tokio::net::TcpListener::bind(args.bind).await?;
     let addr = listener.local_addr()?;
     // A parseable line for scripts and tests (logs go to stderr).

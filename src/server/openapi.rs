@@ -10,7 +10,7 @@ use axum::response::{IntoResponse, Response};
 use utoipa::OpenApi;
 
 use super::error::AppError;
-use super::{handlers, telemetry, uploads, viewer};
+use super::{handlers, models, telemetry, uploads, viewer};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -26,6 +26,7 @@ use super::{handlers, telemetry, uploads, viewer};
         uploads::get_mesh,
         uploads::delete_mesh,
         uploads::get_geometry,
+        models::list_models,
         handlers::create_job,
         handlers::get_job,
         handlers::cancel_job,
@@ -43,6 +44,7 @@ use super::{handlers, telemetry, uploads, viewer};
     tags(
         (name = "match", description = "Synchronous matching"),
         (name = "meshes", description = "Uploaded, content-addressed meshes prepared once"),
+        (name = "models", description = "The shipped models a request may name"),
         (name = "jobs", description = "Asynchronous matches: 202 + Location, poll, cancel"),
         (name = "health", description = "Liveness and readiness (also as OIP v2 aliases)"),
         (name = "meta", description = "Metrics and this document"),

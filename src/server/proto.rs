@@ -73,6 +73,14 @@ pub fn to_message(r: &MatchResponse) -> pb::MatchResponse {
             .as_ref()
             .and_then(|c| serde_json::to_string(c).ok())
             .unwrap_or_default(),
+        model_candidates: r
+            .model_candidates
+            .iter()
+            .map(|c| pb::ModelCandidate {
+                model: c.model.clone(),
+                quality: c.quality,
+            })
+            .collect(),
     }
 }
 

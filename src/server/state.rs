@@ -8,6 +8,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use super::backend::StateBackend;
 use super::config::ServerConfig;
 use super::error::AppError;
+use super::models::ServedModels;
 use super::pool::WorkerPool;
 use crate::cancel::CancelFlag;
 use crate::matcher::Matcher;
@@ -21,7 +22,10 @@ pub struct AppState(Arc<Inner>);
 /// The state behind [`AppState`].
 pub struct Inner {
     pub config: ServerConfig,
+    /// The matcher of requests that name no model (`models.default_matcher()`).
     pub matcher: Arc<dyn Matcher>,
+    /// What a request's `"model"` option may name.
+    pub models: ServedModels,
     pub pool: WorkerPool,
     pub cache: ShapeCache,
     /// Uploaded meshes, jobs and idempotency keys: in memory or shared (Redis).
@@ -43,6 +47,12 @@ impl AppState {
     /// Builds the state and starts the workers. Not ready until
     /// [`AppState::self_test`] (in [`super::work`]) passes.
     pub fn new(config: ServerConfig, matcher: Arc<dyn Matcher>) -> anyhow::Result<Self> {
+        Self::with_models(config, ServedModels::single(matcher))
+    }
+
+    /// [`AppState::new`] with a choice of models per request.
+    pub fn with_models(config: ServerConfig, models: ServedModels) -> anyhow::Result<Self> {
+        let matcher = models.default_matcher().clone();
         // A method that needs more eigenpairs than the server computes could match nothing.
         crate::prepare::PrepareParams::for_method(
             matcher.as_ref(),
@@ -72,6 +82,7 @@ impl AppState {
             running: RunningJobs::default(),
             pool,
             matcher,
+            models,
             config,
             ready: AtomicBool::new(false),
             draining: AtomicBool::new(false),

@@ -70,7 +70,7 @@ pub async fn upload_mesh(
 ) -> Result<Response, AppError> {
     state.admit()?;
     let k = q.k.unwrap_or(state.config.k);
-    let params = prepare_params(&state, k)?;
+    let params = prepare_params(&state, state.matcher.as_ref(), k)?;
     let input = input::upload_request(req).await?;
     let limits = read_limits(&state);
     let until = Instant::now() + state.config.deadline;

@@ -33,9 +33,13 @@ pub struct MatchWork {
 }
 
 /// The preparation parameters of a request with `k` eigenpairs: [`PrepareParams::for_method`]
-/// of the served method, this server's limits and options; a `k` outside `2..=max_k` or below
-/// the method's minimum is the caller's error (400).
-pub fn prepare_params(state: &AppState, k: usize) -> Result<PrepareParams, AppError> {
+/// of the request's `matcher`, this server's limits and options; a `k` outside `2..=max_k` or
+/// below the method's minimum is the caller's error (400).
+pub fn prepare_params(
+    state: &AppState,
+    matcher: &dyn crate::matcher::Matcher,
+    k: usize,
+) -> Result<PrepareParams, AppError> {
     if !(2..=state.config.max_k).contains(&k) {
         return Err(AppError::bad_request(format!(
             "k = {k} is outside 2..={} (the server's --max-k)",
@@ -43,7 +47,7 @@ pub fn prepare_params(state: &AppState, k: usize) -> Result<PrepareParams, AppEr
         )));
     }
     let mut p =
-        PrepareParams::for_method(state.matcher.as_ref(), k, state.config.threads_per_worker)
+        PrepareParams::for_method(matcher, k, state.config.threads_per_worker)
             .map_err(|e| AppError::bad_request(e.to_string()))?;
     p.gradients = state.config.gradients;
     p.limits = read_limits(state);
@@ -111,7 +115,8 @@ pub fn run_match(
     stage: &dyn Fn(&'static str, f64),
 ) -> Result<MatchResponse, AppError> {
     let started = Instant::now();
-    let params = prepare_params(state, work.k)?;
+    let matcher = state.models.resolve(work.options.model.as_deref())?;
+    let params = prepare_params(state, matcher.as_ref(), work.k)?;
     let mut timings = Timings::new();
     stage("prepare_source", 0.0);
     let t = Instant::now();
@@ -122,7 +127,7 @@ pub fn run_match(
     let (tgt, tgt_from) = shape_of(state, &work.target, &params, cancel)?;
     timings.add("prepare_target", t.elapsed().as_secs_f64() * 1e3);
     stage("match", 2.0 / 3.0);
-    let result = crate::assemble::match_inputs(state.matcher.as_ref(), &src, &tgt, cancel)?;
+    let result = crate::assemble::match_inputs(matcher.as_ref(), &src, &tgt, cancel)?;
     check_result(&result, src.n_input_vertices(), tgt.n_input_vertices())?;
     for (name, ms) in &result.timings.0 {
         metrics::histogram!("pdcmatch_stage_duration_seconds", "stage" => name.clone())

@@ -6,7 +6,8 @@
 //!   [`softmap_pair_op`]: both directions of a pair from one score matrix.
 //! - [`em_tensor`]: the PDC EM with every pass on the autograd tape; [`mstep_op`]: its M-step.
 //! - [`matmul_op`]: a matmul without cotangents for constant operands.
-//! - [`pair_loss`]: bijectivity, orthogonality, coupling and deformation losses of a pair.
+//! - [`pair_loss`]: bijectivity, orthogonality, coupling and deformation losses of a pair;
+//!   [`dirichlet`]: the Dirichlet energy of a soft map (test-time refinement, non-isometric sets).
 //! - [`adam`]: Adam, clipping and the cosine schedule, with savable state.
 //! - [`augment`]: the reference's train-time augmentation of xyz inputs.
 //! - [`data`], [`validate`]: training shapes and pairs; held-out validation.
@@ -16,6 +17,7 @@ pub mod adam;
 pub mod augment;
 pub mod checkpoint;
 pub mod data;
+pub mod dirichlet;
 pub mod em_tensor;
 pub mod matmul_op;
 pub mod mstep_op;

@@ -22,8 +22,9 @@ use faer::Mat;
 use super::em_tensor::{normalize_points_tensor, pdc_em_tensor};
 use super::matmul_op::matmul;
 use super::softmap_pair_op::soft_maps_of_pair;
+use super::dirichlet::dirichlet_energy;
 use super::solve_op::row_regularized_solve;
-use crate::features::{FeatureError, InputKind, ShapeInputs};
+use crate::features::{FeatureError, InputKind, ShapeInputs, SparseCsr};
 use crate::fmap::resolvent_mask;
 use crate::pdc::{DeformLossKind, EmParams};
 use crate::prepare::PreparedShape;
@@ -44,6 +45,9 @@ pub struct TrainShape {
     pub mass: Vec<f64>,
     /// `[n, 3]` normalized positions.
     pub verts: Tensor,
+    /// `[n, n]` cotangent stiffness matrix, for the Dirichlet term
+    /// ([`PairLossConfig::w_dirichlet`]); `None` when built from parts.
+    pub stiffness: Option<SparseCsr>,
 }
 
 impl TrainShape {
@@ -79,6 +83,7 @@ impl TrainShape {
             evals: evals.to_vec(),
             mass: mass.to_vec(),
             verts: Tensor::from_slice(verts, (n, 3), &dev)?.to_dtype(dtype)?,
+            stiffness: None,
         })
     }
 
@@ -124,7 +129,7 @@ impl TrainShape {
             .flat_map(|i| (0..k).map(move |j| b.evecs[(i, j)]))
             .collect();
         let verts: Vec<f64> = shape.mesh.positions.iter().flatten().copied().collect();
-        Ok(Self::from_parts(
+        let mut train = Self::from_parts(
             name,
             inputs,
             &evecs,
@@ -132,7 +137,9 @@ impl TrainShape {
             &shape.mass,
             &verts,
             dtype,
-        )?)
+        )?;
+        train.stiffness = Some(super::dirichlet::stiffness_of(shape)?);
+        Ok(train)
     }
 
     pub fn n_vertices(&self) -> usize {
@@ -210,6 +217,15 @@ pub struct PairLossConfig {
     /// configs (and checkpoints) of runs from before the option still resume.
     #[serde(default, skip_serializing_if = "SampleBy::is_uniform")]
     pub sample_by: SampleBy,
+    /// Weight of the Dirichlet energy of both soft maps ([`super::dirichlet`]; the reference's
+    /// non-isometric test-time refinement: 5). 0: off, and left out of the serialized config.
+    /// Needs every vertex in the soft maps (`sample` 0 or at least the vertex count).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub w_dirichlet: f64,
+}
+
+fn is_zero(w: &f64) -> bool {
+    *w == 0.0
 }
 
 impl Default for PairLossConfig {
@@ -227,6 +243,7 @@ impl Default for PairLossConfig {
             em_max_iter: 20,
             sample: 0,
             sample_by: SampleBy::Uniform,
+            w_dirichlet: 0.0,
         }
     }
 }
@@ -247,6 +264,9 @@ pub struct LossValues {
     pub align: f64,
     /// 0 while the deformation loss is off (warm-up or [`DeformMode::Off`]).
     pub deform: f64,
+    /// The weighted Dirichlet term (0 when off).
+    #[serde(default)]
+    pub dirichlet: f64,
     /// EM passes run (0 when the EM did not run).
     pub em_passes: usize,
     /// Sum of posteriors / number of points of the EM (fraction of inliers).
@@ -403,13 +423,33 @@ pub fn pair_loss(
     let phi_y_s = phi_y.index_select(&iy, 0)?; // [m_y, k]
     // Pxy acts on Phi_y and, for the EM, on verts_y: one pass over the soft map for both.
     let deform_kind = cfg.deform.kind().filter(|_| deform_active);
-    let v_y = if deform_kind.is_some() {
+    let dirichlet = cfg.w_dirichlet != 0.0;
+    let every = |idx: &[u32], n: usize| {
+        idx.len() == n && idx.iter().enumerate().all(|(i, &v)| v as usize == i)
+    };
+    if dirichlet && !(every(sample_x, x.n_vertices()) && every(sample_y, y.n_vertices())) {
+        candle_core::bail!(
+            "the Dirichlet term needs every vertex in the soft maps ({} of {} and {} of {} \
+             sampled): set sample to 0",
+            sample_x.len(),
+            x.n_vertices(),
+            sample_y.len(),
+            y.n_vertices()
+        );
+    }
+    let v_y = if deform_kind.is_some() || dirichlet {
         Tensor::cat(&[&phi_y_s, &y.verts.index_select(&iy, 0)?], 1)? // [m_y, k + 3]
     } else {
         phi_y_s
     };
-    // Pxy v_y: [m_x, k (+ 3)] and Pyx Phi_x: [m_y, k].
-    let (pxy_v, pyx_phi_x) = soft_maps_of_pair(&fx, &fy, &v_y, &phi_x_s, inv_tau)?;
+    let v_x = if dirichlet {
+        Tensor::cat(&[&phi_x_s, &x.verts.index_select(&ix, 0)?], 1)? // [m_x, k + 3]
+    } else {
+        phi_x_s.clone()
+    };
+    // Pxy v_y: [m_x, k (+ 3)] and Pyx v_x: [m_y, k (+ 3)].
+    let (pxy_v, pyx_v) = soft_maps_of_pair(&fx, &fy, &v_y, &v_x, inv_tau)?;
+    let pyx_phi_x = pyx_v.narrow(1, 0, k)?;
     let c_xy_est = matmul(
         &projector_on(y, k, sample_y, cfg.sample_by, cfg.sample)?,
         &pyx_phi_x,
@@ -430,6 +470,23 @@ pub fn pair_loss(
         align: value(&l_align)?,
         ..Default::default()
     };
+
+    if dirichlet {
+        fn stiffness(s: &TrainShape) -> candle_core::Result<&SparseCsr> {
+            s.stiffness.as_ref().ok_or_else(|| {
+                candle_core::Error::Msg(format!(
+                    "{}: no stiffness matrix for the Dirichlet term (built from parts)",
+                    s.name
+                ))
+            })
+        }
+        // Every vertex in index order (checked above): the soft maps' rows are L's.
+        let e_x = dirichlet_energy(&pxy_v.narrow(1, k, 3)?, stiffness(x)?)?;
+        let e_y = dirichlet_energy(&pyx_v.narrow(1, k, 3)?, stiffness(y)?)?;
+        let l_d = ((e_x + e_y)? * cfg.w_dirichlet)?;
+        values.dirichlet = value(&l_d)?;
+        total = (total + l_d)?;
+    }
 
     if let Some(kind) = deform_kind {
         let (n_x, m_x) = (x.n_vertices() as f64, sample_x.len() as f64);
