@@ -19,6 +19,8 @@ const ONE_THREAD: MatcherOptions = MatcherOptions {
     zoomout_from: None,
     threads: 1,
     feature_cache_bytes: None,
+    model: pdcmatch::learned::registry::ModelChoice::Default,
+    orientation: None,
 };
 use pdcmatch::prepare::{PrepareParams, PreparedShape, prepare_mesh};
 use pdcmatch::shapes;

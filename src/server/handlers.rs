@@ -37,6 +37,7 @@ async fn resolve(
             state.matcher.name()
         )));
     }
+    let matcher = state.models.resolve(req.options.model.as_deref())?;
     let (source, target) = (
         side(state, tenant, req.source).await?,
         side(state, tenant, req.target).await?,
@@ -46,7 +47,7 @@ async fn resolve(
         Side::Input(_) => None,
     });
     let k = req.options.k.or(stored_k).unwrap_or(state.config.k);
-    super::work::prepare_params(state, k)?;
+    super::work::prepare_params(state, matcher.as_ref(), k)?;
     Ok(MatchWork {
         source,
         target,

@@ -12,6 +12,7 @@ pub mod jobrun;
 pub mod jobs;
 pub mod listen;
 pub mod meshes;
+pub mod models;
 pub mod openapi;
 pub mod pool;
 pub mod proto;
@@ -60,6 +61,7 @@ pub fn app(state: AppState) -> Router {
             get(uploads::get_mesh).delete(uploads::delete_mesh),
         )
         .route("/v1/meshes/{id}/geometry", get(uploads::get_geometry))
+        .route("/v1/models", get(models::list_models))
         .route("/v1/jobs", post(handlers::create_job))
         .route(
             "/v1/jobs/{id}",
@@ -147,6 +149,41 @@ pub fn matcher_by_name_with_weights(
     )?))
 }
 
+/// The matchers `serve` runs: with the learned method and no `--weights`, every shipped model
+/// and `auto` (default `--model`); otherwise the one matcher named on the command line.
+/// `feature_cache_bytes` bounds the network features kept across pairs, shared out evenly
+/// between the shipped models.
+pub fn served_models(
+    args: &ServeArgs,
+    feature_cache_bytes: Option<u64>,
+) -> anyhow::Result<models::ServedModels> {
+    let method = config::parse_method(&args.method)?;
+    let choice = match &args.model {
+        Some(name) => name
+            .parse::<crate::learned::registry::ModelChoice>()
+            .map_err(|e| anyhow::anyhow!("--model / PDCMATCH_MODEL: {e}"))?,
+        None => Default::default(),
+    };
+    if method == crate::methods::Method::Learned && args.weights.is_empty() {
+        let n_models = crate::learned::registry::MODELS.len() as u64;
+        // threads 0: the kernels use the worker's own rayon pool.
+        let options = crate::methods::MatcherOptions {
+            feature_cache_bytes: feature_cache_bytes.map(|b| b / n_models.max(1)),
+            ..Default::default()
+        };
+        return models::ServedModels::shipped(choice, &options);
+    }
+    if args.model.is_some() {
+        anyhow::bail!(
+            "--model picks a shipped model of the learned method; with --weights or \
+             --method {} leave it out",
+            args.method
+        );
+    }
+    let matcher = matcher_by_name_with_weights(&args.method, &args.weights, feature_cache_bytes)?;
+    Ok(models::ServedModels::single(matcher))
+}
+
 /// Resolves on SIGTERM or Ctrl-C.
 async fn shutdown_signal() {
     let ctrl_c = async {
@@ -181,12 +218,10 @@ const CLOSE_GRACE: Duration = Duration::from_secs(5);
 pub async fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     telemetry::init_logging(&args.log_format);
     let config = args.to_config();
-    let matcher = matcher_by_name_with_weights(
-        &args.method,
-        &args.weights,
-        Some(config.feature_cache_bytes),
+    let state = AppState::with_models(
+        config.clone(),
+        served_models(args, Some(config.feature_cache_bytes))?,
     )?;
-    let state = AppState::new(config.clone(), matcher)?;
     let listener = tokio::net::TcpListener::bind(args.bind).await?;
     let addr = listener.local_addr()?;
     // A parseable line for scripts and tests (logs go to stderr).
