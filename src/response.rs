@@ -135,7 +135,7 @@ pub struct CacheReport {
 fn cache_outcome_schema() -> utoipa::openapi::Object {
     ObjectBuilder::new()
         .schema_type(utoipa::openapi::schema::Type::String)
-        .enum_values(Some(["memory", "disk", "computed"]))
+        .enum_values(Some(["memory", "disk", "shared", "computed"]))
         .build()
 }
 

@@ -3,151 +3,32 @@
 //! `Idempotency-Key` through both makes one job, and a Redis outage turns readiness false and
 //! requests into `503 backend_unavailable` (not a hang) until Redis is back.
 //!
-//! Each test starts its own `redis-server` on a free port in a temporary directory. Without
-//! `redis-server` on the PATH the tests print a `SKIP` line and return, unless
-//! `PDCMATCH_REQUIRE_REDIS=1` (set by `.ci/run`).
+//! Jobs go through the shared queue, so either replica may run one: counts are summed over
+//! both. Each test starts its own `redis-server` (see `redis_support`).
 
 mod common;
+mod redis_support;
 mod support;
 
-use std::process::{Child, Command, Stdio};
-use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-use pdcmatch::matcher::Matcher;
-use pdcmatch::server::ServerConfig;
-use pdcmatch::server::backend::RedisSettings;
+use redis_support::*;
 use serde_json::{Value, json};
 use support::*;
-
-/// A `redis-server` of this test, killed on drop.
-struct Redis {
-    child: Option<Child>,
-    port: u16,
-    dir: std::path::PathBuf,
-}
-
-impl Redis {
-    /// Starts one on a free port, or `None` (after a `SKIP` line) when there is no
-    /// `redis-server` and `PDCMATCH_REQUIRE_REDIS` is not 1.
-    fn start(test: &str) -> Option<Self> {
-        let found = Command::new("redis-server")
-            .arg("--version")
-            .stdout(Stdio::null())
-            .status()
-            .is_ok_and(|s| s.success());
-        if !found {
-            if std::env::var("PDCMATCH_REQUIRE_REDIS").as_deref() == Ok("1") {
-                panic!("{test}: PDCMATCH_REQUIRE_REDIS=1 but redis-server is not on the PATH");
-            }
-            common::skip(
-                test,
-                "redis-server not found (apt-get install -y redis-server)",
-            );
-            return None;
-        }
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .and_then(|l| l.local_addr())
-            .map(|a| a.port())
-            .expect("free port");
-        let dir = std::env::temp_dir().join(format!("pdcm-redis-{}", uuid::Uuid::new_v4()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let mut r = Self {
-            child: None,
-            port,
-            dir,
-        };
-        r.restart();
-        Some(r)
-    }
-
-    fn url(&self) -> String {
-        format!("redis://127.0.0.1:{}/0", self.port)
-    }
-
-    fn restart(&mut self) {
-        let child = Command::new("redis-server")
-            .args(["--port", &self.port.to_string(), "--bind", "127.0.0.1"])
-            .args(["--save", "", "--appendonly", "no"])
-            .arg("--dir")
-            .arg(&self.dir)
-            .stdout(Stdio::null())
-            .spawn()
-            .expect("spawn redis-server");
-        self.child = Some(child);
-        let t = Instant::now();
-        while std::net::TcpStream::connect(("127.0.0.1", self.port)).is_err() {
-            assert!(
-                t.elapsed() < Duration::from_secs(10),
-                "redis-server did not start"
-            );
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-
-    fn kill(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-impl Drop for Redis {
-    fn drop(&mut self) {
-        self.kill();
-        let _ = std::fs::remove_dir_all(&self.dir);
-    }
-}
-
-fn shared_config(redis: &Redis) -> ServerConfig {
-    ServerConfig {
-        redis: Some(RedisSettings {
-            url: redis.url(),
-            prefix: "pdcmatch-test:".into(),
-            timeout: Duration::from_millis(500),
-            job_ttl: Duration::from_secs(600),
-        }),
-        ..config()
-    }
-}
-
-async fn replica(redis: &Redis, matcher: Arc<dyn Matcher>) -> String {
-    serve(ready_state(shared_config(redis), matcher).await).await
-}
-
-async fn get(client: &reqwest::Client, url: String) -> (u16, Value) {
-    let r = client.get(url).send().await.unwrap();
-    let status = r.status().as_u16();
-    (status, r.json().await.unwrap_or(Value::Null))
-}
-
-/// Polls `GET url` until `field` is not one of `pending`.
-async fn poll(client: &reqwest::Client, url: String, field: &str, pending: &[&str]) -> Value {
-    let t = Instant::now();
-    loop {
-        let (status, v) = get(client, url.clone()).await;
-        assert_eq!(status, 200, "{url}: {v}");
-        if !pending.contains(&v[field].as_str().unwrap_or("")) {
-            return v;
-        }
-        assert!(t.elapsed() < Duration::from_secs(120), "{url} stuck at {v}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn two_replicas_share_meshes_jobs_and_idempotency_keys() {
     let Some(redis) = Redis::start("two_replicas_share_meshes_jobs_and_idempotency_keys") else {
         return;
     };
-    let slow_a = SlowMatcher::new(Duration::from_secs(60));
-    let slow_b = SlowMatcher::new(Duration::from_millis(10));
-    let a = replica(&redis, slow_a.clone()).await;
-    let b = replica(&redis, slow_b.clone()).await;
-    slow_a.arm();
-    slow_b.arm();
+    let (ma, mb) = (HoldMatcher::new(), HoldMatcher::new());
+    let a = replica(&redis, ma.clone()).await;
+    let b = replica(&redis, mb.clone()).await;
+    for m in [&ma, &mb] {
+        m.armed.store(true, Ordering::SeqCst);
+    }
+    let runs = || ma.started.load(Ordering::SeqCst) + mb.started.load(Ordering::SeqCst);
     let client = reqwest::Client::new();
 
     // Upload through A; B sees it, its preparation status, and matches it by id.
@@ -189,9 +70,9 @@ async fn two_replicas_share_meshes_jobs_and_idempotency_keys() {
     assert_eq!(r.status(), 200);
     let m: Value = r.json().await.unwrap();
     assert_eq!(m["target_from_source"].as_array().map(Vec::len), Some(128));
-    assert_eq!(slow_b.started.load(Ordering::SeqCst), 1);
+    assert_eq!(mb.started.load(Ordering::SeqCst), 1);
 
-    // One Idempotency-Key through B then A: one job (run on B), polled through A.
+    // One Idempotency-Key through B then A: one job (run by either), polled through A.
     let send = |base: &str, body: &Value| {
         client
             .post(format!("{base}/v1/jobs"))
@@ -228,14 +109,12 @@ async fn two_replicas_share_meshes_jobs_and_idempotency_keys() {
         done["result"]["target_from_source"],
         m["target_from_source"]
     );
-    assert_eq!(
-        slow_b.started.load(Ordering::SeqCst),
-        2,
-        "B ran the job once"
-    );
-    assert_eq!(slow_a.started.load(Ordering::SeqCst), 0, "A ran nothing");
+    assert_eq!(runs(), 2, "the job ran once");
 
-    // A job created on A (60 s of work) is seen running and cancelled through B.
+    // A job created on A (held until cancelled) is seen running and cancelled through B.
+    for m in [&ma, &mb] {
+        m.hold.store(true, Ordering::SeqCst);
+    }
     let r = client
         .post(format!("{a}/v1/jobs"))
         .json(&body)
@@ -262,12 +141,14 @@ async fn two_replicas_share_meshes_jobs_and_idempotency_keys() {
         t.elapsed()
     );
     assert!(
-        eventually(Duration::from_secs(5), || slow_a
+        eventually(Duration::from_secs(5), || ma
             .cancelled
             .load(Ordering::SeqCst)
+            + mb.cancelled.load(Ordering::SeqCst)
             == 1)
         .await
     );
+    assert_eq!(runs(), 3, "the cancelled job ran once");
 
     // Deleting through B forgets the mesh for A too.
     let r = client

@@ -77,6 +77,17 @@ pub struct ServeArgs {
     /// Seconds a job record and its Idempotency-Key are kept in Redis after their last change.
     #[arg(long, default_value_t = 86_400, env = "PDCMATCH_JOB_TTL_S")]
     pub job_ttl_s: u64,
+    /// Bytes of prepared shapes kept in Redis for all replicas (least recently used evicted
+    /// first; 0: no shared cache). Only with `--redis-url`.
+    #[arg(long, default_value_t = 512 << 20, env = "PDCMATCH_SHARED_CACHE_BYTES")]
+    pub shared_cache_bytes: u64,
+    /// Seconds after which a queued job whose replica stopped renewing its claim (it died) is
+    /// taken by another replica. Only with `--redis-url`.
+    #[arg(long, default_value_t = 30, env = "PDCMATCH_JOB_VISIBILITY_TIMEOUT_S")]
+    pub job_visibility_timeout_s: u64,
+    /// Starts of one job before it is failed as a poison pill (`job_retries_exhausted`).
+    #[arg(long, default_value_t = 3, env = "PDCMATCH_JOB_MAX_ATTEMPTS")]
+    pub job_max_attempts: u32,
     /// Log format: `json` (one object a line) or `text`.
     #[arg(long, default_value = "json", env = "PDCMATCH_LOG_FORMAT")]
     pub log_format: String,
@@ -165,6 +176,9 @@ impl ServeArgs {
                     prefix: self.redis_prefix.clone(),
                     timeout: Duration::from_millis(self.redis_timeout_ms.max(1)),
                     job_ttl: Duration::from_secs(self.job_ttl_s.max(1)),
+                    shape_cache_bytes: self.shared_cache_bytes,
+                    visibility_timeout: Duration::from_secs(self.job_visibility_timeout_s.max(1)),
+                    max_attempts: self.job_max_attempts.max(1),
                 }),
         }
     }

@@ -6,7 +6,6 @@ use axum::Json;
 use axum::extract::{Path, Request, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use tokio::time::Instant;
 
 use super::error::{AppError, Problem, RETRY_AFTER_S};
 use super::input::{self, JsonMatch, MatchMultipart, MatchRequest, MeshInput};
@@ -55,15 +54,6 @@ async fn side(state: &AppState, input: MeshInput) -> Result<Side, AppError> {
             .ok_or_else(|| AppError::not_found(format!("no mesh with id {id}"))),
         other => Ok(Side::Input(other)),
     }
-}
-
-fn deadline(state: &AppState, work: &MatchWork) -> Instant {
-    let max = state.config.deadline;
-    let d = work
-        .options
-        .deadline_ms
-        .map_or(max, |ms| std::time::Duration::from_millis(ms).min(max));
-    Instant::now() + d
 }
 
 /// `POST /v1/match`: a synchronous match (multipart files or JSON).
@@ -117,7 +107,7 @@ pub async fn match_sync(State(state): State<AppState>, req: Request) -> Response
     let result = async {
         state.admit()?;
         let work = resolve(&state, input::match_request(req).await?).await?;
-        let until = deadline(&state, &work);
+        let until = super::jobrun::deadline(&state, &work);
         let st = state.clone();
         state
             .pool
@@ -207,25 +197,17 @@ pub async fn create_job(
     };
     let fp = input::cpu_inline(size, || input::fingerprint(&req, &options_debug));
     let work = resolve(&state, req).await?;
+    // With the shared queue, any replica's workers run it; else this replica's pool.
+    if let Some(queue) = &state.queue {
+        let (job, new) = queue
+            .submit(fp, idem.as_deref(), super::jobspec::encode(&work)?)
+            .await?;
+        return Ok(job_accepted(&job, new));
+    }
     let (job, new) = state.backend.create_job(fp, idem.as_deref()).await?;
     if new {
-        let until = deadline(&state, &work);
         let cancel = CancelFlag::new();
-        let (st, id) = (state.clone(), job.id.clone());
-        let rt = tokio::runtime::Handle::current();
-        let handle = state.pool.start(cancel.clone(), until, move |c| {
-            let report = |stage: &'static str, p: f64| {
-                let (st, id) = (st.clone(), id.clone());
-                // Fire and forget: the backend ignores a stage that arrives after the end.
-                rt.spawn(async move {
-                    if let Err(e) = st.backend.set_job_stage(&id, stage, p).await {
-                        tracing::debug!(job = %id, detail = %e.detail, "progress not recorded");
-                    }
-                });
-            };
-            run_match(&st, &work, c, &report)
-        });
-        let handle = match handle {
+        let handle = match super::jobrun::start(&state, &job.id, work, cancel.clone()) {
             Ok(h) => h,
             Err(e) => {
                 // Best effort: a record left behind is a queued job that never runs, until
@@ -242,6 +224,12 @@ pub async fn create_job(
             handle,
         ));
     }
+    Ok(job_accepted(&job, new))
+}
+
+/// 202 with the new job (200: the existing job of an Idempotency-Key), its `Location` and a
+/// `Retry-After` for polling.
+fn job_accepted(job: &super::jobs::JobRecord, new: bool) -> Response {
     let status = if new {
         StatusCode::ACCEPTED
     } else {
@@ -253,7 +241,7 @@ pub async fn create_job(
         res.headers_mut().insert(header::LOCATION, v);
     }
     retry_after(&mut res);
-    Ok(res)
+    res
 }
 
 /// `GET /v1/jobs/{id}`.

@@ -21,7 +21,7 @@ pub enum MeshInput {
 }
 
 /// What a match response carries.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, utoipa::ToSchema)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, serde::Serialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ReturnField {
     Map,
@@ -30,8 +30,9 @@ pub enum ReturnField {
     DeformedSource,
 }
 
-/// Per-request options (all optional; unknown fields are a 400).
-#[derive(Clone, Debug, Default, Deserialize, utoipa::ToSchema)]
+/// Per-request options (all optional; unknown fields are a 400). Serialized into a queued
+/// job's request (shared backend), read back by the replica that runs it.
+#[derive(Clone, Debug, Default, Deserialize, serde::Serialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 #[schema(example = json!({"return": ["map", "confidence", "fmap"], "deadline_ms": 30000}))]
 pub struct MatchOptions {

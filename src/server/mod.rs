@@ -4,11 +4,13 @@
 
 pub mod backend;
 pub mod config;
+pub mod consumer;
 pub mod error;
 pub mod handlers;
 pub mod input;
 pub mod jobrun;
 pub mod jobs;
+pub mod jobspec;
 pub mod meshes;
 pub mod openapi;
 pub mod pool;

@@ -6,7 +6,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use super::backend::StateBackend;
+use super::backend::redis_queue::RedisQueue;
 use super::config::ServerConfig;
+use super::consumer::StopSignal;
 use super::error::AppError;
 use super::pool::WorkerPool;
 use crate::cancel::CancelFlag;
@@ -26,6 +28,12 @@ pub struct Inner {
     pub cache: ShapeCache,
     /// Uploaded meshes, jobs and idempotency keys: in memory or shared (Redis).
     pub backend: Arc<dyn StateBackend>,
+    /// The shared work queue (Redis only): accepted jobs go there, and this replica's
+    /// consumer takes jobs from it once ready.
+    pub queue: Option<Arc<RedisQueue>>,
+    /// Stops the consumer (shutdown).
+    pub stop: StopSignal,
+    consuming: AtomicBool,
     /// The cancel flags of the jobs this replica accepted and has not finished.
     pub running: RunningJobs,
     ready: AtomicBool,
@@ -58,17 +66,25 @@ impl AppState {
             None => None,
         };
         let pool = WorkerPool::new(config.workers, config.threads_per_worker, config.queue_size);
+        let backends = super::backend::open(
+            config.redis.as_ref(),
+            config.max_meshes,
+            config.max_finished_jobs,
+        )?;
+        let mut cache = ShapeCache::new(
+            config.cache_bytes,
+            disk,
+            crate::methods::shape_bytes_with_memos,
+        );
+        if let Some(tier) = backends.shapes {
+            cache = cache.with_shared(tier);
+        }
         Ok(Self(Arc::new(Inner {
-            cache: ShapeCache::new(
-                config.cache_bytes,
-                disk,
-                crate::methods::shape_bytes_with_memos,
-            ),
-            backend: super::backend::open(
-                config.redis.as_ref(),
-                config.max_meshes,
-                config.max_finished_jobs,
-            )?,
+            cache,
+            backend: backends.state,
+            queue: backends.queue,
+            stop: StopSignal::default(),
+            consuming: AtomicBool::new(false),
             running: RunningJobs::default(),
             pool,
             matcher,
@@ -78,10 +94,22 @@ impl AppState {
         })))
     }
 
-    /// Ready: the self-test passed and the server is not draining.
-    /// Marks the server ready (after its self-test passed).
+    /// Marks the server ready (after its self-test passed) and, with the shared queue, starts
+    /// taking jobs from it (once; a replica that never passed its self-test takes none).
     pub(crate) fn mark_ready(&self) {
         self.ready.store(true, Ordering::Relaxed);
+        if let Some(queue) = &self.queue
+            && !self.stop.is_stopped()
+            && !self.consuming.swap(true, Ordering::SeqCst)
+        {
+            tokio::spawn(super::consumer::run(self.clone(), queue.clone()));
+        }
+    }
+
+    /// Stops taking jobs from the shared queue (what is queued stays for the other replicas;
+    /// jobs already taken run on). Part of [`Self::begin_drain`].
+    pub fn stop_consuming(&self) {
+        self.stop.stop();
     }
 
     pub fn is_ready(&self) -> bool {
@@ -92,9 +120,11 @@ impl AppState {
         self.draining.load(Ordering::Relaxed)
     }
 
-    /// Marks the server as shutting down: readiness goes false, new work gets 503.
+    /// Marks the server as shutting down: readiness goes false, new work gets 503, and no
+    /// more jobs are taken from the shared queue.
     pub fn begin_drain(&self) {
         self.draining.store(true, Ordering::Relaxed);
+        self.stop_consuming();
     }
 
     /// Ready and the state backend answers (`/health/ready`).

@@ -5,6 +5,9 @@
 //! entry under a real name; a blake3 checksum over the tensor bytes (in the metadata) catches
 //! corruption and truncation, and a bad entry is deleted and recomputed. Runs on worker
 //! threads only (blocking file IO is fine there).
+//!
+//! [`encode_entry`] and [`decode_entry`] are the one byte form of a prepared shape's entry:
+//! the service's shared (Redis) tier stores the same bytes.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -18,7 +21,9 @@ use super::key::{ShapeKey, key_hex};
 use crate::prepare::{PrepareParams, PreparedShape};
 use crate::spectral::eigen::{EigenStats, Eigenbasis};
 
-const FORMAT: &str = "pdcmatch-basis-v1";
+/// The format tag in every entry's metadata; bump it whenever the stored basis changes
+/// meaning (an entry of another format is rejected, never used).
+pub const FORMAT: &str = "pdcmatch-basis-v1";
 
 /// A directory of cache entries.
 #[derive(Clone, Debug)]
@@ -50,7 +55,7 @@ impl DiskCache {
     ) -> Option<PreparedShape> {
         let path = self.path(key);
         let bytes = std::fs::read(&path).ok()?;
-        match decode(&bytes, key, mesh, params) {
+        match decode_entry(&bytes, key, mesh, params) {
             Ok(shape) => Some(shape),
             Err(why) => {
                 tracing::warn!(path = %path.display(), why, "corrupt disk cache entry; recomputing");
@@ -69,29 +74,7 @@ impl DiskCache {
     }
 
     fn try_store(&self, key: &ShapeKey, shape: &PreparedShape) -> anyhow::Result<()> {
-        let b = &shape.basis;
-        let (n, k) = (b.evecs.nrows(), b.evecs.ncols());
-        let evals = le_bytes(b.evals.iter().copied());
-        let evecs = le_bytes((0..n).flat_map(|r| (0..k).map(move |c| b.evecs[(r, c)])));
-        let residuals = le_bytes(b.residuals.iter().copied());
-        let mut h = blake3::Hasher::new();
-        for part in [&evals, &evecs, &residuals] {
-            h.update(part);
-        }
-        let meta = HashMap::from([
-            ("format".to_string(), FORMAT.to_string()),
-            ("key".to_string(), key_hex(key)),
-            ("checksum".to_string(), h.finalize().to_hex().to_string()),
-        ]);
-        let tensors = [
-            ("evals", TensorView::new(Dtype::F64, vec![k], &evals)?),
-            ("evecs", TensorView::new(Dtype::F64, vec![n, k], &evecs)?),
-            (
-                "residuals",
-                TensorView::new(Dtype::F64, vec![k], &residuals)?,
-            ),
-        ];
-        let data = safetensors::serialize(tensors, Some(meta))?;
+        let data = encode_entry(key, shape)?;
         let tmp = self.dir.join(format!(
             ".{}.{}.tmp",
             key_hex(key),
@@ -105,6 +88,35 @@ impl DiskCache {
     }
 }
 
+/// The entry of `key`: a safetensors file holding `evals [k]`, `evecs [n, k]` and
+/// `residuals [k]` (f64 LE), with the format tag, the key and a blake3 checksum over the three
+/// tensors' bytes in its metadata.
+pub fn encode_entry(key: &ShapeKey, shape: &PreparedShape) -> anyhow::Result<Vec<u8>> {
+    let b = &shape.basis;
+    let (n, k) = (b.evecs.nrows(), b.evecs.ncols());
+    let evals = le_bytes(b.evals.iter().copied());
+    let evecs = le_bytes((0..n).flat_map(|r| (0..k).map(move |c| b.evecs[(r, c)])));
+    let residuals = le_bytes(b.residuals.iter().copied());
+    let mut h = blake3::Hasher::new();
+    for part in [&evals, &evecs, &residuals] {
+        h.update(part);
+    }
+    let meta = HashMap::from([
+        ("format".to_string(), FORMAT.to_string()),
+        ("key".to_string(), key_hex(key)),
+        ("checksum".to_string(), h.finalize().to_hex().to_string()),
+    ]);
+    let tensors = [
+        ("evals", TensorView::new(Dtype::F64, vec![k], &evals)?),
+        ("evecs", TensorView::new(Dtype::F64, vec![n, k], &evecs)?),
+        (
+            "residuals",
+            TensorView::new(Dtype::F64, vec![k], &residuals)?,
+        ),
+    ];
+    Ok(safetensors::serialize(tensors, Some(meta))?)
+}
+
 fn le_bytes(values: impl Iterator<Item = f64>) -> Vec<u8> {
     values.flat_map(f64::to_le_bytes).collect()
 }
@@ -116,7 +128,10 @@ fn f64s(t: &TensorView<'_>) -> Vec<f64> {
         .collect()
 }
 
-fn decode(
+/// Rebuilds the shape of `key` from [`encode_entry`]'s bytes and `mesh`; an error (another
+/// format or key, a checksum mismatch, truncation, a basis that does not fit the mesh) says
+/// why the entry must not be used.
+pub fn decode_entry(
     bytes: &[u8],
     key: &ShapeKey,
     mesh: &CanonicalMesh,

@@ -1,7 +1,8 @@
 //! Prepared shapes keyed by content ([`super::key::shape_key`]): an in-memory LRU bounded by
 //! bytes, optionally backed by the on-disk cache ([`super::disk`]). The same mesh sent as OFF,
 //! PLY or inline JSON is prepared once, and concurrent requests for one key compute it once
-//! (moka's `try_get_with`).
+//! (moka's `try_get_with`). A [`SharedTier`] (the service's Redis) may sit between memory and
+//! computing, so several processes prepare a shape once between them.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -9,7 +10,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use moka::sync::Cache;
 
 use super::canonical::CanonicalMesh;
-use super::disk::DiskCache;
+use super::disk::{DiskCache, decode_entry, encode_entry};
 use super::key::ShapeKey;
 use crate::cancel::CancelFlag;
 use crate::prepare::{PrepareError, PrepareParams, PreparedShape, prepare_mesh};
@@ -38,6 +39,7 @@ pub fn shape_bytes(s: &PreparedShape) -> u64 {
 pub enum CacheOutcome {
     Memory,
     Disk,
+    Shared,
     Computed,
 }
 
@@ -46,15 +48,30 @@ impl CacheOutcome {
         match self {
             Self::Memory => "memory",
             Self::Disk => "disk",
+            Self::Shared => "shared",
             Self::Computed => "computed",
         }
     }
+}
+
+/// A store of prepared-shape entries ([`encode_entry`] bytes) shared by several processes,
+/// consulted after memory and disk and written after each computation. Calls block (they run
+/// on worker threads) and never fail the caller: an unreachable tier is a miss, a failed write
+/// is dropped.
+pub trait SharedTier: Send + Sync {
+    /// The entry of `key`, if stored.
+    fn load(&self, key: &ShapeKey) -> Option<Vec<u8>>;
+    /// Stores the entry of `key` (the tier bounds its own size).
+    fn store(&self, key: &ShapeKey, entry: Vec<u8>);
+    /// Drops the entry of `key`, found damaged or of another format.
+    fn discard(&self, key: &ShapeKey);
 }
 
 /// The prepared-shape cache.
 pub struct ShapeCache {
     mem: Cache<ShapeKey, Arc<PreparedShape>>,
     disk: Option<DiskCache>,
+    shared: Option<Arc<dyn SharedTier>>,
 }
 
 /// The LRU weight of a shape in bytes: [`shape_bytes`] plus, from the caller, what its methods
@@ -70,7 +87,47 @@ impl ShapeCache {
                 weigh(v).min(u32::MAX as u64) as u32
             })
             .build();
-        Self { mem, disk }
+        Self {
+            mem,
+            disk,
+            shared: None,
+        }
+    }
+
+    /// Puts `tier` behind memory and disk (the two-tier service cache).
+    pub fn with_shared(mut self, tier: Arc<dyn SharedTier>) -> Self {
+        self.shared = Some(tier);
+        self
+    }
+
+    /// The shape of `key` from the shared tier; a damaged or foreign entry is dropped there
+    /// and counted (`None`: compute it).
+    fn load_shared(
+        &self,
+        key: &ShapeKey,
+        mesh: &CanonicalMesh,
+        params: &PrepareParams,
+    ) -> Option<PreparedShape> {
+        let tier = self.shared.as_ref()?;
+        let bytes = tier.load(key)?;
+        match decode_entry(&bytes, key, mesh, params) {
+            Ok(s) => Some(s),
+            Err(why) => {
+                tracing::warn!(why, "unusable shared cache entry; recomputing");
+                metrics::counter!("pdcmatch_shared_cache_rejected_total").increment(1);
+                tier.discard(key);
+                None
+            }
+        }
+    }
+
+    fn store_shared(&self, key: &ShapeKey, shape: &PreparedShape) {
+        if let Some(tier) = &self.shared {
+            match encode_entry(key, shape) {
+                Ok(bytes) => tier.store(key, bytes),
+                Err(e) => tracing::warn!(error = %e, "shared cache entry not encoded"),
+            }
+        }
     }
 
     /// The cached shape, if in memory (no computation).
@@ -103,6 +160,7 @@ impl ShapeCache {
         }
         loop {
             let from_disk = AtomicBool::new(false);
+            let from_shared = AtomicBool::new(false);
             let ran = AtomicBool::new(false);
             let got = self.mem.try_get_with(key, || {
                 ran.store(true, Ordering::Relaxed);
@@ -112,18 +170,30 @@ impl ShapeCache {
                     from_disk.store(true, Ordering::Relaxed);
                     return Ok(Arc::new(s));
                 }
+                if let Some(s) = self.load_shared(&key, mesh, params) {
+                    from_shared.store(true, Ordering::Relaxed);
+                    if let Some(disk) = &self.disk {
+                        disk.store(&key, &s);
+                    }
+                    return Ok(Arc::new(s));
+                }
                 let s = prepare_mesh(mesh.mesh.clone(), &mesh.info, params, cancel)?;
                 if let Some(disk) = &self.disk {
                     disk.store(&key, &s);
                 }
+                self.store_shared(&key, &s);
                 Ok::<_, PrepareError>(Arc::new(s))
             });
             match got {
                 Ok(s) => {
-                    let outcome = match (ran.load(Ordering::Relaxed), from_disk.into_inner()) {
-                        (false, _) => CacheOutcome::Memory,
-                        (true, true) => CacheOutcome::Disk,
-                        (true, false) => CacheOutcome::Computed,
+                    let outcome = if !ran.load(Ordering::Relaxed) {
+                        CacheOutcome::Memory
+                    } else if from_disk.into_inner() {
+                        CacheOutcome::Disk
+                    } else if from_shared.into_inner() {
+                        CacheOutcome::Shared
+                    } else {
+                        CacheOutcome::Computed
                     };
                     record(outcome, &s);
                     return Ok((s, outcome));

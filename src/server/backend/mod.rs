@@ -16,6 +16,8 @@
 pub mod memory;
 pub mod redis;
 mod redis_meshes;
+pub mod redis_queue;
+pub mod redis_shapes;
 
 use std::collections::HashMap;
 use std::pin::Pin;
@@ -107,6 +109,28 @@ pub struct RedisSettings {
     pub timeout: std::time::Duration,
     /// Lifetime of job records and idempotency keys.
     pub job_ttl: std::time::Duration,
+    /// Bytes of prepared shapes kept in Redis for every replica (0: no shared cache).
+    pub shape_cache_bytes: u64,
+    /// A queued job taken by a replica that stops renewing its claim for this long is taken
+    /// again by another replica.
+    pub visibility_timeout: std::time::Duration,
+    /// Times a job may be started before it is failed as a poison pill.
+    pub max_attempts: u32,
+}
+
+impl RedisSettings {
+    /// The defaults of `pdcmatch serve` for `url`.
+    pub fn new(url: impl Into<String>) -> Self {
+        Self {
+            url: url.into(),
+            prefix: "pdcmatch:".into(),
+            timeout: std::time::Duration::from_secs(2),
+            job_ttl: std::time::Duration::from_secs(86_400),
+            shape_cache_bytes: 512 << 20,
+            visibility_timeout: std::time::Duration::from_secs(30),
+            max_attempts: 3,
+        }
+    }
 }
 
 /// Debug without the URL (it may hold a password).
@@ -117,19 +141,54 @@ impl std::fmt::Debug for RedisSettings {
             .field("prefix", &self.prefix)
             .field("timeout", &self.timeout)
             .field("job_ttl", &self.job_ttl)
+            .field("shape_cache_bytes", &self.shape_cache_bytes)
+            .field("visibility_timeout", &self.visibility_timeout)
+            .field("max_attempts", &self.max_attempts)
             .finish()
     }
 }
 
+/// What [`open`] built: the state backend, and with Redis the work queue and the shared tier
+/// of the prepared-shape cache.
+pub struct Backends {
+    pub state: Arc<dyn StateBackend>,
+    /// `None`: jobs run on the replica that accepted them (the in-process pool).
+    pub queue: Option<Arc<redis_queue::RedisQueue>>,
+    /// `None`: prepared shapes are cached per process only.
+    pub shapes: Option<Arc<dyn crate::store::SharedTier>>,
+}
+
 /// The shared backend when `redis` is set, else the in-memory one; `max_meshes` bounds the
-/// stored uploads, `max_finished_jobs` the in-memory job records.
+/// stored uploads, `max_finished_jobs` the in-memory job records. The shared cache tier needs
+/// a multi-threaded tokio runtime to block on (without one it is off).
 pub fn open(
     redis: Option<&RedisSettings>,
     max_meshes: usize,
     max_finished_jobs: usize,
-) -> anyhow::Result<Arc<dyn StateBackend>> {
-    Ok(match redis {
-        None => Arc::new(memory::MemoryBackend::new(max_meshes, max_finished_jobs)),
-        Some(r) => Arc::new(redis::RedisBackend::new(r.clone(), max_meshes)?),
+) -> anyhow::Result<Backends> {
+    let Some(r) = redis else {
+        return Ok(Backends {
+            state: Arc::new(memory::MemoryBackend::new(max_meshes, max_finished_jobs)),
+            queue: None,
+            shapes: None,
+        });
+    };
+    let backend = Arc::new(redis::RedisBackend::new(r.clone(), max_meshes)?);
+    let runtime = tokio::runtime::Handle::try_current()
+        .ok()
+        .filter(|h| h.runtime_flavor() == tokio::runtime::RuntimeFlavor::MultiThread);
+    let shapes = match runtime {
+        Some(rt) if r.shape_cache_bytes > 0 => Some(Arc::new(redis_shapes::RedisShapes::new(
+            backend.clone(),
+            rt,
+            r.shape_cache_bytes,
+        ))
+            as Arc<dyn crate::store::SharedTier>),
+        _ => None,
+    };
+    Ok(Backends {
+        queue: Some(Arc::new(redis_queue::RedisQueue::new(backend.clone()))),
+        state: backend,
+        shapes,
     })
 }

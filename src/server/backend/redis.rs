@@ -81,7 +81,7 @@ pub struct RedisBackend {
 
 /// A Redis failure as the client sees it: 503 with `Retry-After`. The detail names the
 /// operation and the error kind, never the URL (it may carry a password).
-fn unavailable(what: &str, e: &redis::RedisError) -> AppError {
+pub(super) fn unavailable(what: &str, e: &redis::RedisError) -> AppError {
     tracing::warn!(op = what, error = %e, "Redis call failed");
     metrics::counter!("pdcmatch_backend_errors_total", "op" => what.to_string()).increment(1);
     AppError::backend_unavailable(format!(
@@ -109,11 +109,16 @@ impl RedisBackend {
         })
     }
 
+    /// The client, for connections of their own (the queue's blocking reads).
+    pub(super) fn client(&self) -> &redis::Client {
+        &self.client
+    }
+
     pub(super) fn key(&self, kind: &str, id: &str) -> String {
         format!("{}{kind}:{id}", self.settings.prefix)
     }
 
-    fn idem_key(&self, key: &str) -> String {
+    pub(super) fn idem_key(&self, key: &str) -> String {
         let h = blake3::hash(key.as_bytes());
         self.key("idem", &h.to_hex())
     }
@@ -146,11 +151,15 @@ impl RedisBackend {
         Fut: Future<Output = redis::RedisResult<T>> + Send,
     {
         let t = self.settings.timeout;
+        let started = std::time::Instant::now();
         let run = async {
             let c = self.conn().await?;
             f(c).await.map_err(|e| unavailable(what, &e))
         };
-        match tokio::time::timeout(t, run).await {
+        let out = tokio::time::timeout(t, run).await;
+        metrics::histogram!("pdcmatch_backend_request_duration_seconds", "op" => what.to_string())
+            .record(started.elapsed().as_secs_f64());
+        match out {
             Ok(r) => r,
             Err(_) => {
                 metrics::counter!("pdcmatch_backend_errors_total", "op" => what.to_string())
@@ -193,6 +202,19 @@ impl RedisBackend {
             redis::cmd("HGETALL").arg(key).query_async(&mut c).await
         })
         .await
+    }
+
+    /// Frees `key` if it still names `job` (a job that vanished before its key).
+    pub(super) async fn unlink_idem(&self, key: &str, job: &str) -> Result<(), AppError> {
+        let _: i64 = self
+            .script(
+                "create job",
+                UNLINK_KEY,
+                &[self.idem_key(key)],
+                &[job.as_bytes().to_vec()],
+            )
+            .await?;
+        Ok(())
     }
 
     async fn job(&self, id: &str) -> Result<Option<JobRecord>, AppError> {
@@ -240,14 +262,7 @@ impl RedisBackend {
                 return Ok((j, false));
             }
             // The key outlived its job (expired or discarded): free it and try again.
-            let _: i64 = self
-                .script(
-                    "create job",
-                    UNLINK_KEY,
-                    &keys[..1],
-                    &[existing.into_bytes()],
-                )
-                .await?;
+            self.unlink_idem(key, &existing).await?;
         }
         Err(AppError::backend_unavailable(
             "the Idempotency-Key kept pointing at a vanished job; retry later",
@@ -271,7 +286,7 @@ pub(super) fn damaged(what: &str, id: &str, why: impl std::fmt::Display) -> AppE
     ))
 }
 
-fn encode_job(j: &JobRecord) -> Vec<Vec<u8>> {
+pub(super) fn encode_job(j: &JobRecord) -> Vec<Vec<u8>> {
     let opt = |t: Option<Timestamp>| t.map_or(String::new(), |t| t.0.to_string());
     [
         ("id", j.id.clone()),

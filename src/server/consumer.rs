@@ -1,0 +1,216 @@
+//! This replica's consumer of the shared work queue ([`RedisQueue`]): takes jobs while it has
+//! free workers, runs each through [`super::jobrun`] with its claim renewed, records the
+//! outcome and acknowledges the entry. Started when the replica becomes ready; stopped by
+//! [`AppState::stop_consuming`] (at shutdown: what is still queued stays for the others).
+//!
+//! A job is acknowledged only once its outcome is in Redis, so a replica that dies (or is
+//! stopped past its grace period) leaves its jobs pending; another replica takes them after
+//! the visibility timeout. An outage of Redis pauses the loop, which resumes by itself.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use tokio::sync::{Notify, OwnedSemaphorePermit, Semaphore};
+
+use super::backend::redis_queue::{Entry, RedisQueue, Start};
+use super::error::AppError;
+use super::jobs::JobOutcome;
+use super::state::AppState;
+use crate::cancel::CancelFlag;
+
+/// A one-way switch the consumer loop watches.
+#[derive(Default)]
+pub struct StopSignal {
+    stopped: AtomicBool,
+    notify: Notify,
+}
+
+impl StopSignal {
+    pub fn stop(&self) {
+        self.stopped.store(true, Ordering::SeqCst);
+        self.notify.notify_waiters();
+    }
+
+    pub fn is_stopped(&self) -> bool {
+        self.stopped.load(Ordering::SeqCst)
+    }
+
+    /// Resolves once [`Self::stop`] was called.
+    pub async fn stopped(&self) {
+        let notified = self.notify.notified();
+        if self.is_stopped() {
+            return;
+        }
+        notified.await;
+    }
+}
+
+/// Takes and runs jobs until stopped: at most one per worker of the pool at a time, and none
+/// while synchronous requests wait for a worker.
+pub async fn run(state: AppState, queue: Arc<RedisQueue>) {
+    let permits = Arc::new(Semaphore::new(state.pool.workers()));
+    let visibility = queue.settings().visibility_timeout;
+    let reclaim_every = (visibility / 4).clamp(Duration::from_millis(250), Duration::from_secs(5));
+    let mut last_reclaim: Option<tokio::time::Instant> = None;
+    let mut group_ready = false;
+    let mut backoff = Duration::from_millis(100);
+    tracing::info!("taking jobs from the shared queue");
+    while !state.stop.is_stopped() {
+        if !group_ready {
+            if let Err(e) = queue.ensure_group().await {
+                tracing::warn!(detail = %e.detail, "job queue unavailable; retrying");
+                pause(&state, &mut backoff).await;
+                continue;
+            }
+            group_ready = true;
+        }
+        let first = tokio::select! {
+            p = permits.clone().acquire_owned() => p,
+            _ = state.stop.stopped() => break,
+        };
+        let Ok(first) = first else { break };
+        let mut held = vec![first];
+        while let Ok(p) = permits.clone().try_acquire_owned() {
+            held.push(p);
+        }
+        if state.pool.queued() > 0 {
+            drop(held);
+            tokio::time::sleep(Duration::from_millis(20)).await;
+            continue;
+        }
+        let due = last_reclaim.is_none_or(|t| t.elapsed() >= reclaim_every);
+        let got = if due {
+            last_reclaim = Some(tokio::time::Instant::now());
+            match queue.reclaim(held.len()).await {
+                Ok(v) if v.is_empty() => queue.read_new(held.len()).await,
+                other => other,
+            }
+        } else {
+            queue.read_new(held.len()).await
+        };
+        match got {
+            Ok(entries) => {
+                backoff = Duration::from_millis(100);
+                for entry in entries {
+                    // Never more entries than permits (the reads ask for `held.len()`); an
+                    // extra one would stay pending and be reclaimed.
+                    let Some(permit) = held.pop() else { break };
+                    tokio::spawn(run_entry(state.clone(), queue.clone(), entry, permit));
+                }
+            }
+            Err(e) => {
+                tracing::warn!(detail = %e.detail, "job queue read failed; retrying");
+                group_ready = false;
+                drop(held);
+                pause(&state, &mut backoff).await;
+            }
+        }
+    }
+    tracing::info!("stopped taking jobs from the shared queue");
+}
+
+async fn pause(state: &AppState, backoff: &mut Duration) {
+    tokio::select! {
+        _ = tokio::time::sleep(*backoff) => {}
+        _ = state.stop.stopped() => {}
+    }
+    *backoff = (*backoff * 2).min(Duration::from_secs(5));
+}
+
+/// Runs one taken entry to its outcome; leaves it pending (for a reclaim) whenever Redis
+/// cannot confirm what happened.
+async fn run_entry(
+    state: AppState,
+    queue: Arc<RedisQueue>,
+    entry: Entry,
+    _permit: OwnedSemaphorePermit,
+) {
+    let id = entry.job.clone();
+    let max = queue.settings().max_attempts;
+    match queue.start(&id).await {
+        Err(e) => {
+            tracing::warn!(job = %id, detail = %e.detail, "job not started; left for a reclaim");
+            return;
+        }
+        Ok(Start::Gone | Start::Final) => {
+            let _ = queue.ack(&entry).await;
+            return;
+        }
+        Ok(Start::Attempt(n)) if n > max => {
+            metrics::counter!("pdcmatch_jobs_poisoned_total").increment(1);
+            let e = AppError::internal(format!(
+                "job {id} was started {} times without finishing (each replica running it \
+                 died or stopped); it is failed instead of retried (--job-max-attempts {max}); \
+                 check its input and submit it again",
+                n - 1
+            ));
+            finish_and_ack(&state, &queue, &entry, JobOutcome::Failed(e.problem())).await;
+            return;
+        }
+        Ok(Start::Attempt(_)) => {}
+    }
+    let work = match queue.request(&id).await {
+        Ok(Some(fields)) => super::jobspec::decode(&state, &id, &fields).await,
+        Ok(None) => Err(AppError::internal(format!(
+            "the stored request of job {id} expired or was lost; submit the job again"
+        ))),
+        Err(e) => Err(e),
+    };
+    let work = match work {
+        Ok(w) => w,
+        Err(e) if e.code == "backend_unavailable" => return,
+        Err(e) => {
+            finish_and_ack(&state, &queue, &entry, JobOutcome::Failed(e.problem())).await;
+            return;
+        }
+    };
+    let cancel = CancelFlag::new();
+    let handle = loop {
+        match super::jobrun::start(&state, &id, work.clone(), cancel.clone()) {
+            Ok(h) => break h,
+            // The pool's queue is full of synchronous requests: wait for room.
+            Err(_) if !state.stop.is_stopped() => {
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            Err(_) => return,
+        }
+    };
+    state.running.insert(&id, cancel.clone());
+    let heartbeat = tokio::spawn(renew(
+        queue.clone(),
+        entry.entry.clone(),
+        queue.settings().visibility_timeout / 3,
+    ));
+    let outcome = super::jobrun::watch(&state, &id, &cancel, handle).await;
+    heartbeat.abort();
+    state.running.remove(&id);
+    if matches!(outcome, JobOutcome::Cancelled)
+        && !state.backend.cancel_requested(&id).await.unwrap_or(false)
+    {
+        // Cancelled by this replica's shutdown, not by a client: another replica runs it.
+        tracing::info!(job = %id, "job interrupted by shutdown; left for another replica");
+        return;
+    }
+    finish_and_ack(&state, &queue, &entry, outcome).await;
+}
+
+async fn finish_and_ack(state: &AppState, queue: &RedisQueue, entry: &Entry, outcome: JobOutcome) {
+    if super::jobrun::record(state, &entry.job, outcome).await
+        && let Err(e) = queue.ack(entry).await
+    {
+        // Still pending: a reclaim finds the job final and acknowledges it then.
+        tracing::warn!(job = %entry.job, detail = %e.detail, "job entry not acknowledged");
+    }
+}
+
+/// Renews the claim of `entry` every `every` until aborted.
+async fn renew(queue: Arc<RedisQueue>, entry: String, every: Duration) {
+    let every = every.max(Duration::from_millis(100));
+    loop {
+        tokio::time::sleep(every).await;
+        if let Err(e) = queue.touch(&entry).await {
+            tracing::warn!(entry = %entry, detail = %e.detail, "job claim not renewed");
+        }
+    }
+}
