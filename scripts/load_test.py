@@ -6,6 +6,11 @@ server), then for `--seconds` sends `POST /v1/match` requests from `--concurrenc
 with a scan uploaded inline as JSON and the template by id. Prints sustained pairs/s, latency
 p50/p90/p99, status counts and the server's peak RSS (VmHWM of `--pid`, if given).
 
+Several `--base` URLs (replicas sharing one Redis) take the requests in turn. `--jobs` sends
+`POST /v1/jobs` and polls the job instead (the shared queue's path; latency is submit to final
+state). With a shared backend it also prints, from the replicas' `/metrics`, each Redis operation's
+count per pair and mean and p99 (bucket bound) round trip, and the state time per pair.
+
     pdcmatch serve --bind 127.0.0.1:8080 &
     python3 scripts/load_test.py --template ../shared/data/FAUST_r/off/tr_reg_080.off \
         --scans ../shared/data/FAUST_r/off/tr_reg_08[1-9].off --seconds 60 --concurrency 2 --pid $!
@@ -52,19 +57,23 @@ def peak_rss_mib(pid):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--base", default="http://127.0.0.1:8080")
+    ap.add_argument("--base", action="append", help="replica URL (repeat for several)")
+    ap.add_argument("--jobs", action="store_true", help="POST /v1/jobs and poll, not /v1/match")
     ap.add_argument("--template", required=True)
     ap.add_argument("--scans", nargs="+", required=True)
     ap.add_argument("--seconds", type=float, default=60)
     ap.add_argument("--concurrency", type=int, default=2)
     ap.add_argument("--pid", type=int, default=0)
     a = ap.parse_args()
-    assert a.base.startswith(("http://127.", "http://localhost", "http://[::1]")), "loopback only"
+    bases = a.base or ["http://127.0.0.1:8080"]
+    for b in bases:
+        assert b.startswith(("http://127.", "http://localhost", "http://[::1]")), "loopback only"
 
-    status, body = post(f"{a.base}/v1/meshes", open(a.template, "rb").read(), "application/octet-stream")
+    status, body = post(f"{bases[0]}/v1/meshes", open(a.template, "rb").read(), "application/octet-stream")
     mesh_id = json.loads(body)["mesh_id"]
-    while json.loads(urllib.request.urlopen(f"{a.base}/v1/meshes/{mesh_id}").read())["status"] != "ready":
+    while json.loads(urllib.request.urlopen(f"{bases[0]}/v1/meshes/{mesh_id}").read())["status"] != "ready":
         time.sleep(0.2)
+    before = [backend_stats(b) for b in bases]
     scans = [json.dumps({"source": read_off(p), "target": {"mesh_id": mesh_id},
                          "options": {"return": ["map", "confidence"]}}).encode() for p in a.scans]
 
@@ -74,8 +83,12 @@ def main():
     def worker(w):
         i = w
         while time.time() < deadline:
+            base = bases[i % len(bases)]
             t = time.perf_counter()
-            s, b = post(f"{a.base}/v1/match", scans[i % len(scans)], "application/json")
+            if a.jobs:
+                s, b = run_job(base, scans[i % len(scans)])
+            else:
+                s, b = post(f"{base}/v1/match", scans[i % len(scans)], "application/json")
             dt = time.perf_counter() - t
             with lock:
                 statuses[s] = statuses.get(s, 0) + 1
@@ -94,12 +107,91 @@ def main():
         t.join()
     wall = time.time() - t0
     q = statistics.quantiles(latencies, n=100) if len(latencies) >= 2 else [float("nan")] * 99
+    state = state_report([backend_stats(b) for b in bases], before, len(latencies))
     print(json.dumps({
+        "replicas": len(bases), "mode": "jobs" if a.jobs else "match",
         "pairs": len(latencies), "seconds": round(wall, 1), "pairs_per_s": round(len(latencies) / wall, 3),
         "p50_s": round(q[49], 3), "p90_s": round(q[89], 3), "p99_s": round(q[98], 3),
         "server_side_total_median_s": round(statistics.median(stage_totals), 3) if stage_totals else None,
         "statuses": statuses, "server_peak_rss_mib": peak_rss_mib(a.pid),
+        **state,
     }))
+
+
+def run_job(base, body):
+    """Submits a job and polls it to its final state: (200, result) or (status, problem)."""
+    s, b = post(f"{base}/v1/jobs", body, "application/json")
+    if s not in (200, 202):
+        return s, b
+    job = json.loads(b)["id"]
+    while True:
+        time.sleep(0.02)
+        with urllib.request.urlopen(f"{base}/v1/jobs/{job}", timeout=60) as r:
+            v = json.loads(r.read())
+        if v["status"] == "succeeded":
+            return 200, json.dumps(v["result"]).encode()
+        if v["status"] in ("failed", "cancelled"):
+            return 500, json.dumps(v).encode()
+
+
+METRIC = "pdcmatch_backend_request_duration_seconds"
+
+
+def backend_stats(base):
+    """{op: {"count": n, "sum": s, "buckets": [(le, cumulative)]}} from a replica's /metrics."""
+    out = {}
+    text = urllib.request.urlopen(f"{base}/metrics", timeout=10).read().decode()
+    for line in text.splitlines():
+        if not line.startswith(METRIC) or "{" not in line:
+            continue
+        name, rest = line.split("{", 1)
+        labels, value = rest.rsplit("} ", 1)
+        kv = dict(p.split("=", 1) for p in labels.split(","))
+        op = kv.get("op", "").strip('"')
+        d = out.setdefault(op, {"count": 0.0, "sum": 0.0, "buckets": {}})
+        if name.endswith("_count"):
+            d["count"] += float(value)
+        elif name.endswith("_sum"):
+            d["sum"] += float(value)
+        elif name.endswith("_bucket"):
+            le = kv["le"].strip('"')
+            d["buckets"][le] = d["buckets"].get(le, 0.0) + float(value)
+    return out
+
+
+def state_report(after, before, pairs):
+    """Per-op counts per pair, mean and p99 (bucket bound) in ms, and state ms per pair."""
+    ops = {}
+    for aft, bef in zip(after, before):
+        for op, d in aft.items():
+            b = bef.get(op, {"count": 0.0, "sum": 0.0, "buckets": {}})
+            o = ops.setdefault(op, {"count": 0.0, "sum": 0.0, "buckets": {}})
+            o["count"] += d["count"] - b["count"]
+            o["sum"] += d["sum"] - b["sum"]
+            for le, n in d["buckets"].items():
+                o["buckets"][le] = o["buckets"].get(le, 0.0) + n - b["buckets"].get(le, 0.0)
+    if not ops or not pairs:
+        return {}
+    report, total, critical, critical_p99 = {}, 0.0, 0.0, 0.0
+    for op, o in sorted(ops.items()):
+        if o["count"] <= 0:
+            continue
+        edges = sorted((float(le), n) for le, n in o["buckets"].items() if le != "+Inf")
+        p99 = next((le for le, n in edges if n >= 0.99 * o["count"]), float("inf"))
+        report[op] = {"per_pair": round(o["count"] / pairs, 2),
+                      "mean_ms": round(1e3 * o["sum"] / o["count"], 3), "p99_ms_le": p99 * 1e3}
+        if op != "queue read":  # a blocking wait for work, not a cost
+            total += o["sum"]
+        if op in CRITICAL:
+            critical += o["sum"]
+            critical_p99 += o["count"] / pairs * p99 * 1e3
+    return {"state_ops": report, "state_ms_per_pair": round(1e3 * total / pairs, 2),
+            "critical_state_ms_per_pair": round(1e3 * critical / pairs, 2),
+            "critical_state_p99_ms_bound": round(critical_p99, 2)}
+
+
+# The Redis calls a request waits for (the rest run beside the work or are the client's polls).
+CRITICAL = {"queue job", "queue start", "queue request", "get mesh", "finish job", "queue ack"}
 
 
 if __name__ == "__main__":

@@ -86,8 +86,7 @@ async fn a_job_of_a_killed_replica_is_finished_by_another() {
     )
     .await;
     assert_eq!(v["status"], "running", "{v}");
-    a.kill().unwrap();
-    a.wait().unwrap();
+    a.kill9();
 
     let b = replica(&redis, default_method()).await;
     let t = Instant::now();
@@ -119,6 +118,20 @@ async fn a_job_of_a_killed_replica_is_finished_by_another() {
         other => panic!("XPENDING summary {other:?}"),
     };
     assert_eq!(pending, 0, "the entry was acknowledged");
+    let text = client
+        .get(format!("{b}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        metric_sum(&text, "pdcmatch_jobs_reclaimed_total") >= 1.0,
+        "{text}"
+    );
+    assert!(text.contains("pdcmatch_shared_queue_pending"));
+    assert!(metric_sum(&text, "pdcmatch_backend_request_duration_seconds_count") > 0.0);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -153,8 +166,7 @@ async fn a_burst_with_a_replica_killed_completes_every_accepted_job() {
         );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    a.kill().unwrap();
-    a.wait().unwrap();
+    a.kill9();
     let states = wait_all(&client, &b, &ids).await;
     let succeeded = states.iter().filter(|s| *s == "succeeded").count();
     assert_eq!(succeeded, ids.len(), "completed == accepted: {states:?}");
@@ -301,6 +313,22 @@ async fn a_shape_prepared_on_one_replica_is_a_shared_hit_and_bad_entries_are_rec
     let _: () = c.set(&key, &foreign).unwrap();
     let other = replica(&redis, default_method()).await;
     assert_eq!(cache_of(&client, &other, &id).await["source"], "computed");
+
+    let text = client
+        .get(format!("{a}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(metric_sum(&text, "pdcmatch_shared_cache_rejected_total") >= 2.0);
+    assert!(
+        metric_sum(
+            &text,
+            "pdcmatch_shared_cache_requests_total{result=\"hit\"}"
+        ) >= 1.0
+    );
 
     // The index bounds the total: its byte count is the sum of the entries it lists.
     let members: Vec<String> = c.zrange(format!("{PREFIX}shapes:lru"), 0, -1).unwrap();

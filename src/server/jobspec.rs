@@ -121,7 +121,7 @@ pub async fn decode(
             Some("mesh") => {
                 let info = field(&format!("{name}.info")).unwrap_or_default();
                 let sum = text(&format!("{name}.sum")).unwrap_or_default();
-                let mesh = CanonicalMesh::decode(body, info, sum).map_err(|e| bad(e))?;
+                let mesh = CanonicalMesh::decode(body, info, sum).map_err(&bad)?;
                 Side::Input(MeshInput::Inline(mesh.mesh))
             }
             other => return Err(bad(format!("{name}: unknown kind {other:?}"))),

@@ -17,6 +17,12 @@ const BUCKETS: &[f64] = &[
     0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0,
 ];
 
+/// Buckets of the state backend's round trips: loopback Redis answers in tens of
+/// microseconds, the timeout is seconds.
+const BACKEND_BUCKETS: &[f64] = &[
+    0.0001, 0.00025, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 1.0, 2.5,
+];
+
 static HANDLE: OnceLock<Option<PrometheusHandle>> = OnceLock::new();
 
 /// The process-wide Prometheus recorder (installed on first use; `None` if another recorder
@@ -26,6 +32,11 @@ pub fn handle() -> Option<&'static PrometheusHandle> {
         .get_or_init(|| {
             let builder = PrometheusBuilder::new()
                 .set_buckets_for_metric(MetricMatcher::Suffix("_seconds".into()), BUCKETS)
+                .ok()?
+                .set_buckets_for_metric(
+                    MetricMatcher::Full("pdcmatch_backend_request_duration_seconds".into()),
+                    BACKEND_BUCKETS,
+                )
                 .ok()?;
             let handle = builder.install_recorder().ok()?;
             metrics::describe_counter!(
@@ -46,6 +57,40 @@ pub fn handle() -> Option<&'static PrometheusHandle> {
                 "pdcmatch_prepare_stage_duration_seconds",
                 metrics::Unit::Seconds,
                 "Shape preparation stage durations (computed or loaded shapes)"
+            );
+            metrics::describe_histogram!(
+                "pdcmatch_backend_request_duration_seconds",
+                metrics::Unit::Seconds,
+                "Round trips to the shared state backend (Redis) by operation"
+            );
+            metrics::describe_counter!(
+                "pdcmatch_backend_errors_total",
+                "Failed or timed-out calls of the shared state backend by operation"
+            );
+            metrics::describe_gauge!(
+                "pdcmatch_shared_queue_waiting",
+                "Jobs in the shared queue not yet taken by any replica"
+            );
+            metrics::describe_gauge!(
+                "pdcmatch_shared_queue_pending",
+                "Jobs taken from the shared queue and not yet acknowledged (running, or held by \
+                 a replica that died until reclaimed)"
+            );
+            metrics::describe_counter!(
+                "pdcmatch_jobs_reclaimed_total",
+                "Jobs taken over from a replica that stopped renewing its claim"
+            );
+            metrics::describe_counter!(
+                "pdcmatch_jobs_poisoned_total",
+                "Jobs failed after --job-max-attempts starts"
+            );
+            metrics::describe_counter!(
+                "pdcmatch_shared_cache_requests_total",
+                "Lookups of the shared prepared-shape cache by result (hit, miss, error)"
+            );
+            metrics::describe_counter!(
+                "pdcmatch_shared_cache_rejected_total",
+                "Shared cache entries dropped as damaged or of another format"
             );
             Some(handle)
         })
@@ -86,6 +131,12 @@ async fn refresh(state: &AppState) {
             metrics::gauge!("pdcmatch_jobs", "state" => s.label())
                 .set(counts.get(&s).copied().unwrap_or(0) as f64);
         }
+    }
+    if let Some(queue) = &state.queue
+        && let Ok((waiting, pending)) = queue.stats().await
+    {
+        metrics::gauge!("pdcmatch_shared_queue_waiting").set(waiting as f64);
+        metrics::gauge!("pdcmatch_shared_queue_pending").set(pending as f64);
     }
     metrics::gauge!("pdcmatch_ready").set(if state.is_ready() { 1.0 } else { 0.0 });
     metrics::gauge!(

@@ -144,10 +144,27 @@ pub async fn replica(redis: &Redis, matcher: Arc<dyn Matcher>) -> String {
     serve(ready_state(shared_config(redis), matcher).await).await
 }
 
+/// A `pdcmatch serve` child process, killed (SIGKILL) on drop.
+pub struct ChildReplica(Child);
+
+impl ChildReplica {
+    /// `kill -9`: no drain, no goodbye to Redis.
+    pub fn kill9(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+impl Drop for ChildReplica {
+    fn drop(&mut self) {
+        self.kill9();
+    }
+}
+
 /// `pdcmatch serve` as a child process (the axiomatic method, `workers` workers, k = 12) on
 /// `redis`; returns it and its base URL once ready.
-pub async fn replica_process(redis: &Redis, workers: usize) -> (Child, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_pdcmatch"))
+pub async fn replica_process(redis: &Redis, workers: usize) -> (ChildReplica, String) {
+    let child = Command::new(env!("CARGO_BIN_EXE_pdcmatch"))
         .args(["serve", "--bind", "127.0.0.1:0", "--method", "axiomatic"])
         .args([
             "--workers",
@@ -174,8 +191,9 @@ pub async fn replica_process(redis: &Redis, workers: usize) -> (Child, String) {
         .stderr(Stdio::inherit())
         .spawn()
         .expect("spawn pdcmatch serve");
+    let mut child = ChildReplica(child);
     let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
+    BufReader::new(child.0.stdout.take().unwrap())
         .read_line(&mut line)
         .unwrap();
     let base = line
