@@ -6,12 +6,13 @@
 //! job. Handlers talk to the trait only. Every call of the shared backend is bounded by a
 //! timeout and fails with `503 backend_unavailable` (never a hang) while Redis is unreachable.
 //!
-//! Not here yet (the remaining parts): the work queue (today a job runs on the replica
-//! that accepted it, so a replica that dies leaves its jobs `queued`/`running` until their TTL;
-//! the plan is XADD on accept, XREADGROUP per replica, XACK after the conditional `FINISH`
-//! script, XAUTOCLAIM past a visibility timeout, which needs the request, meshes included, to
-//! be serializable into the stream entry), the shared prepared-shape cache (reuse
-//! `store::disk`'s checksummed safetensors encoding), API keys and tenants.
+//! With Redis, [`open`] also builds the work queue ([`redis_queue`]: a stream with a consumer
+//! group; accepted jobs are run by whichever replica has a free worker, and a job whose
+//! replica died is taken over after the visibility timeout) and the shared tier of the
+//! prepared-shape cache ([`redis_shapes`]: size-bounded, versioned, checksummed entries). The
+//! memory backend keeps jobs on the accepting replica's pool.
+//!
+//! Not here: API keys and tenants.
 
 pub mod memory;
 pub mod redis;
