@@ -48,6 +48,15 @@ fn pair(n_major: usize, n_minor: usize, bend: f64) -> Value {
     })
 }
 
+/// A job big enough to still run when its replica is killed (a few seconds on one thread).
+fn long_job() -> Value {
+    json!({
+        "source": json_mesh(&shape(90, 45, 0.2)),
+        "target": json_mesh(&shape(90, 45, 0.5)),
+        "options": {"k": 60},
+    })
+}
+
 /// Polls every job through `base` until all are final; returns their states.
 async fn wait_all(client: &reqwest::Client, base: &str, ids: &[String]) -> Vec<String> {
     let mut out = Vec::new();
@@ -71,13 +80,9 @@ async fn a_job_of_a_killed_replica_is_finished_by_another() {
     };
     let (mut a, base_a) = replica_process(&redis, 1).await;
     let client = reqwest::Client::new();
-    // Big enough to still run when A is killed (a few seconds on one thread).
-    let body = json!({
-        "source": json_mesh(&shape(90, 45, 0.2)),
-        "target": json_mesh(&shape(90, 45, 0.5)),
-        "options": {"k": 60},
-    });
-    let id = submit(&client, &base_a, &body).await.expect("accepted");
+    let id = submit(&client, &base_a, &long_job())
+        .await
+        .expect("accepted");
     let v = poll(
         &client,
         format!("{base_a}/v1/jobs/{id}"),
@@ -132,6 +137,46 @@ async fn a_job_of_a_killed_replica_is_finished_by_another() {
     );
     assert!(text.contains("pdcmatch_shared_queue_pending"));
     assert!(metric_sum(&text, "pdcmatch_backend_request_duration_seconds_count") > 0.0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_started_too_often_is_failed_not_retried() {
+    let Some(redis) = Redis::start("a_job_started_too_often_is_failed_not_retried") else {
+        return;
+    };
+    let (mut a, base_a) = replica_process(&redis, 1).await;
+    let client = reqwest::Client::new();
+    let id = submit(&client, &base_a, &long_job())
+        .await
+        .expect("accepted");
+    let v = poll(
+        &client,
+        format!("{base_a}/v1/jobs/{id}"),
+        "status",
+        &["queued"],
+    )
+    .await;
+    assert_eq!(v["status"], "running", "{v}");
+    a.kill9();
+    // As if two more replicas had died running it: the next start is the fourth.
+    let mut c = redis.client().get_connection().unwrap();
+    let _: () = c.hset(format!("{PREFIX}job:{id}"), "attempts", 3).unwrap();
+
+    let b = replica(&redis, default_method()).await;
+    let done = poll(
+        &client,
+        format!("{b}/v1/jobs/{id}"),
+        "status",
+        &["queued", "running"],
+    )
+    .await;
+    assert_eq!(done["status"], "failed", "{done}");
+    let detail = done["error"]["detail"].as_str().unwrap_or("");
+    assert!(
+        detail.contains("started 3 times without finishing")
+            && detail.contains("--job-max-attempts"),
+        "{done}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

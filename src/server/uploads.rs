@@ -89,7 +89,7 @@ pub async fn upload_mesh(
         let (st, e) = (state.clone(), entry.clone());
         let handle = state.pool.start(CancelFlag::new(), until, move |c| {
             st.cache
-                .get_or_prepare(e.key, &e.mesh, &params, c)
+                .get_or_prepare_shared(e.key, &e.mesh, &params, c)
                 .map(|(s, _)| s.report.clone())
                 .map_err(AppError::from)
         });

@@ -91,16 +91,23 @@ fn shape_of(
     params: &PrepareParams,
     cancel: &CancelFlag,
 ) -> Result<(Arc<PreparedShape>, CacheOutcome), AppError> {
+    // Uploaded meshes (templates) are reused: shared between replicas. Inline ones are not.
     let owned;
-    let mesh = match side {
-        Side::Stored(s) => &s.mesh,
+    let (mesh, reused) = match side {
+        Side::Stored(s) => (&s.mesh, true),
         Side::Input(i) => {
             owned = canonical(i, &params.limits)?;
-            &owned
+            (&owned, false)
         }
     };
     let key = shape_key(&mesh.mesh, params);
-    Ok(state.cache.get_or_prepare(key, mesh, params, cancel)?)
+    Ok(if reused {
+        state
+            .cache
+            .get_or_prepare_shared(key, mesh, params, cancel)?
+    } else {
+        state.cache.get_or_prepare(key, mesh, params, cancel)?
+    })
 }
 
 /// Runs one match on the current (worker) thread. `stage` reports progress.

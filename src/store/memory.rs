@@ -146,13 +146,38 @@ impl ShapeCache {
     }
 
     /// Returns the prepared shape for `key`, from memory, from disk, or by preparing `mesh`.
-    /// Concurrent callers with the same key wait for one computation.
+    /// Concurrent callers with the same key wait for one computation. The shared tier is not
+    /// consulted: a one-off input (a scan matched once) is not worth a round trip of its
+    /// basis to Redis and would evict the shapes that are reused.
     pub fn get_or_prepare(
         &self,
         key: ShapeKey,
         mesh: &CanonicalMesh,
         params: &PrepareParams,
         cancel: &CancelFlag,
+    ) -> Result<(Arc<PreparedShape>, CacheOutcome), PrepareError> {
+        self.lookup(key, mesh, params, cancel, false)
+    }
+
+    /// [`Self::get_or_prepare`] for a shape that is reused (an uploaded template): also
+    /// looked up in the shared tier, after memory and disk, and written there once computed.
+    pub fn get_or_prepare_shared(
+        &self,
+        key: ShapeKey,
+        mesh: &CanonicalMesh,
+        params: &PrepareParams,
+        cancel: &CancelFlag,
+    ) -> Result<(Arc<PreparedShape>, CacheOutcome), PrepareError> {
+        self.lookup(key, mesh, params, cancel, true)
+    }
+
+    fn lookup(
+        &self,
+        key: ShapeKey,
+        mesh: &CanonicalMesh,
+        params: &PrepareParams,
+        cancel: &CancelFlag,
+        shared: bool,
     ) -> Result<(Arc<PreparedShape>, CacheOutcome), PrepareError> {
         if let Some(s) = self.mem.get(&key) {
             record(CacheOutcome::Memory, &s);
@@ -170,7 +195,7 @@ impl ShapeCache {
                     from_disk.store(true, Ordering::Relaxed);
                     return Ok(Arc::new(s));
                 }
-                if let Some(s) = self.load_shared(&key, mesh, params) {
+                if shared && let Some(s) = self.load_shared(&key, mesh, params) {
                     from_shared.store(true, Ordering::Relaxed);
                     if let Some(disk) = &self.disk {
                         disk.store(&key, &s);
@@ -181,7 +206,9 @@ impl ShapeCache {
                 if let Some(disk) = &self.disk {
                     disk.store(&key, &s);
                 }
-                self.store_shared(&key, &s);
+                if shared {
+                    self.store_shared(&key, &s);
+                }
                 Ok::<_, PrepareError>(Arc::new(s))
             });
             match got {
