@@ -328,7 +328,9 @@ async fn a_shape_prepared_on_one_replica_is_a_shared_hit_and_bad_entries_are_rec
 
     // B has never seen it: loaded from Redis, not computed.
     let b = replica(&redis, default_method()).await;
-    assert_eq!(cache_of(&client, &b, &id).await["source"], "shared");
+    let cache = cache_of(&client, &b, &id).await;
+    assert_eq!(cache["source"], "shared");
+    assert_eq!(cache["target"], "computed");
 
     let key = RedisShapes::entry_key(PREFIX, &pdcmatch::store::parse_key(&id).unwrap());
     let mut c = redis.client().get_connection().unwrap();
@@ -384,5 +386,6 @@ async fn a_shape_prepared_on_one_replica_is_a_shared_hit_and_bad_entries_are_rec
     }
     let total: u64 = c.get(format!("{PREFIX}shapes:bytes")).unwrap();
     assert_eq!(total, sum);
-    assert!(members.contains(&key));
+    // Only the uploaded template is shared; inline meshes (the scans) stay in each replica.
+    assert_eq!(members, vec![key]);
 }
