@@ -252,3 +252,68 @@ fn record(outcome: CacheOutcome, shape: &PreparedShape) {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::ReadInfo;
+    use crate::shapes;
+    use crate::store::key::shape_key;
+    use std::collections::HashMap;
+    use std::sync::Mutex;
+
+    /// A shared tier in a map, as two processes would see one Redis.
+    #[derive(Default)]
+    struct MapTier(Mutex<HashMap<ShapeKey, Vec<u8>>>);
+
+    impl SharedTier for MapTier {
+        fn load(&self, key: &ShapeKey) -> Option<Vec<u8>> {
+            self.0.lock().unwrap().get(key).cloned()
+        }
+        fn store(&self, key: &ShapeKey, entry: Vec<u8>) {
+            self.0.lock().unwrap().insert(*key, entry);
+        }
+        fn discard(&self, key: &ShapeKey) {
+            self.0.lock().unwrap().remove(key);
+        }
+    }
+
+    #[test]
+    fn the_shared_tier_serves_reused_shapes_and_rejects_damaged_entries() {
+        let tier = Arc::new(MapTier::default());
+        let cache = || ShapeCache::new(1 << 30, None, shape_bytes).with_shared(tier.clone());
+        let mesh = CanonicalMesh {
+            mesh: shapes::bend(&shapes::torus(20, 10, 1.0, 0.4), 0.3),
+            info: ReadInfo::default(),
+        };
+        let mut params = PrepareParams::default();
+        params.eigen.k = 12;
+        params.k_descriptor = 12;
+        let key = shape_key(&mesh.mesh, &params);
+        let c = CancelFlag::new();
+        // A one-off shape stays local.
+        let (_, from) = cache().get_or_prepare(key, &mesh, &params, &c).unwrap();
+        assert_eq!(from, CacheOutcome::Computed);
+        assert!(tier.load(&key).is_none());
+        // A reused one is written, then served to another process.
+        let (first, from) = cache()
+            .get_or_prepare_shared(key, &mesh, &params, &c)
+            .unwrap();
+        assert_eq!(from, CacheOutcome::Computed);
+        let (second, from) = cache()
+            .get_or_prepare_shared(key, &mesh, &params, &c)
+            .unwrap();
+        assert_eq!(from, CacheOutcome::Shared);
+        assert_eq!(first.basis.evals, second.basis.evals);
+        // A flipped byte: rejected, dropped, recomputed and written again.
+        let mut bad = tier.load(&key).unwrap();
+        let at = bad.len() - 9;
+        bad[at] ^= 0x55;
+        tier.store(&key, bad.clone());
+        let (_, from) = cache()
+            .get_or_prepare_shared(key, &mesh, &params, &c)
+            .unwrap();
+        assert_eq!(from, CacheOutcome::Computed);
+        assert!(tier.load(&key).is_some_and(|e| e != bad));
+    }
+}
