@@ -5,6 +5,7 @@
 //! in-memory backend and on Redis.
 
 mod common;
+mod redis_support;
 mod support;
 
 use std::path::PathBuf;
@@ -193,15 +194,15 @@ async fn keys_are_required_and_tenants_are_isolated_in_memory() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tenants_are_isolated_on_redis() {
-    let Some(redis) = common::redis::Redis::start("tenants_are_isolated_on_redis") else {
+    let Some(redis) = redis_support::Redis::start("tenants_are_isolated_on_redis") else {
         return;
     };
     let config = ServerConfig {
         redis: Some(RedisSettings {
-            url: redis.url(),
             prefix: "pdcmatch-tenants:".into(),
             timeout: Duration::from_millis(500),
             job_ttl: Duration::from_secs(600),
+            ..RedisSettings::new(redis.url())
         }),
         ..tenants_config(two_tenants())
     };

@@ -5,11 +5,13 @@
 pub mod auth;
 pub mod backend;
 pub mod config;
+pub mod consumer;
 pub mod error;
 pub mod handlers;
 pub mod input;
 pub mod jobrun;
 pub mod jobs;
+pub mod jobspec;
 pub mod listen;
 pub mod meshes;
 pub mod models;
