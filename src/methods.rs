@@ -43,9 +43,7 @@ pub enum MatcherError {
     UnexpectedWeights(String),
     #[error("{option} applies to the learned method only")]
     NotApplicable { option: &'static str },
-    #[error(
-        "--model names a shipped model and --weights a file: give one of them (got both)"
-    )]
+    #[error("--model names a shipped model and --weights a file: give one of them (got both)")]
     ModelAndWeights,
     #[error(
         "method {method} needs at least {needed} eigenpairs per shape, got k = {k}: raise k \
@@ -107,7 +105,7 @@ pub struct MatcherOptions {
     /// Which shipped model the learned method runs (`--model`; not with `--weights`).
     pub model: ModelChoice,
     /// How xyz-input models see the inputs' orientation (`--orientation`; WKS models are
-    /// intrinsic and ignore it). `None`: as given.
+    /// intrinsic and ignore it). `None`: [`Orientation::Gated`].
     pub orientation: Option<Orientation>,
 }
 
@@ -173,11 +171,13 @@ pub fn matcher_for(
 /// `matcher`, in the principal frames of both shapes when it takes xyz input and
 /// `orientation` asks for it.
 fn oriented(matcher: LearnedMatcher, orientation: Option<Orientation>) -> Box<dyn Matcher> {
+    use crate::learned::orient::GATE_QUALITY;
     match (matcher.input(), orientation.unwrap_or_default()) {
-        (crate::features::InputKind::Xyz, Orientation::Principal) => {
-            Box::new(PrincipalFrames::new(Arc::new(matcher)))
+        (crate::features::InputKind::Wks, _) | (_, Orientation::AsGiven) => Box::new(matcher),
+        (_, Orientation::Principal) => Box::new(PrincipalFrames::new(Arc::new(matcher), None)),
+        (_, Orientation::Gated) => {
+            Box::new(PrincipalFrames::new(Arc::new(matcher), Some(GATE_QUALITY)))
         }
-        _ => Box::new(matcher),
     }
 }
 

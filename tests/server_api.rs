@@ -281,7 +281,8 @@ async fn faust_pair_over_http_equals_the_library() {
         .unwrap();
     assert_eq!(res.status(), 200);
     let v: Value = res.json().await.unwrap();
-    let params = pdcmatch::server::work::prepare_params(&state, state.matcher.as_ref(), 30).expect("k = 30 is valid");
+    let params = pdcmatch::server::work::prepare_params(&state, state.matcher.as_ref(), 30)
+        .expect("k = 30 is valid");
     let flag = pdcmatch::CancelFlag::new();
     let pa = pdcmatch::prepare::prepare_bytes(&sa, Some("a.off"), &params, &flag).unwrap();
     let pb = pdcmatch::prepare::prepare_bytes(&sb, Some("b.off"), &params, &flag).unwrap();

@@ -57,17 +57,23 @@ async fn requests_pick_a_shipped_model_or_auto() {
     for (entry, m) in listed.iter().zip(MODELS) {
         assert_eq!(entry["name"], m.name);
         assert_eq!(entry["id"], m.id());
-        assert!(entry["categories"].as_array().is_some_and(|c| !c.is_empty()));
+        assert!(
+            entry["categories"]
+                .as_array()
+                .is_some_and(|c| !c.is_empty())
+        );
     }
     assert_eq!(listed[1]["input"], "xyz");
 
     let (src, tgt) = (shape(24, 12, 0.3), shape(24, 12, 0.6));
-    let pair = |options: Value| {
-        json!({"source": json_mesh(&src), "target": json_mesh(&tgt), "options": options})
-    };
+    let pair = |options: Value| json!({"source": json_mesh(&src), "target": json_mesh(&tgt), "options": options});
 
     // No model: the default; a named model: that one.
-    let a: Value = post(&client, &base, &pair(json!({}))).await.json().await.unwrap();
+    let a: Value = post(&client, &base, &pair(json!({})))
+        .await
+        .json()
+        .await
+        .unwrap();
     let model = a["model"].as_str().unwrap_or_else(|| panic!("{a}"));
     assert!(model.starts_with("pdcmatch_faust_scape-"), "{model}");
     assert!(a.get("model_candidates").is_none());
@@ -88,12 +94,18 @@ async fn requests_pick_a_shipped_model_or_auto() {
     let best = candidates
         .iter()
         .max_by(|x, y| {
-            x["quality"].as_f64().unwrap().total_cmp(&y["quality"].as_f64().unwrap())
+            x["quality"]
+                .as_f64()
+                .unwrap()
+                .total_cmp(&y["quality"].as_f64().unwrap())
         })
         .unwrap();
     assert_eq!(c["model"], best["model"]);
     let q = c["quality"]["score"].as_f64().unwrap();
-    assert!((q - best["quality"].as_f64().unwrap()).abs() < 1e-9, "{q} vs {best}");
+    assert!(
+        (q - best["quality"].as_f64().unwrap()).abs() < 1e-9,
+        "{q} vs {best}"
+    );
 
     // The protobuf response carries the candidates too.
     let res = client
@@ -106,7 +118,10 @@ async fn requests_pick_a_shipped_model_or_auto() {
     let pb =
         pdcmatch::server::proto::pb::MatchResponse::decode(res.bytes().await.unwrap()).unwrap();
     assert_eq!(pb.model_candidates.len(), candidates.len());
-    assert_eq!(Some(pb.model.clone().unwrap_or_default()), c["model"].as_str().map(String::from));
+    assert_eq!(
+        Some(pb.model.clone().unwrap_or_default()),
+        c["model"].as_str().map(String::from)
+    );
 
     // An unknown model is a 400 with the served names, before any work.
     let res = post(&client, &base, &pair(json!({"model": "pdcmatch_cats"}))).await;
@@ -114,7 +129,10 @@ async fn requests_pick_a_shipped_model_or_auto() {
     let p: Value = res.json().await.unwrap();
     assert_eq!(p["code"], "unknown_model");
     let detail = p["detail"].as_str().unwrap();
-    assert!(detail.contains("pdcmatch_smal") && detail.contains("auto"), "{detail}");
+    assert!(
+        detail.contains("pdcmatch_smal") && detail.contains("auto"),
+        "{detail}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

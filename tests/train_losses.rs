@@ -313,9 +313,14 @@ fn dirichlet_term_is_the_energy_of_both_soft_maps() {
     let s = (normalize(&fx).matmul(&normalize(&fy).t().unwrap()).unwrap() / 0.07).unwrap();
     let softmax = |s: &Tensor| candle_nn_free_softmax(s);
     let f_x = softmax(&s).matmul(&y.verts).unwrap();
-    let f_y = softmax(&s.t().unwrap().contiguous().unwrap()).matmul(&x.verts).unwrap();
+    let f_y = softmax(&s.t().unwrap().contiguous().unwrap())
+        .matmul(&x.verts)
+        .unwrap();
     let energy = |f: &Tensor, p| {
-        let l = stiffness_of(p).unwrap().to_dense(DType::F64, &Device::Cpu).unwrap();
+        let l = stiffness_of(p)
+            .unwrap()
+            .to_dense(DType::F64, &Device::Cpu)
+            .unwrap();
         scalar(&(f * l.matmul(f).unwrap()).unwrap().sum_all().unwrap()) / 3.0
     };
     let want = 5.0 * (energy(&f_x, &px) + energy(&f_y, &py));

@@ -97,16 +97,18 @@ pub struct PipelineFlags {
     /// Not with --weights.
     #[arg(long, value_name = "NAME", value_parser = parse_model)]
     model: Option<ModelChoice>,
-    /// `learned` with an xyz model (pdcmatch_smal): `as-given` (the default) feeds positions in
-    /// the caller's frame (the model expects y up); `principal` matches in both shapes'
-    /// principal frames, trying four source orientations and keeping the best-scoring map.
+    /// `learned` with an xyz model (pdcmatch_smal): `as-given` feeds positions in the caller's
+    /// frame (the model expects y up); `principal` matches in both shapes' principal frames,
+    /// trying four source orientations and keeping the best-scoring map; `gated` (the default)
+    /// as given, and the principal frames too when that map's quality is below 0.8.
     #[arg(long, value_enum)]
     orientation: Option<pdcmatch::learned::orient::Orientation>,
 }
 
 /// `--model`: a shipped model's name or `auto`.
 fn parse_model(name: &str) -> Result<ModelChoice, String> {
-    name.parse().map_err(|e: pdcmatch::learned::LearnedError| e.to_string())
+    name.parse()
+        .map_err(|e: pdcmatch::learned::LearnedError| e.to_string())
 }
 
 impl PipelineFlags {

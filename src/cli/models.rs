@@ -22,7 +22,11 @@ pub fn run(args: &ModelsArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     for m in MODELS {
-        let default = if m.name == DEFAULT_MODEL { " (default)" } else { "" };
+        let default = if m.name == DEFAULT_MODEL {
+            " (default)"
+        } else {
+            ""
+        };
         println!("{}{default}", m.id());
         println!(
             "  input {:?}, categories: {}, trained on {}",

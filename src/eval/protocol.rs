@@ -82,7 +82,11 @@ impl Protocol {
     /// The adaptation for `set` under this protocol, given the `--adapt` steps the user asked
     /// for (`requested`; only [`Protocol::Plain`] honours it, without the Dirichlet term; the
     /// reference protocol fixes the steps itself and refuses a different explicit request).
-    pub fn adaptation(self, set: &str, requested: Option<usize>) -> Result<Adaptation, ProtocolError> {
+    pub fn adaptation(
+        self,
+        set: &str,
+        requested: Option<usize>,
+    ) -> Result<Adaptation, ProtocolError> {
         match self {
             Protocol::Plain => Ok(Adaptation {
                 steps: requested.unwrap_or(0),

@@ -113,7 +113,8 @@ impl Matcher for AutoMatcher {
                 break;
             }
         }
-        let (_, mut result) = best.ok_or_else(|| MatchError::InvalidInput("no model ran".into()))?;
+        let (_, mut result) =
+            best.ok_or_else(|| MatchError::InvalidInput("no model ran".into()))?;
         result.timings = timings;
         result.model_candidates = candidates;
         Ok(result)
@@ -220,13 +221,15 @@ mod tests {
     fn a_convincing_first_map_skips_the_other_models() {
         let s = shape();
         let (good, bad) = (Fixed::new("good", true), Fixed::new("bad", false));
-        let auto = AutoMatcher::new(vec![good.clone(), bad.clone()], AutoParams::default()).unwrap();
+        let auto =
+            AutoMatcher::new(vec![good.clone(), bad.clone()], AutoParams::default()).unwrap();
         let r = auto.match_shapes(&s, &s, &CancelFlag::new()).unwrap();
         assert_eq!(r.model_candidates.len(), 1);
         assert_eq!(bad.runs.load(std::sync::atomic::Ordering::SeqCst), 0);
         // A poor first map does not stop the search.
         let (good, bad) = (Fixed::new("good", true), Fixed::new("bad", false));
-        let auto = AutoMatcher::new(vec![bad.clone(), good.clone()], AutoParams::default()).unwrap();
+        let auto =
+            AutoMatcher::new(vec![bad.clone(), good.clone()], AutoParams::default()).unwrap();
         let r = auto.match_shapes(&s, &s, &CancelFlag::new()).unwrap();
         assert_eq!(r.model_candidates.len(), 2);
         assert_eq!(r.model.as_deref(), Some("good-000000000000"));

@@ -146,7 +146,9 @@ pub enum LearnedError {
     },
     #[error("an ensemble needs at least one network")]
     EmptyEnsemble,
-    #[error("unknown model {name:?}: the shipped models are {known} (`pdcmatch models` lists them)")]
+    #[error(
+        "unknown model {name:?}: the shipped models are {known} (`pdcmatch models` lists them)"
+    )]
     UnknownModel { name: String, known: String },
     #[error("weights {path} take {in_channels} input channels, which does not fit {input:?} input")]
     InputMismatch {

@@ -2,7 +2,9 @@
 //! in one frame (the SMAL model: y up, heading within +-90 degrees of the training shapes') sees
 //! a rotated input as another shape.
 //!
-//! [`Orientation::Principal`] turns both shapes into their principal frames before the network
+//! [`Orientation::Gated`] (the default) matches in the caller's frame and, when that map's pair
+//! quality says it is poor, also in the principal frames. [`Orientation::Principal`] turns both
+//! shapes into their principal frames before the network
 //! sees them: the mass-weighted covariance of the positions gives three axes, ordered by
 //! decreasing variance and mapped to x, y, z (for a standing quadruped: length, height, width).
 //! Each axis has a sign ambiguity. The target's signs are fixed by the sign of its third moment
@@ -28,12 +30,19 @@ use crate::timing::Timings;
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
 pub enum Orientation {
     /// The caller's frame (the model's training frame is the caller's responsibility).
-    #[default]
     AsGiven,
     /// Both shapes in their principal frames; the source's sign ambiguity resolved by quality
     /// (four matches per pair).
     Principal,
+    /// As given first; when that map's quality is below [`GATE_QUALITY`] (an input in another
+    /// frame than the model's), also the principal frames, keeping the best of the five maps.
+    #[default]
+    Gated,
 }
+
+/// [`Orientation::Gated`]'s threshold: the pair quality below which the caller's frame is
+/// taken to be the wrong one (docs/experiments.md, "Orientation of xyz models").
+pub const GATE_QUALITY: f64 = 0.8;
 
 /// Sign flips of the source's principal axes tried: the identity and the three proper
 /// rotations by 180 degrees about one axis.
@@ -51,7 +60,11 @@ pub fn principal_frame(positions: &[[f64; 3]], mass: &[f64]) -> ([[f64; 3]; 3], 
     let total: f64 = mass.iter().filter(|m| m.is_finite()).sum();
     let weight = |i: usize| {
         let m = mass.get(i).copied().unwrap_or(0.0);
-        if m.is_finite() && total > 0.0 { m / total } else { 0.0 }
+        if m.is_finite() && total > 0.0 {
+            m / total
+        } else {
+            0.0
+        }
     };
     let mut c = [0.0; 3];
     for (i, p) in positions.iter().enumerate() {
@@ -124,14 +137,19 @@ pub fn unrotate(r: [[f64; 3]; 3], c: [f64; 3], q: [f64; 3]) -> [f64; 3] {
     [0, 1, 2].map(|a| r[0][a] * q[0] + r[1][a] * q[1] + r[2][a] * q[2] + c[a])
 }
 
-/// An xyz model's matcher with both shapes in their principal frames ([`Orientation::Principal`]).
+/// An xyz model's matcher with both shapes in their principal frames
+/// ([`Orientation::Principal`]), or only when the caller's frame scores below `gate`
+/// ([`Orientation::Gated`]).
 pub struct PrincipalFrames {
     inner: std::sync::Arc<dyn Matcher>,
+    gate: Option<f64>,
 }
 
 impl PrincipalFrames {
-    pub fn new(inner: std::sync::Arc<dyn Matcher>) -> Self {
-        Self { inner }
+    /// `gate`: match as given first and keep that map when its quality is at least this;
+    /// `None`: principal frames only.
+    pub fn new(inner: std::sync::Arc<dyn Matcher>, gate: Option<f64>) -> Self {
+        Self { inner, gate }
     }
 }
 
@@ -154,27 +172,43 @@ impl Matcher for PrincipalFrames {
         target: &PreparedShape,
         cancel: &CancelFlag,
     ) -> Result<MatchResult, MatchError> {
+        let weights = QualityWeights::default();
+        let score = |s: &PreparedShape, t: &PreparedShape, r: &MatchResult| {
+            pair_quality(
+                s,
+                t,
+                &r.target_from_source,
+                &r.confidence,
+                r.fmap_source_from_target.as_ref(),
+                &weights,
+            )
+            .score
+        };
+        let mut timings = Timings::new();
+        let mut as_given = None;
+        if let Some(gate) = self.gate {
+            let result = self.inner.match_shapes(source, target, cancel)?;
+            let q = score(source, target, &result);
+            if q >= gate {
+                return Ok(result);
+            }
+            for (stage, ms) in &result.timings.0 {
+                timings.add(&format!("as_given/{stage}"), *ms);
+            }
+            as_given = Some((q, result));
+        }
         let t0 = std::time::Instant::now();
         let (r_t, c_t) = principal_frame(&target.mesh.positions, &target.mass);
         let (r_s, c_s) = principal_frame(&source.mesh.positions, &source.mass);
         let target_rotated = rotated_copy(target, r_t, c_t);
-        let frames_ms = t0.elapsed().as_secs_f64() * 1e3;
-        let weights = QualityWeights::default();
+        timings.add("principal_frames", t0.elapsed().as_secs_f64() * 1e3);
         let mut best: Option<(f64, MatchResult)> = None;
-        let mut timings = Timings::new();
-        timings.add("principal_frames", frames_ms);
         for (i, signs) in CANDIDATES.iter().enumerate() {
             let source_rotated = rotated_copy(source, flipped(r_s, *signs), c_s);
-            let result = self.inner.match_shapes(&source_rotated, &target_rotated, cancel)?;
-            let score = pair_quality(
-                &source_rotated,
-                &target_rotated,
-                &result.target_from_source,
-                &result.confidence,
-                result.fmap_source_from_target.as_ref(),
-                &weights,
-            )
-            .score;
+            let result = self
+                .inner
+                .match_shapes(&source_rotated, &target_rotated, cancel)?;
+            let score = score(&source_rotated, &target_rotated, &result);
             for (stage, ms) in &result.timings.0 {
                 timings.add(&format!("frame{i}/{stage}"), *ms);
             }
@@ -182,13 +216,18 @@ impl Matcher for PrincipalFrames {
                 best = Some((score, result));
             }
         }
-        let (_, mut result) =
+        let (q, mut result) =
             best.ok_or_else(|| MatchError::InvalidInput("no orientation was tried".into()))?;
         // The deformation was fitted in the target's principal frame: back to its own.
         if let Some(d) = result.deformed_source.as_mut() {
             for p in d.iter_mut() {
                 *p = unrotate(r_t, c_t, *p);
             }
+        }
+        if let Some((q_given, given)) = as_given
+            && q_given >= q
+        {
+            result = given;
         }
         result.timings = timings;
         Ok(result)
@@ -207,7 +246,11 @@ mod tests {
             .iter()
             .map(|p| {
                 let bump = if p[0] > 0.5 { 0.4 * p[0] } else { 0.0 };
-                [2.0 * p[0] + 0.3 * p[0] * p[0], 1.2 * p[1] + bump, 0.5 * p[2]]
+                [
+                    2.0 * p[0] + 0.3 * p[0] * p[0],
+                    1.2 * p[1] + bump,
+                    0.5 * p[2],
+                ]
             })
             .collect();
         let m = (0..p.len()).map(|i| 1.0 + 0.1 * (i % 3) as f64).collect();
@@ -257,6 +300,87 @@ mod tests {
         // Every candidate flip is a proper rotation.
         for s in CANDIDATES {
             assert_eq!(s.iter().product::<f64>(), 1.0);
+        }
+    }
+
+    /// Identity or collapsed maps, counting calls.
+    struct Counting {
+        good: bool,
+        calls: std::sync::atomic::AtomicUsize,
+    }
+
+    impl Matcher for Counting {
+        fn name(&self) -> &str {
+            "learned"
+        }
+
+        fn match_shapes(
+            &self,
+            source: &PreparedShape,
+            target: &PreparedShape,
+            _cancel: &CancelFlag,
+        ) -> Result<MatchResult, MatchError> {
+            self.calls.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            let n = source.n_vertices();
+            let (map, conf): (Vec<u32>, Vec<f64>) = match self.good {
+                true => ((0..n as u32).collect(), vec![0.95; n]),
+                false => (vec![0; n], vec![0.2; n]),
+            };
+            let fmap = crate::fmap::fmap_from_pointmap(
+                &map,
+                target.basis.evecs.as_ref(),
+                source.basis.evecs_t_mass.as_ref(),
+                faer::Par::Seq,
+            )
+            .map_err(MatchError::from_fmap("counting"))?;
+            Ok(MatchResult {
+                target_from_source: map,
+                confidence: conf,
+                fmap_source_from_target: fmap,
+                deformed_source: Some(source.mesh.positions.clone()),
+                timings: Timings::new(),
+                quality: None,
+                components: None,
+                method: "learned".into(),
+                model: None,
+                model_candidates: Vec::new(),
+            })
+        }
+    }
+
+    #[test]
+    fn the_gate_keeps_a_good_map_in_the_given_frame_and_searches_otherwise() {
+        let mut params = crate::prepare::PrepareParams::default();
+        params.eigen.k = 30;
+        params.k_descriptor = 30;
+        let shape = crate::prepare::prepare_mesh(
+            crate::shapes::torus(20, 10, 1.0, 0.35),
+            &crate::mesh::ReadInfo::default(),
+            &params,
+            &CancelFlag::new(),
+        )
+        .unwrap();
+        for (good, calls) in [(true, 1), (false, 1 + CANDIDATES.len())] {
+            let inner = std::sync::Arc::new(Counting {
+                good,
+                calls: Default::default(),
+            });
+            let gated = PrincipalFrames::new(inner.clone(), Some(GATE_QUALITY));
+            let r = gated
+                .match_shapes(&shape, &shape, &CancelFlag::new())
+                .unwrap();
+            assert_eq!(inner.calls.load(std::sync::atomic::Ordering::SeqCst), calls);
+            assert_eq!(r.target_from_source.len(), shape.n_vertices());
+            // A deformation fitted in the principal frame comes back in the target's own.
+            let d = r.deformed_source.unwrap();
+            let worst = d
+                .iter()
+                .zip(&shape.mesh.positions)
+                .flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs()))
+                .fold(0.0, f64::max);
+            if good {
+                assert!(worst < 1e-12, "{worst}");
+            }
         }
     }
 

@@ -142,7 +142,10 @@ impl LearnedMatcher {
     }
 
     /// The learned method with a shipped model.
-    pub fn registered(model: &RegisteredModel, params: LearnedParams) -> Result<Self, LearnedError> {
+    pub fn registered(
+        model: &RegisteredModel,
+        params: LearnedParams,
+    ) -> Result<Self, LearnedError> {
         let origin = model.origin();
         let net = DiffusionNet::from_safetensors_bytes(model.bytes, &origin, &Device::Cpu)?;
         Self::from_nets(vec![net], model.id(), &[origin], params)
@@ -180,7 +183,10 @@ mod tests {
         match "pdcmatch_cats".parse::<ModelChoice>() {
             Err(LearnedError::UnknownModel { name, known }) => {
                 assert_eq!(name, "pdcmatch_cats");
-                assert!(known.contains("pdcmatch_smal") && known.contains("auto"), "{known}");
+                assert!(
+                    known.contains("pdcmatch_smal") && known.contains("auto"),
+                    "{known}"
+                );
             }
             other => panic!("{other:?}"),
         }

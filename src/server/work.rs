@@ -46,9 +46,8 @@ pub fn prepare_params(
             state.config.max_k
         )));
     }
-    let mut p =
-        PrepareParams::for_method(matcher, k, state.config.threads_per_worker)
-            .map_err(|e| AppError::bad_request(e.to_string()))?;
+    let mut p = PrepareParams::for_method(matcher, k, state.config.threads_per_worker)
+        .map_err(|e| AppError::bad_request(e.to_string()))?;
     p.gradients = state.config.gradients;
     p.limits = read_limits(state);
     Ok(p)

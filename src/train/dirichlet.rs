@@ -81,7 +81,10 @@ mod tests {
         let f_vals: [f64; 8] = [1.0, 2.0, 4.0, 7.0, -1.0, 0.5, 3.0, 2.0];
         // Columns: f_a = (1, 4, -1, 3), f_b = (2, 7, 0.5, 2) at vertices 0..3.
         let f = Tensor::from_slice(&f_vals, (4, 2), &Device::Cpu).unwrap();
-        let e = dirichlet_energy(&f, &l).unwrap().to_scalar::<f64>().unwrap();
+        let e = dirichlet_energy(&f, &l)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
         let side = |c: usize| {
             let v = |i: usize| f_vals[2 * i + c];
             [(0, 1), (1, 2), (2, 3), (3, 0)]
@@ -95,7 +98,10 @@ mod tests {
         assert!((e - want).abs() < 1e-8 * want, "{e} vs {want}");
         // Constants have no energy.
         let ones = Tensor::ones((4, 3), DType::F64, &Device::Cpu).unwrap();
-        let zero = dirichlet_energy(&ones, &l).unwrap().to_scalar::<f64>().unwrap();
+        let zero = dirichlet_energy(&ones, &l)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
         assert!(zero.abs() < 1e-12, "{zero}");
     }
 
@@ -130,7 +136,10 @@ mod tests {
             .unwrap();
         let energy = |v: &[f64]| {
             let t = Tensor::from_slice(v, (n, 3), &Device::Cpu).unwrap();
-            dirichlet_energy(&t, &l).unwrap().to_scalar::<f64>().unwrap()
+            dirichlet_energy(&t, &l)
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap()
         };
         let h = 1e-5;
         for i in [0, 7, 3 * n / 2, 3 * n - 1] {
@@ -138,7 +147,11 @@ mod tests {
             up[i] += h;
             down[i] -= h;
             let fd = (energy(&up) - energy(&down)) / (2.0 * h);
-            assert!((fd - g[i]).abs() < 1e-6 * (1.0 + fd.abs()), "entry {i}: fd {fd}, grad {}", g[i]);
+            assert!(
+                (fd - g[i]).abs() < 1e-6 * (1.0 + fd.abs()),
+                "entry {i}: fd {fd}, grad {}",
+                g[i]
+            );
         }
     }
 }

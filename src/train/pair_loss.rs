@@ -19,10 +19,10 @@ use std::sync::Arc;
 use candle_core::{D, Tensor};
 use faer::Mat;
 
+use super::dirichlet::dirichlet_energy;
 use super::em_tensor::{normalize_points_tensor, pdc_em_tensor};
 use super::matmul_op::matmul;
 use super::softmap_pair_op::soft_maps_of_pair;
-use super::dirichlet::dirichlet_energy;
 use super::solve_op::row_regularized_solve;
 use crate::features::{FeatureError, InputKind, ShapeInputs, SparseCsr};
 use crate::fmap::resolvent_mask;
