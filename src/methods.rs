@@ -109,7 +109,7 @@ pub struct MatcherOptions {
     /// Which shipped model the learned method runs (`--model`; not with `--weights`).
     pub model: ModelChoice,
     /// How xyz-input models see the inputs' orientation (`--orientation`; WKS models are
-    /// intrinsic and ignore it). `None`: as given.
+    /// intrinsic and ignore it). `None`: [`Orientation::Gated`].
     pub orientation: Option<Orientation>,
 }
 
@@ -175,11 +175,13 @@ pub fn matcher_for(
 /// `matcher`, in the principal frames of both shapes when it takes xyz input and
 /// `orientation` asks for it.
 fn oriented(matcher: LearnedMatcher, orientation: Option<Orientation>) -> Box<dyn Matcher> {
+    use crate::learned::orient::GATE_QUALITY;
     match (matcher.input(), orientation.unwrap_or_default()) {
-        (crate::features::InputKind::Xyz, Orientation::Principal) => {
-            Box::new(PrincipalFrames::new(Arc::new(matcher)))
+        (crate::features::InputKind::Wks, _) | (_, Orientation::AsGiven) => Box::new(matcher),
+        (_, Orientation::Principal) => Box::new(PrincipalFrames::new(Arc::new(matcher), None)),
+        (_, Orientation::Gated) => {
+            Box::new(PrincipalFrames::new(Arc::new(matcher), Some(GATE_QUALITY)))
         }
-        _ => Box::new(matcher),
     }
 }
 
