@@ -54,8 +54,9 @@ pub static MODELS: &[RegisteredModel] = &[
         input: InputKind::Xyz,
         categories: &["quadrupeds"],
         trained_on: &["SMAL_r"],
-        summary: "Four-legged animals (cats, dogs, horses, cows, hippos, ...) in the SMAL \
-                  frame: y up, facing +x; other orientations are aligned first (xyz input).",
+        summary: "Four-legged animals (cats, dogs, horses, cows, hippos, ...); xyz input \
+                  trained y up, other orientations searched in principal frames when the map \
+                  scores low.",
         bytes: include_bytes!("../../assets/models/pdcmatch_smal.safetensors"),
         card: include_str!("../../assets/models/pdcmatch_smal.md"),
     },
