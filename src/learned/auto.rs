@@ -127,63 +127,7 @@ mod tests {
     use crate::mesh::ReadInfo;
     use crate::prepare::{PrepareParams, prepare_mesh};
 
-    /// A fixed map: the identity (a perfect self-match) or everything onto vertex 0.
-    struct Fixed {
-        model: &'static str,
-        identity: bool,
-        runs: std::sync::atomic::AtomicUsize,
-    }
-
-    impl Fixed {
-        fn new(model: &'static str, identity: bool) -> Arc<Self> {
-            Arc::new(Self {
-                model,
-                identity,
-                runs: Default::default(),
-            })
-        }
-    }
-
-    impl Matcher for Fixed {
-        fn name(&self) -> &str {
-            "learned"
-        }
-
-        fn match_shapes(
-            &self,
-            source: &PreparedShape,
-            target: &PreparedShape,
-            _cancel: &CancelFlag,
-        ) -> Result<MatchResult, MatchError> {
-            self.runs.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-            let n = source.n_vertices();
-            let (map, conf): (Vec<u32>, Vec<f64>) = match self.identity {
-                true => ((0..n as u32).collect(), vec![0.95; n]),
-                false => (vec![0; n], vec![0.2; n]),
-            };
-            let fmap = crate::fmap::fmap_from_pointmap(
-                &map,
-                target.basis.evecs.as_ref(),
-                source.basis.evecs_t_mass.as_ref(),
-                faer::Par::Seq,
-            )
-            .map_err(MatchError::from_fmap("fixed"))?;
-            let mut timings = crate::timing::Timings::new();
-            timings.add("fixed", 1.0);
-            Ok(MatchResult {
-                target_from_source: map,
-                confidence: conf,
-                fmap_source_from_target: fmap,
-                deformed_source: None,
-                timings,
-                quality: None,
-                components: None,
-                method: "learned".into(),
-                model: Some(format!("{}-000000000000", self.model)),
-                model_candidates: Vec::new(),
-            })
-        }
-    }
+    use crate::learned::fixed_matcher::FixedMap as Fixed;
 
     fn shape() -> PreparedShape {
         let mut params = PrepareParams::default();

@@ -15,6 +15,8 @@
 pub mod adapt;
 pub mod auto;
 mod feature_cache;
+#[cfg(test)]
+mod fixed_matcher;
 pub mod orient;
 pub mod registry;
 

@@ -303,50 +303,7 @@ mod tests {
         }
     }
 
-    /// Identity or collapsed maps, counting calls.
-    struct Counting {
-        good: bool,
-        calls: std::sync::atomic::AtomicUsize,
-    }
-
-    impl Matcher for Counting {
-        fn name(&self) -> &str {
-            "learned"
-        }
-
-        fn match_shapes(
-            &self,
-            source: &PreparedShape,
-            target: &PreparedShape,
-            _cancel: &CancelFlag,
-        ) -> Result<MatchResult, MatchError> {
-            self.calls.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-            let n = source.n_vertices();
-            let (map, conf): (Vec<u32>, Vec<f64>) = match self.good {
-                true => ((0..n as u32).collect(), vec![0.95; n]),
-                false => (vec![0; n], vec![0.2; n]),
-            };
-            let fmap = crate::fmap::fmap_from_pointmap(
-                &map,
-                target.basis.evecs.as_ref(),
-                source.basis.evecs_t_mass.as_ref(),
-                faer::Par::Seq,
-            )
-            .map_err(MatchError::from_fmap("counting"))?;
-            Ok(MatchResult {
-                target_from_source: map,
-                confidence: conf,
-                fmap_source_from_target: fmap,
-                deformed_source: Some(source.mesh.positions.clone()),
-                timings: Timings::new(),
-                quality: None,
-                components: None,
-                method: "learned".into(),
-                model: None,
-                model_candidates: Vec::new(),
-            })
-        }
-    }
+    use crate::learned::fixed_matcher::FixedMap;
 
     #[test]
     fn the_gate_keeps_a_good_map_in_the_given_frame_and_searches_otherwise() {
@@ -361,15 +318,12 @@ mod tests {
         )
         .unwrap();
         for (good, calls) in [(true, 1), (false, 1 + CANDIDATES.len())] {
-            let inner = std::sync::Arc::new(Counting {
-                good,
-                calls: Default::default(),
-            });
+            let inner = FixedMap::new("m", good);
             let gated = PrincipalFrames::new(inner.clone(), Some(GATE_QUALITY));
             let r = gated
                 .match_shapes(&shape, &shape, &CancelFlag::new())
                 .unwrap();
-            assert_eq!(inner.calls.load(std::sync::atomic::Ordering::SeqCst), calls);
+            assert_eq!(inner.runs.load(std::sync::atomic::Ordering::SeqCst), calls);
             assert_eq!(r.target_from_source.len(), shape.n_vertices());
             // A deformation fitted in the principal frame comes back in the target's own.
             let d = r.deformed_source.unwrap();
