@@ -435,3 +435,22 @@ pub async fn refuse_oversized(
         _ => next.run(req).await,
     }
 }
+
+/// The models this server serves.
+#[utoipa::path(get, path = "/v1/models", tag = "models",
+    responses((status = 200, description = "The models a request's `model` option may name", body = super::models::ModelList)))]
+pub async fn list_models(State(state): State<AppState>) -> Json<super::models::ModelList> {
+    let served = &state.models;
+    Json(if served.per_request() {
+        super::models::ModelList {
+            default: served.default_name().map(str::to_string),
+            ..super::models::model_list()
+        }
+    } else {
+        super::models::ModelList {
+            models: Vec::new(),
+            default: served.default_name().map(str::to_string),
+            auto: false,
+        }
+    })
+}

@@ -63,7 +63,7 @@ pub fn app(state: AppState) -> Router {
             get(uploads::get_mesh).delete(uploads::delete_mesh),
         )
         .route("/v1/meshes/{id}/geometry", get(uploads::get_geometry))
-        .route("/v1/models", get(models::list_models))
+        .route("/v1/models", get(handlers::list_models))
         .route("/v1/jobs", post(handlers::create_job))
         .route(
             "/v1/jobs/{id}",

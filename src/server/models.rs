@@ -1,4 +1,5 @@
-//! The models a request can name (`"model"` in its options) and `GET /v1/models`.
+//! The models a request can name (`"model"` in its options) and the body of `GET /v1/models`
+//! (its handler is in `handlers`).
 //!
 //! A server running the learned method with its shipped models (no `--weights`) serves every
 //! registered model and `auto`; its default is `--model` (the registry's default when not
@@ -7,11 +8,7 @@
 
 use std::sync::Arc;
 
-use axum::Json;
-use axum::extract::State;
-
 use super::error::AppError;
-use super::state::AppState;
 use crate::features::InputKind;
 use crate::learned::auto::{AutoMatcher, AutoParams};
 use crate::learned::registry::{AUTO, DEFAULT_MODEL, MODELS, ModelChoice, RegisteredModel};
@@ -173,23 +170,4 @@ pub fn model_list() -> ModelList {
         default: Some(DEFAULT_MODEL.into()),
         auto: true,
     }
-}
-
-/// The models this server serves.
-#[utoipa::path(get, path = "/v1/models", tag = "models",
-    responses((status = 200, description = "The models a request's `model` option may name", body = ModelList)))]
-pub async fn list_models(State(state): State<AppState>) -> Json<ModelList> {
-    let served = &state.models;
-    Json(if served.per_request() {
-        ModelList {
-            default: served.default_name().map(str::to_string),
-            ..model_list()
-        }
-    } else {
-        ModelList {
-            models: Vec::new(),
-            default: served.default_name().map(str::to_string),
-            auto: false,
-        }
-    })
 }

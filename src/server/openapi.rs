@@ -10,7 +10,7 @@ use axum::response::{IntoResponse, Response};
 use utoipa::OpenApi;
 
 use super::error::AppError;
-use super::{handlers, models, telemetry, uploads, viewer};
+use super::{handlers, telemetry, uploads, viewer};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -26,7 +26,7 @@ use super::{handlers, models, telemetry, uploads, viewer};
         uploads::get_mesh,
         uploads::delete_mesh,
         uploads::get_geometry,
-        models::list_models,
+        handlers::list_models,
         handlers::create_job,
         handlers::get_job,
         handlers::cancel_job,
