@@ -93,6 +93,23 @@ pub struct ModelCandidate {
     pub quality: f64,
 }
 
+impl MatchResult {
+    /// The pair quality score ([`crate::quality::pair_quality`] with the default weights) of
+    /// this result as a match of the main parts of `source` onto `target`: how methods that
+    /// choose between maps (the quality gate, `auto`, the orientation search) compare them.
+    pub fn quality_score(&self, source: &PreparedShape, target: &PreparedShape) -> f64 {
+        crate::quality::pair_quality(
+            source,
+            target,
+            &self.target_from_source,
+            &self.confidence,
+            self.fmap_source_from_target.as_ref(),
+            &crate::quality::QualityWeights::default(),
+        )
+        .score
+    }
+}
+
 /// A matching method. Implementations must check `cancel` inside long loops.
 pub trait Matcher: Send + Sync {
     fn name(&self) -> &str;

@@ -13,7 +13,6 @@ use std::sync::Arc;
 use crate::cancel::CancelFlag;
 use crate::matcher::{MatchError, MatchResult, Matcher, ModelCandidate};
 use crate::prepare::PreparedShape;
-use crate::quality::{QualityWeights, pair_quality};
 
 use super::LearnedError;
 
@@ -53,11 +52,6 @@ impl AutoMatcher {
         }
         Ok(Self { members, params })
     }
-
-    /// Members, in run order.
-    pub fn n_members(&self) -> usize {
-        self.members.len()
-    }
 }
 
 impl Matcher for AutoMatcher {
@@ -79,21 +73,12 @@ impl Matcher for AutoMatcher {
         target: &PreparedShape,
         cancel: &CancelFlag,
     ) -> Result<MatchResult, MatchError> {
-        let weights = QualityWeights::default();
         let mut best: Option<(f64, MatchResult)> = None;
         let mut candidates = Vec::with_capacity(self.members.len());
         let mut timings = crate::timing::Timings::new();
         for member in &self.members {
             let result = member.match_shapes(source, target, cancel)?;
-            let score = pair_quality(
-                source,
-                target,
-                &result.target_from_source,
-                &result.confidence,
-                result.fmap_source_from_target.as_ref(),
-                &weights,
-            )
-            .score;
+            let score = result.quality_score(source, target);
             let model = result.model.clone().unwrap_or_else(|| member.name().into());
             // Stages per member, under the model's name without its hash.
             let name = model.rsplit_once('-').map_or(model.as_str(), |(n, _)| n);

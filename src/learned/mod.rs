@@ -524,17 +524,7 @@ impl Matcher for LearnedMatcher {
         let Some(threshold) = p.refine_below_quality.filter(|_| !p.refine) else {
             return Ok(result);
         };
-        let quality = |r: &MatchResult| {
-            crate::quality::pair_quality(
-                source,
-                target,
-                &r.target_from_source,
-                &r.confidence,
-                r.fmap_source_from_target.as_ref(),
-                &crate::quality::QualityWeights::default(),
-            )
-            .score
-        };
+        let quality = |r: &MatchResult| r.quality_score(source, target);
         let before = quality(&result);
         if before >= threshold {
             return Ok(result);

@@ -23,7 +23,6 @@ use faer::Mat;
 use crate::cancel::CancelFlag;
 use crate::matcher::{MatchError, MatchResult, Matcher};
 use crate::prepare::PreparedShape;
-use crate::quality::{QualityWeights, pair_quality};
 use crate::timing::Timings;
 
 /// How an xyz model sees its inputs' orientation.
@@ -172,18 +171,7 @@ impl Matcher for PrincipalFrames {
         target: &PreparedShape,
         cancel: &CancelFlag,
     ) -> Result<MatchResult, MatchError> {
-        let weights = QualityWeights::default();
-        let score = |s: &PreparedShape, t: &PreparedShape, r: &MatchResult| {
-            pair_quality(
-                s,
-                t,
-                &r.target_from_source,
-                &r.confidence,
-                r.fmap_source_from_target.as_ref(),
-                &weights,
-            )
-            .score
-        };
+        let score = |s: &PreparedShape, t: &PreparedShape, r: &MatchResult| r.quality_score(s, t);
         let mut timings = Timings::new();
         let mut as_given = None;
         if let Some(gate) = self.gate {
