@@ -24,9 +24,8 @@
 # self pair included. The error column is eval's mean over the non-self pairs (a perturbed
 # shape matched to itself is trivial), the AUC eval's over all of them; the ratio is the
 # kind's error over the clean row's, per method. Slow rows: subdivide (80k-vertex shapes,
-# ~1.6 GB of distance rows per target). The unweld row is not a measurement: eval's geodesic
-# distances use the target's own edge graph, which for a triangle soup is one triangle per
-# component, so every error is at most one triangle wide.
+# ~1.6 GB of distance rows per target). The unweld row is measured on the welded surface: eval
+# welds a triangle-soup target's bitwise-equal vertices for its distances, as prepare does.
 set -euo pipefail
 
 data=../shared/data

@@ -31,6 +31,7 @@ use crate::matcher::{ComponentsMatched, MatchError, MatchResult, Matcher};
 use crate::mesh::TriMesh;
 use crate::mesh::components::UNREFERENCED;
 use crate::mesh::rigid::RigidMotion;
+use crate::pdc::confidence::{ConfidenceWeights, VertexSignals, vertex_signals};
 use crate::prepare::PreparedShape;
 use crate::quality::{QualityWeights, pair_quality};
 
@@ -46,6 +47,22 @@ pub fn match_inputs(
     target: &PreparedShape,
     cancel: &CancelFlag,
 ) -> Result<MatchResult, MatchError> {
+    match_inputs_with_signals(matcher, source, target, cancel).map(|(result, _)| result)
+}
+
+/// [`match_inputs`] and the confidence signals of the source main part (`[n_s][N_SIGNALS]`,
+/// main-part vertex order, [`crate::pdc::confidence::vertex_signals`]), for calibrating the
+/// confidence weights on training pairs.
+///
+/// The method's confidences (the PDC posteriors) become calibrated confidences here
+/// ([`ConfidenceWeights::default`]); the pair quality is computed from the posteriors, as its
+/// weights were fitted on them.
+pub fn match_inputs_with_signals(
+    matcher: &dyn Matcher,
+    source: &PreparedShape,
+    target: &PreparedShape,
+    cancel: &CancelFlag,
+) -> Result<(MatchResult, VertexSignals), MatchError> {
     let mut result = matcher.match_shapes(source, target, cancel)?;
     let quality = pair_quality(
         source,
@@ -55,6 +72,32 @@ pub fn match_inputs(
         result.fmap_source_from_target.as_ref(),
         &QualityWeights::default(),
     );
+    let signals = if result.confidence.len() == source.n_vertices() {
+        let mut timings = std::mem::take(&mut result.timings);
+        let signals = timings.time("confidence", || {
+            vertex_signals(
+                source,
+                target,
+                &result.target_from_source,
+                &result.confidence,
+                result.deformed_source.as_deref(),
+            )
+        });
+        result.timings = timings;
+        let graph = VertexGraph::new(source.laplacian.symbolic());
+        let calibrated = ConfidenceWeights::default().apply(&signals);
+        for (i, (c, new)) in result.confidence.iter_mut().zip(calibrated).enumerate() {
+            // A vertex that no face uses carries no surface: its match means nothing.
+            *c = if graph.neighbors(i).next().is_some() {
+                new
+            } else {
+                0.0
+            };
+        }
+        signals
+    } else {
+        VertexSignals { rows: Vec::new() }
+    };
     let unreferenced = source.report.unreferenced_vertices.min(source.n_vertices());
     let mut report = ComponentsMatched {
         source_main_vertices: source.n_vertices() - unreferenced,
@@ -74,7 +117,7 @@ pub fn match_inputs(
     }
     result.quality = Some(quality);
     result.components = Some(report);
-    Ok(result)
+    Ok((result, signals))
 }
 
 type Expanded = (Vec<u32>, Vec<f64>, Option<Vec<[f64; 3]>>, ComponentsMatched);

@@ -342,3 +342,109 @@ fn run_evaluation_synthetic_end_to_end() {
     );
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// Sends source vertex `i` to the target input vertex nearest to the position of `i`'s
+/// first neighbour on the source (a one-ring slip), so every error is one edge's geodesic.
+struct SlipMatcher;
+
+impl Matcher for SlipMatcher {
+    fn name(&self) -> &str {
+        "slip"
+    }
+    fn match_shapes(
+        &self,
+        source: &PreparedShape,
+        target: &PreparedShape,
+        _cancel: &CancelFlag,
+    ) -> Result<MatchResult, MatchError> {
+        let graph =
+            EdgeGraph::new(&source.mesh).map_err(|e| MatchError::InvalidInput(e.to_string()))?;
+        let tp = &target.mesh.positions;
+        let map = (0..source.n_vertices())
+            .map(|i| {
+                let k = graph.neighbors(i).next().map_or(i, |(k, _)| k);
+                let p = source.mesh.positions[k];
+                let d = |j: usize| (0..3).map(|c| (tp[j][c] - p[c]).powi(2)).sum::<f64>();
+                (0..tp.len())
+                    .min_by(|&a, &b| d(a).total_cmp(&d(b)))
+                    .unwrap_or(0) as u32
+            })
+            .collect();
+        Ok(MatchResult {
+            target_from_source: map,
+            confidence: vec![1.0; source.n_vertices()],
+            fmap_source_from_target: faer::Mat::zeros(0, 0),
+            deformed_source: None,
+            timings: Timings::new(),
+            quality: None,
+            components: None,
+            method: "slip".into(),
+            model: None,
+        })
+    }
+}
+
+#[test]
+fn an_unwelded_target_is_scored_on_its_welded_surface() {
+    let root = temp_dir("eval-unweld");
+    let data = root.join("soup");
+    std::fs::create_dir_all(data.join("off")).expect("mkdir");
+    std::fs::create_dir_all(data.join("corres")).expect("mkdir");
+    let sphere = icosphere(2, 1.0);
+    let n = sphere.n_vertices();
+    // The soup: three own vertices per face; vertex v's landmark is the first corner using it.
+    let mut positions = Vec::new();
+    let mut faces = Vec::new();
+    let mut first_corner = vec![u32::MAX; n];
+    for f in &sphere.faces {
+        let base = positions.len() as u32;
+        for (c, &v) in f.iter().enumerate() {
+            positions.push(sphere.positions[v as usize]);
+            if first_corner[v as usize] == u32::MAX {
+                first_corner[v as usize] = base + c as u32;
+            }
+        }
+        faces.push([base, base + 1, base + 2]);
+    }
+    let soup = TriMesh::new(positions, faces);
+    std::fs::write(data.join("off/a.off"), write_off(&sphere)).expect("off");
+    std::fs::write(data.join("off/b.off"), write_off(&soup)).expect("off");
+    let vts: String = first_corner
+        .iter()
+        .map(|c| format!("{}\n", c + 1))
+        .collect();
+    std::fs::write(data.join("corres/b.vts"), vts).expect("vts");
+    let set = BenchmarkSet::open(&data, None).expect("open");
+    let report = run_evaluation(
+        &set,
+        Split::Test,
+        None,
+        &SlipMatcher,
+        &params(),
+        &DistanceCache::new(None),
+        false,
+        &CancelFlag::new(),
+    )
+    .expect("evaluate");
+    // Independently: the mean edge length of the welded sphere, normalized (which edge each
+    // vertex slips along depends on the vertex order, so compare means loosely).
+    let graph = EdgeGraph::new(&normalize(&sphere).0).expect("graph");
+    let (sum, count) = (0..n)
+        .flat_map(|i| graph.neighbors(i).map(|(_, len)| len).collect::<Vec<_>>())
+        .fold((0.0, 0usize), |(s, c), len| (s + len, c + 1));
+    let edge = 100.0 * sum / count as f64;
+    for pair in &report.pairs {
+        // On the soup's own graph every slipped landmark would be unreachable (another
+        // triangle); on the welded surface none is, and the error is one edge.
+        assert_eq!(pair.unreachable_landmarks, 0, "{pair:?}");
+        assert_eq!(pair.n_landmarks, n);
+        assert!(
+            (pair.mean_geodesic_error - edge).abs() < 0.15 * edge,
+            "{} <- {}: {} vs edge {edge}",
+            pair.target,
+            pair.source,
+            pair.mean_geodesic_error
+        );
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}

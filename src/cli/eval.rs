@@ -15,7 +15,7 @@ use pdcmatch::eval::geodesic_error::DistanceCache;
 use pdcmatch::eval::pairs::PairList;
 use pdcmatch::eval::plot::write_pck_plot;
 use pdcmatch::eval::protocol::Protocol;
-use pdcmatch::eval::report::run_pair_list;
+use pdcmatch::eval::report::run_pair_list_recording;
 use pdcmatch::methods::Method;
 use pdcmatch::prepare::PrepareParams;
 
@@ -107,6 +107,10 @@ pub struct EvalArgs {
     /// Write the full JSON report here.
     #[arg(long)]
     report: Option<PathBuf>,
+    /// Write the per-landmark confidence signals and errors here as CSV (for fitting the
+    /// confidence's weights on training pairs: scripts/fit_confidence.py).
+    #[arg(long)]
+    confidence_signals: Option<PathBuf>,
     /// Write a PNG of the PCK curve here.
     #[arg(long)]
     plot: Option<PathBuf>,
@@ -191,7 +195,13 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         None => PairList::split(&set, split),
     }
     .limited(args.limit);
-    let report = run_pair_list(
+    let mut signals_file = match &args.confidence_signals {
+        Some(path) => Some(std::io::BufWriter::new(
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
+        )),
+        None => None,
+    };
+    let report = run_pair_list_recording(
         &set,
         &pairs,
         matcher.as_ref(),
@@ -199,7 +209,12 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         &cache,
         progress,
         &CancelFlag::new(),
+        signals_file.as_mut().map(|w| w as &mut dyn std::io::Write),
     )?;
+    if let Some(mut w) = signals_file {
+        use std::io::Write;
+        w.flush().context("writing the confidence signals")?;
+    }
     if let Some(path) = &args.report {
         let with_protocol = ProtocolReport {
             protocol: args.protocol,

@@ -45,6 +45,7 @@ pub mod pairs;
 pub mod plot;
 pub mod protocol;
 pub mod report;
+pub mod signals;
 
 use std::path::{Path, PathBuf};
 

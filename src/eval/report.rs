@@ -258,17 +258,30 @@ fn ensure_prepared(
     Ok(t.elapsed().as_secs_f64() * 1e3)
 }
 
+/// A target's distance rows, its landmark vertices and how its vertices were welded.
+struct TargetRows {
+    rows: DistanceRows,
+    /// `[n_landmarks]`: the target's landmark vertices (welded, when `weld_to` is set).
+    landmarks: Vec<u32>,
+    /// `[n]`: the vertex each target vertex was welded to for the distances, when welding
+    /// joined components ([`crate::mesh::components::components`]); `None`: as read.
+    weld_to: Option<Vec<u32>>,
+}
+
 /// Distance rows of target `name` at its landmark vertices, with those landmarks.
 ///
 /// The distances use the mesh as read (normalized with [`normalize`]), not the prepared mesh:
 /// validation drops degenerate faces, whose edges the reference's distance graph still has.
+/// Bitwise-equal vertices are welded first when that joins components, exactly as `prepare`
+/// does (an unwelded export, a triangle soup, is one surface), so its edge graph is that
+/// surface's; landmark and matched vertices are then measured at their welded vertex.
 fn target_rows(
     set: &BenchmarkSet,
     name: &str,
     params: &PrepareParams,
     cache: &DistanceCache,
     cancel: &CancelFlag,
-) -> Result<(DistanceRows, Vec<u32>), EvalError> {
+) -> Result<TargetRows, EvalError> {
     let entry = set
         .shape(name)
         .ok_or_else(|| EvalError::InvalidInput(format!("{}: no shape {name}", set.name)))?;
@@ -277,10 +290,30 @@ fn target_rows(
             path: entry.mesh_path.clone(),
             source,
         })?;
-    let (mesh, _) = normalize(&mesh);
-    let landmarks = entry.correspondence.landmarks(mesh.n_vertices(), name)?;
+    let (mut mesh, _) = normalize(&mesh);
+    let mut landmarks = entry.correspondence.landmarks(mesh.n_vertices(), name)?;
+    let parts = crate::mesh::components::components(&mesh);
+    let weld_to = (parts.welded > 0).then_some(parts.weld_to);
+    if let Some(w) = &weld_to {
+        let at = |v: u32| w.get(v as usize).copied().unwrap_or(v);
+        mesh.faces = mesh
+            .faces
+            .iter()
+            .map(|f| f.map(at))
+            .filter(|f| f[0] != f[1] && f[1] != f[2] && f[0] != f[2])
+            .collect();
+        for l in landmarks.iter_mut() {
+            if *l != super::dataset::NO_COUNTERPART {
+                *l = at(*l);
+            }
+        }
+    }
     let rows = cache.rows_cancellable(name, &mesh, &landmarks, cancel)?;
-    Ok((rows, landmarks))
+    Ok(TargetRows {
+        rows,
+        landmarks,
+        weld_to,
+    })
 }
 
 /// Evaluates `matcher` on the ordered pairs of `split` ([`BenchmarkSet::pairs`], first `limit`):
@@ -329,6 +362,37 @@ pub fn run_pair_list(
     progress: bool,
     cancel: &CancelFlag,
 ) -> Result<EvalReport, EvalError> {
+    run_pair_list_recording(
+        set,
+        pair_list,
+        matcher,
+        prepare_params,
+        cache,
+        progress,
+        cancel,
+        None,
+    )
+}
+
+/// [`run_pair_list`] that also writes one CSV line per scored landmark to `signals_out`:
+/// `source,target,landmark,error,<the confidence signals>` (header first;
+/// [`crate::pdc::confidence::SIGNAL_NAMES`], error in normalized units), the data the
+/// confidence weights are fitted on (`scripts/fit_confidence.py`). Landmarks off the source's
+/// main part have no signals and are not written.
+#[allow(clippy::too_many_arguments)]
+pub fn run_pair_list_recording(
+    set: &BenchmarkSet,
+    pair_list: &PairList,
+    matcher: &dyn Matcher,
+    prepare_params: &PrepareParams,
+    cache: &DistanceCache,
+    progress: bool,
+    cancel: &CancelFlag,
+    mut signals_out: Option<&mut dyn std::io::Write>,
+) -> Result<EvalReport, EvalError> {
+    if let Some(out) = signals_out.as_mut() {
+        super::signals::write_header(*out)?;
+    }
     let pairs = &pair_list.pairs;
     let split = match &pair_list.origin {
         PairOrigin::Split(s) => *s,
@@ -352,7 +416,7 @@ pub fn run_pair_list(
     }
 
     let mut prepared: HashMap<String, PreparedShape> = HashMap::new();
-    let mut current: Option<(String, DistanceRows, Vec<u32>)> = None;
+    let mut current: Option<(String, TargetRows)> = None;
     let (mut all_err, mut all_conf) = (Vec::new(), Vec::new());
     let mut has_conf = true;
     let (mut non_self_sum, mut non_self_n) = (0.0, 0usize);
@@ -374,11 +438,19 @@ pub fn run_pair_list(
             // Free the previous target's rows before loading the next (100 MB each at 5k).
             drop(current.take());
             let t = Instant::now();
-            let (rows, lm) = target_rows(set, target, prepare_params, cache, cancel)?;
+            let rows = target_rows(set, target, prepare_params, cache, cancel)?;
             geodesic_s += t.elapsed().as_secs_f64();
-            current = Some((target.to_string(), rows, lm));
+            current = Some((target.to_string(), rows));
         }
-        let Some((_, rows, corr_target)) = current.as_ref() else {
+        let Some((
+            _,
+            TargetRows {
+                rows,
+                landmarks: corr_target,
+                weld_to,
+            },
+        )) = current.as_ref()
+        else {
             return Err(EvalError::InvalidInput("internal: no target rows".into()));
         };
         work_ms += ensure_prepared(set, target, prepare_params, cancel, &mut prepared)?;
@@ -386,16 +458,16 @@ pub fn run_pair_list(
         let (src_shape, tgt_shape) = (&prepared[source], &prepared[target]);
 
         let t = Instant::now();
-        let result = crate::assemble::match_inputs(matcher, src_shape, tgt_shape, cancel).map_err(
-            |error| match error {
-                MatchError::Cancelled => EvalError::Cancelled,
-                error => EvalError::Match {
-                    source_shape: source.to_string(),
-                    target_shape: target.to_string(),
-                    error,
-                },
-            },
-        )?;
+        let (result, signals) =
+            crate::assemble::match_inputs_with_signals(matcher, src_shape, tgt_shape, cancel)
+                .map_err(|error| match error {
+                    MatchError::Cancelled => EvalError::Cancelled,
+                    error => EvalError::Match {
+                        source_shape: source.to_string(),
+                        target_shape: target.to_string(),
+                        error,
+                    },
+                })?;
         work_ms += t.elapsed().as_secs_f64() * 1e3;
         let n_src = src_shape.n_input_vertices();
         if result.target_from_source.len() != n_src {
@@ -417,8 +489,27 @@ pub fn run_pair_list(
         let corr_source = entry.correspondence.landmarks(n_src, source)?;
         // Landmarks cut away on either shape (`0` in a .vts) have no error to measure.
         let (corr_target, corr_source) = paired_landmarks(corr_target, &corr_source)?;
-        let scored = landmark_errors(rows, &corr_target, &corr_source, &result.target_from_source)?;
+        let welded_map: Option<Vec<u32>> = weld_to.as_ref().map(|w| {
+            result
+                .target_from_source
+                .iter()
+                .map(|&j| w.get(j as usize).copied().unwrap_or(j))
+                .collect()
+        });
+        let map = welded_map.as_deref().unwrap_or(&result.target_from_source);
+        let scored = landmark_errors(rows, &corr_target, &corr_source, map)?;
         let errors = scored.errors;
+        if let Some(out) = signals_out.as_mut() {
+            super::signals::write_rows(
+                *out,
+                source,
+                target,
+                src_shape,
+                &corr_source,
+                &errors,
+                &signals,
+            )?;
+        }
         unreachable_total += scored.unreachable;
         match result.confidence.len() {
             0 => has_conf = false,

@@ -81,6 +81,10 @@ pub struct LearnedParams {
     /// scores higher. A map that quality flags (a shape missing a part, a partial flip) is where
     /// refinement repairs more than it moves; a good map is left alone, at no cost. `None`: never.
     pub refine_below_quality: Option<f64>,
+    /// With the quality gate: also refine from the network's feature argmax map (before the
+    /// spectral steps) and keep the best-scoring of the maps. Costs one more refinement on
+    /// flagged pairs only.
+    pub refine_gate_feature_map: bool,
     pub refine_params: RefineParams,
     /// Threads for the per-pair kernels (1 = sequential, 0 = all cores).
     pub threads: usize,
@@ -116,6 +120,9 @@ impl Default for LearnedParams {
             // learned maps").
             refine: false,
             refine_below_quality: Some(REFINE_BELOW_QUALITY),
+            // Repairs part of what holes break; clean pairs are never gated
+            // (docs/experiments.md, "Holes and partial shapes").
+            refine_gate_feature_map: true,
             // Learned maps are mostly right: only matches the deformation cannot explain are
             // re-matched (as accurate as re-matching all, at a fraction of the
             // nearest-neighbour work).
@@ -532,12 +539,38 @@ impl Matcher for LearnedMatcher {
         let mut timings = result.timings.clone();
         let refined = run(None, &mut timings, "pdc_refine_gated")?;
         let candidate = finish(refined, timings)?;
-        Ok(if quality(&candidate) > before {
+        let mut best = if quality(&candidate) > before {
             candidate
         } else {
             let mut kept = result;
             kept.timings = candidate.timings;
             kept
-        })
+        };
+        // A map that quality flags may have gone wrong in the spectral steps (on a shape with
+        // holes the two bases differ most); the network's own feature argmax is a second
+        // start for the refinement, and the better-scoring result is kept.
+        if p.refine_gate_feature_map {
+            let mut timings = best.timings.clone();
+            let refined = timings
+                .time("pdc_refine_features", || {
+                    pdc_refine(
+                        source,
+                        target,
+                        &maps.pyx,
+                        Some(descriptors),
+                        &p.refine_params,
+                        par,
+                        cancel,
+                    )
+                })
+                .map_err(MatchError::from_pdc("pdc_refine_features"))?;
+            let alt = finish(refined, timings)?;
+            if quality(&alt) > quality(&best) {
+                best = alt;
+            } else {
+                best.timings = alt.timings;
+            }
+        }
+        Ok(best)
     }
 }
