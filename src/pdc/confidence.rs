@@ -359,7 +359,7 @@ mod tests {
         let map: Vec<u32> = (0..n as u32).collect();
         let posterior = vec![0.9; n];
         let deformed = shape.mesh.positions.clone();
-        let s = vertex_signals(&shape, &shape, &map, &posterior, Some(&deformed));
+        let s = vertex_signals(&shape, &shape, &map, &posterior, Some(deformed.as_slice()));
         assert_eq!(s.rows.len(), n);
         assert!(s.rows.iter().flatten().all(|v| v.is_finite()));
         assert!(column(&s, "distortion").iter().all(|&d| d < 1e-9));
