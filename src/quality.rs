@@ -35,7 +35,7 @@ pub struct PairQuality {
     /// below 0.1 of the target's sqrt(area)).
     pub score: f64,
     /// Mass-weighted mean PDC posterior over the source main part, in `[0, 1]` (the posteriors
-    /// the method returned, before [`crate::assemble`] calibrates them into confidences).
+    /// the method returned, before `assemble` calibrates them into confidences).
     pub mean_confidence: f64,
     /// Mass share of the target main part within one ring of a matched vertex, in `[0, 1]`.
     pub coverage: f64,
