@@ -19,6 +19,12 @@
 //! more trusted than the surface it hangs on, and less the farther it lands from any target
 //! surface. A vertex that no face uses gets its nearest main vertex's match and confidence 0.
 //!
+//! **Holes.** Filled holes' patch vertices ([`crate::mesh::holes`]) are matched like the
+//! surface. A source patch vertex is not the caller's and is dropped; a match that lands on a
+//! target patch vertex is read back on the rim vertex the patch vertex was sampled from, its
+//! confidence times `exp(-d^2 / (2 sigma^2))` with `d` the distance between the two (the same
+//! `sigma`): deep in a hole, the vertex has no counterpart on the target.
+//!
 //! Cost beyond the method: one kd-tree over the source main part and one over the target input
 //! (`O(n log n)`), queries for the non-main vertices only, `O(n)` bookkeeping.
 
@@ -31,6 +37,7 @@ use crate::matcher::{ComponentsMatched, MatchError, MatchResult, Matcher};
 use crate::mesh::TriMesh;
 use crate::mesh::components::UNREFERENCED;
 use crate::mesh::rigid::RigidMotion;
+use crate::mesh::vec3::dist;
 use crate::pdc::confidence::{ConfidenceWeights, VertexSignals, vertex_signals};
 use crate::prepare::PreparedShape;
 use crate::quality::{QualityWeights, pair_quality};
@@ -98,11 +105,14 @@ pub fn match_inputs_with_signals(
     } else {
         VertexSignals { rows: Vec::new() }
     };
-    let unreferenced = source.report.unreferenced_vertices.min(source.n_vertices());
+    let unreferenced = source
+        .report
+        .unreferenced_vertices
+        .min(source.n_surface_vertices());
     let mut report = ComponentsMatched {
-        source_main_vertices: source.n_vertices() - unreferenced,
+        source_main_vertices: source.n_surface_vertices() - unreferenced,
         source_unreferenced_vertices: unreferenced,
-        target_main_vertices: target.n_vertices(),
+        target_main_vertices: target.n_surface_vertices(),
         ..Default::default()
     };
     if source.parts.is_some() || target.parts.is_some() {
@@ -157,13 +167,28 @@ fn expand(
     let mut confidence = vec![0.0; n_in];
     let mut deformed = vec![[0.0; 3]; n_in];
     let mut off_main = Vec::new();
+    let target_input = target.input_mesh();
+    let sigma = 2.0 * mean_edge_length(target_input).max(f64::MIN_POSITIVE);
+    let mut into_holes = 0;
+    // Vertices of the main part that no face uses (a one-surface input keeps them there).
+    let graph = VertexGraph::new(source.laplacian.symbolic());
+    let mut unreferenced_on_main = 0;
     for i in 0..n_in {
         match source.main_from_input(i) {
             Some(m) => {
+                if graph.neighbors(m).next().is_none() {
+                    unreferenced_on_main += 1;
+                }
                 let j = *main.target_from_source.get(m).ok_or_else(|| bad("index"))? as usize;
-                map[i] = target.input_from_main(j) as u32;
+                let rim = target.input_from_main(j);
+                map[i] = rim as u32;
                 confidence[i] = main.confidence[m];
                 deformed[i] = sent[m];
+                if target.is_patch_vertex(j) {
+                    into_holes += 1;
+                    let d = dist(target.mesh.positions[j], target_input.positions[rim]);
+                    confidence[i] *= (-d * d / (2.0 * sigma * sigma)).exp();
+                }
             }
             None => off_main.push(i),
         }
@@ -176,9 +201,13 @@ fn expand(
             .unwrap_or(UNREFERENCED)
     };
     let mut counts = ComponentsMatched {
-        source_main_vertices: n_in - off_main.len(),
-        target_main_vertices: target.n_vertices(),
-        target_other_vertices: target.n_input_vertices() - target.n_vertices(),
+        source_main_vertices: n_in - off_main.len() - unreferenced_on_main,
+        source_unreferenced_vertices: unreferenced_on_main,
+        target_main_vertices: target.n_surface_vertices(),
+        target_other_vertices: target
+            .n_input_vertices()
+            .saturating_sub(target.n_surface_vertices()),
+        matched_into_target_holes: into_holes,
         ..Default::default()
     };
     if !off_main.is_empty() {
@@ -193,9 +222,6 @@ fn expand(
                 .or_default()
                 .push((i, anchor[q] as usize));
         }
-        let target_input = target.input_mesh();
-        let sigma = 2.0 * mean_edge_length(target_input).max(f64::MIN_POSITIVE);
-        let graph = VertexGraph::new(source.laplacian.symbolic());
         let mut carried: Vec<(usize, [f64; 3], f64)> = Vec::with_capacity(off_main.len());
         for (&component, members) in &islands {
             if component == UNREFERENCED {

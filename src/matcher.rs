@@ -132,6 +132,32 @@ pub trait Matcher: Send + Sync {
         target: &PreparedShape,
         cancel: &CancelFlag,
     ) -> Result<MatchResult, MatchError>;
+
+    /// The match without the stages a method runs only when its own map looks poor (the
+    /// learned method's quality-gated refinement), and whether that is already the full
+    /// [`Matcher::match_shapes`] result. `model: auto` compares models by their first looks and
+    /// finishes only the one it keeps. Default: the full match.
+    fn first_look(
+        &self,
+        source: &PreparedShape,
+        target: &PreparedShape,
+        cancel: &CancelFlag,
+    ) -> Result<FirstLook, MatchError> {
+        self.match_shapes(source, target, cancel)
+            .map(|result| FirstLook {
+                result,
+                complete: true,
+            })
+    }
+}
+
+/// [`Matcher::first_look`]'s result.
+#[derive(Clone, Debug)]
+pub struct FirstLook {
+    pub result: MatchResult,
+    /// `false`: [`Matcher::match_shapes`] would do more on this pair (and may return another
+    /// map).
+    pub complete: bool,
 }
 
 /// What was done with each side's components (vertex counts of the caller's input).
@@ -149,6 +175,9 @@ pub struct ComponentsMatched {
     pub target_main_vertices: usize,
     /// Target vertices off its main part (reachable by carried vertices only).
     pub target_other_vertices: usize,
+    /// Source vertices whose match landed on a patch of a hole of the target, read back on
+    /// the hole's rim: most have no counterpart on the target (their confidence says so).
+    pub matched_into_target_holes: usize,
 }
 
 /// A method's ZoomOut result with the roles exchanged (ZoomOut's source is our `target`, so

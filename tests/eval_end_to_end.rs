@@ -380,6 +380,7 @@ impl Matcher for SlipMatcher {
             components: None,
             method: "slip".into(),
             model: None,
+            model_candidates: Vec::new(),
         })
     }
 }

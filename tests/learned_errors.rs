@@ -385,4 +385,17 @@ fn quality_gated_refinement_keeps_the_better_map() {
         .unwrap();
     assert!(never.timings.get("pdc_refine_gated").is_none());
     assert_eq!(never.target_from_source, plain.target_from_source);
+    // The first look (what `model: auto` compares) stops before the gate and says so; below
+    // every threshold it is the full match.
+    let look = matcher(Some(1.01))
+        .first_look(&s, &t, &CancelFlag::new())
+        .unwrap();
+    assert!(!look.complete);
+    assert!(look.result.timings.get("pdc_refine_gated").is_none());
+    assert_eq!(look.result.target_from_source, plain.target_from_source);
+    let look = matcher(Some(-1.0))
+        .first_look(&s, &t, &CancelFlag::new())
+        .unwrap();
+    assert!(look.complete);
+    assert_eq!(look.result.target_from_source, plain.target_from_source);
 }

@@ -17,7 +17,6 @@ use pdcmatch::eval::plot::write_pck_plot;
 use pdcmatch::eval::protocol::Protocol;
 use pdcmatch::eval::report::run_pair_list_recording;
 use pdcmatch::methods::Method;
-use pdcmatch::prepare::PrepareParams;
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum SplitArg {
@@ -187,7 +186,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         &args.pipeline.options(args.threads),
         adaptation,
     )?;
-    let params = PrepareParams::for_method(matcher.as_ref(), args.k, args.threads)?;
+    let params = args
+        .pipeline
+        .prepare_params(matcher.as_ref(), args.k, args.threads)?;
     let cache = DistanceCache::new(Some(args.cache_dir.clone()));
     let progress = std::io::stderr().is_terminal();
     let pairs = match &args.pairs {

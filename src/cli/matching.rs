@@ -90,7 +90,9 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
             w_dirichlet: 0.0,
         },
     )?;
-    let params = PrepareParams::for_method(matcher.as_ref(), args.k, args.threads)?;
+    let params = args
+        .pipeline
+        .prepare_params(matcher.as_ref(), args.k, args.threads)?;
     let source = prepare(&args.source, &params)?;
     let target = prepare(&args.target, &params)?;
     let result =

@@ -103,6 +103,11 @@ pub struct PipelineFlags {
     /// as given, and the principal frames too when that map's quality is below 0.8.
     #[arg(long, value_enum)]
     orientation: Option<pdcmatch::learned::orient::Orientation>,
+    /// Match every boundary as it is. By default, boundary loops of the main part shorter than
+    /// sqrt(its area) (holes, a stump) are closed with a patch for matching; the result never
+    /// points into a patch.
+    #[arg(long)]
+    keep_holes: bool,
 }
 
 /// `--model`: a shipped model's name or `auto`.
@@ -112,6 +117,20 @@ fn parse_model(name: &str) -> Result<ModelChoice, String> {
 }
 
 impl PipelineFlags {
+    /// The preparation for `matcher` with `k` eigenpairs, as these flags ask.
+    pub fn prepare_params(
+        &self,
+        matcher: &dyn pdcmatch::matcher::Matcher,
+        k: usize,
+        threads: usize,
+    ) -> Result<pdcmatch::prepare::PrepareParams, pdcmatch::methods::MatcherError> {
+        let mut params = pdcmatch::prepare::PrepareParams::for_method(matcher, k, threads)?;
+        if self.keep_holes {
+            params.fill_holes = None;
+        }
+        Ok(params)
+    }
+
     pub fn options(&self, threads: usize) -> MatcherOptions {
         MatcherOptions {
             refine: on_off_flag(self.refine, self.no_refine),

@@ -7,11 +7,16 @@
 //! [`AutoParams::accept_above`] the members run in order and the first map scoring at least that
 //! is kept without running the rest (the default model first: a human pair never pays for the
 //! animal model when the human model's map is convincing).
+//!
+//! Models are compared by their first looks ([`Matcher::first_look`]: the learned method
+//! without its quality-gated refinement, which on the wrong model's map is the most expensive
+//! stage of all and is wasted there); only the model kept runs its full match, and only when
+//! its first look was not already that.
 
 use std::sync::Arc;
 
 use crate::cancel::CancelFlag;
-use crate::matcher::{MatchError, MatchResult, Matcher, ModelCandidate};
+use crate::matcher::{FirstLook, MatchError, MatchResult, Matcher, ModelCandidate};
 use crate::prepare::PreparedShape;
 
 use super::LearnedError;
@@ -73,11 +78,12 @@ impl Matcher for AutoMatcher {
         target: &PreparedShape,
         cancel: &CancelFlag,
     ) -> Result<MatchResult, MatchError> {
-        let mut best: Option<(f64, MatchResult)> = None;
+        let mut best: Option<(f64, FirstLook, usize)> = None;
         let mut candidates = Vec::with_capacity(self.members.len());
         let mut timings = crate::timing::Timings::new();
-        for member in &self.members {
-            let result = member.match_shapes(source, target, cancel)?;
+        for (index, member) in self.members.iter().enumerate() {
+            let look = member.first_look(source, target, cancel)?;
+            let result = &look.result;
             let score = result.quality_score(source, target);
             let model = result.model.clone().unwrap_or_else(|| member.name().into());
             // Stages per member, under the model's name without its hash.
@@ -90,16 +96,28 @@ impl Matcher for AutoMatcher {
                 quality: score,
             });
             // NaN never wins; a tie keeps the earlier (preferred) member.
-            let better = best.as_ref().is_none_or(|(b, _)| score > *b || b.is_nan());
+            let better = best
+                .as_ref()
+                .is_none_or(|(b, _, _)| score > *b || b.is_nan());
             if better {
-                best = Some((score, result));
+                best = Some((score, look, index));
             }
             if self.params.accept_above.is_some_and(|a| score >= a) {
                 break;
             }
         }
-        let (_, mut result) =
+        let (_, look, index) =
             best.ok_or_else(|| MatchError::InvalidInput("no model ran".into()))?;
+        let mut result = if look.complete {
+            look.result
+        } else {
+            // The kept model's full match (its gated stages), timed under "finish/".
+            let full = self.members[index].match_shapes(source, target, cancel)?;
+            for (stage, ms) in &full.timings.0 {
+                timings.add(&format!("finish/{stage}"), *ms);
+            }
+            full
+        };
         result.timings = timings;
         result.model_candidates = candidates;
         Ok(result)
@@ -144,6 +162,70 @@ mod tests {
             // Both members' stages are timed, under their model names.
             assert!(r.timings.get("good/fixed").is_some() && r.timings.get("bad/fixed").is_some());
         }
+    }
+
+    /// A model whose first look is incomplete: the full match runs only if auto keeps it.
+    struct Staged {
+        inner: Arc<Fixed>,
+        looks: std::sync::atomic::AtomicUsize,
+        full: std::sync::atomic::AtomicUsize,
+    }
+
+    impl Matcher for Staged {
+        fn name(&self) -> &str {
+            "learned"
+        }
+
+        fn match_shapes(
+            &self,
+            source: &PreparedShape,
+            target: &PreparedShape,
+            cancel: &CancelFlag,
+        ) -> Result<MatchResult, MatchError> {
+            self.full.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            let mut r = self.inner.match_shapes(source, target, cancel)?;
+            r.timings.add("gated", 1.0);
+            Ok(r)
+        }
+
+        fn first_look(
+            &self,
+            source: &PreparedShape,
+            target: &PreparedShape,
+            cancel: &CancelFlag,
+        ) -> Result<FirstLook, MatchError> {
+            self.looks.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            Ok(FirstLook {
+                result: self.inner.match_shapes(source, target, cancel)?,
+                complete: false,
+            })
+        }
+    }
+
+    #[test]
+    fn only_the_kept_model_runs_its_full_match() {
+        use std::sync::atomic::Ordering::SeqCst;
+        let s = shape();
+        let staged = |identity| {
+            Arc::new(Staged {
+                inner: Fixed::new(if identity { "good" } else { "bad" }, identity),
+                looks: Default::default(),
+                full: Default::default(),
+            })
+        };
+        let (good, bad) = (staged(true), staged(false));
+        let members: Vec<Arc<dyn Matcher>> = vec![bad.clone(), good.clone()];
+        let auto = AutoMatcher::new(members, AutoParams { accept_above: None }).unwrap();
+        let r = auto.match_shapes(&s, &s, &CancelFlag::new()).unwrap();
+        assert_eq!(r.model.as_deref(), Some("good-000000000000"));
+        assert_eq!((good.looks.load(SeqCst), good.full.load(SeqCst)), (1, 1));
+        assert_eq!((bad.looks.load(SeqCst), bad.full.load(SeqCst)), (1, 0));
+        assert!(r.timings.get("finish/gated").is_some());
+        // A complete first look is kept as it is: one run.
+        let fixed = Fixed::new("good", true);
+        let auto = AutoMatcher::new(vec![fixed.clone()], AutoParams::default()).unwrap();
+        auto.match_shapes(&s, &s, &CancelFlag::new()).unwrap();
+        assert_eq!(fixed.runs.load(SeqCst), 1);
     }
 
     #[test]

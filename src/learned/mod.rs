@@ -33,7 +33,7 @@ pub use crate::fmap::reference_pair::{
 };
 use crate::fmap::{ZoomOutParams, zoomout_target_from_source};
 use crate::knn::GraphSearchParams;
-use crate::matcher::{MatchError, MatchResult, Matcher, polish_target_from_source};
+use crate::matcher::{FirstLook, MatchError, MatchResult, Matcher, polish_target_from_source};
 use crate::pdc::refine::{Descriptors, RefineParams, pdc_refine};
 use crate::prepare::PreparedShape;
 use crate::spectral::eigen::par_for;
@@ -439,6 +439,30 @@ impl Matcher for LearnedMatcher {
         target: &PreparedShape,
         cancel: &CancelFlag,
     ) -> Result<MatchResult, MatchError> {
+        self.run(source, target, cancel, true)
+            .map(|look| look.result)
+    }
+
+    fn first_look(
+        &self,
+        source: &PreparedShape,
+        target: &PreparedShape,
+        cancel: &CancelFlag,
+    ) -> Result<FirstLook, MatchError> {
+        self.run(source, target, cancel, false)
+    }
+}
+
+impl LearnedMatcher {
+    /// The match, with the quality-gated refinement when `gated` (else the result says whether
+    /// the gate would have left it as it is).
+    fn run(
+        &self,
+        source: &PreparedShape,
+        target: &PreparedShape,
+        cancel: &CancelFlag,
+        gated: bool,
+    ) -> Result<FirstLook, MatchError> {
         let p = &self.params;
         let par = par_for(p.threads);
         let mut timings = Timings::new();
@@ -528,13 +552,23 @@ impl Matcher for LearnedMatcher {
             )
         };
         let result = finish(refined, timings)?;
+        let complete = |result| FirstLook {
+            result,
+            complete: true,
+        };
         let Some(threshold) = p.refine_below_quality.filter(|_| !p.refine) else {
-            return Ok(result);
+            return Ok(complete(result));
         };
         let quality = |r: &MatchResult| r.quality_score(source, target);
         let before = quality(&result);
         if before >= threshold {
-            return Ok(result);
+            return Ok(complete(result));
+        }
+        if !gated {
+            return Ok(FirstLook {
+                result,
+                complete: false,
+            });
         }
         let mut timings = result.timings.clone();
         let refined = run(None, &mut timings, "pdc_refine_gated")?;
@@ -571,6 +605,6 @@ impl Matcher for LearnedMatcher {
                 best.timings = alt.timings;
             }
         }
-        Ok(best)
+        Ok(complete(best))
     }
 }

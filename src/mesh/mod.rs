@@ -6,8 +6,10 @@
 
 pub mod components;
 mod error;
+pub mod fair;
 pub mod format;
 pub mod gltf;
+pub mod holes;
 pub mod normalize;
 pub mod obj;
 pub mod off;

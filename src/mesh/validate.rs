@@ -51,6 +51,12 @@ pub struct MeshReport {
     /// Faces whose winding was reversed for matching so that orientation is consistent
     /// ([`super::orient`]); 0 for a consistently oriented mesh.
     pub faces_reoriented: usize,
+    /// Boundary loops of the main part closed with a patch for matching
+    /// ([`super::holes`]): short holes of a scan; long boundaries stay open.
+    pub holes_filled: usize,
+    /// Vertices those patches added (matched like the surface, never returned: a match that
+    /// lands on a patch is read back on the hole's rim).
+    pub hole_patch_vertices: usize,
     /// Faces with the same vertex set as an earlier face (kept).
     pub duplicate_faces: usize,
     /// No boundary, no non-manifold edge or vertex.
@@ -152,6 +158,8 @@ pub fn validate_components(
         components_not_listed: components.summaries.len() - listed,
         vertices_welded: components.welded,
         faces_reoriented: 0,
+        holes_filled: 0,
+        hole_patch_vertices: 0,
         duplicate_faces: topo.duplicate_faces,
         is_closed_manifold: topo.boundary_edges == 0
             && topo.non_manifold_edges == 0

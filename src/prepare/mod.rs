@@ -9,9 +9,10 @@ use thiserror::Error;
 
 use crate::cancel::CancelFlag;
 use crate::mesh::components::{Components, UNREFERENCED, main_part};
+use crate::mesh::holes::{HoleFillParams, fill_holes};
 use crate::mesh::normalize::try_normalization;
 use crate::mesh::{
-    MeshError, MeshReport, Normalization, ReadInfo, ReadLimits, TriMesh, read_mesh, try_normalize,
+    MeshError, MeshReport, Normalization, ReadInfo, ReadLimits, TriMesh, read_mesh,
     validate_components,
 };
 use crate::spectral::SpectralError;
@@ -55,6 +56,9 @@ pub struct PrepareParams {
     pub wks: WksParams,
     /// Build DiffusionNet's tangent frames and gradient operators.
     pub gradients: bool,
+    /// Close the main part's short holes before computing operators ([`crate::mesh::holes`]);
+    /// `None` keeps every boundary open (training, whose truth indexes the prepared vertices).
+    pub fill_holes: Option<HoleFillParams>,
     pub limits: ReadLimits,
 }
 
@@ -65,6 +69,7 @@ impl Default for PrepareParams {
             k_descriptor: 128,
             wks: WksParams::default(),
             gradients: true,
+            fill_holes: Some(HoleFillParams::default()),
             limits: ReadLimits::default(),
         }
     }
@@ -73,10 +78,12 @@ impl Default for PrepareParams {
 /// Everything per-shape that matching needs. All geometry is in the normalized frame of the
 /// main part (centred at its vertex mean, unit area); `normalization` maps back to caller units.
 ///
-/// A mesh of one surface is its own main part. For a mesh of several connected components (or
-/// with vertices to weld, see [`crate::mesh::components`]), `mesh` and every operator hold the
-/// main part only, and `parts` the whole input and the vertex maps between the two;
-/// `assemble::match_inputs` matches the main parts and carries the other components along.
+/// A mesh of one closed surface is its own main part. For a mesh of several connected
+/// components (or with vertices to weld, see [`crate::mesh::components`]), `mesh` and every
+/// operator hold the main part only, and `parts` the whole input and the vertex maps between the
+/// two; `assemble::match_inputs` matches the main parts and carries the other components along.
+/// When holes were filled, `mesh` is the main part followed by the patches' vertices
+/// ([`InputParts::patch_vertices`]), which no input vertex maps to.
 #[derive(Clone, Debug)]
 pub struct PreparedShape {
     /// Normalized main part; for a one-surface input, the caller's vertex order and count.
@@ -107,8 +114,11 @@ pub struct InputParts {
     /// The input mesh in the main part's normalized frame: the caller's vertex order and count,
     /// every component, faces as validated.
     pub mesh: TriMesh,
-    /// `[n_main]`: the input vertex of each main-part vertex.
+    /// `[n_main]`: the input vertex of each main-part vertex; for a hole patch's vertex, the
+    /// input vertex on the hole's rim it was sampled from.
     pub input_from_main: Vec<u32>,
+    /// The last `patch_vertices` main-part vertices are hole patches' ([`crate::mesh::holes`]).
+    pub patch_vertices: usize,
     /// `[n_input]`: the main-part vertex of each input vertex ([`UNREFERENCED`] off the main
     /// part).
     pub main_from_input: Vec<u32>,
@@ -121,6 +131,21 @@ impl PreparedShape {
     /// Vertices of the main part (the rows of every operator).
     pub fn n_vertices(&self) -> usize {
         self.mesh.n_vertices()
+    }
+
+    /// Main-part vertices added by hole patches (the last ones of `mesh`).
+    pub fn n_patch_vertices(&self) -> usize {
+        self.parts.as_ref().map_or(0, |p| p.patch_vertices)
+    }
+
+    /// Main-part vertices that are the caller's own (all but the patches').
+    pub fn n_surface_vertices(&self) -> usize {
+        self.n_vertices() - self.n_patch_vertices()
+    }
+
+    /// Whether main-part vertex `m` belongs to a hole patch.
+    pub fn is_patch_vertex(&self, m: usize) -> bool {
+        m >= self.n_surface_vertices() && m < self.n_vertices()
     }
 
     /// Vertices of the caller's input (the length of every per-vertex result).
@@ -193,10 +218,13 @@ pub fn prepare_mesh_with_basis(
     let mut timings = Timings::new();
     let (mesh, report, components) =
         timings.time("validate", || validate_components(mesh, info))?;
-    let (mut mesh, normalization, parts) =
-        timings.time("normalize", || split_and_normalize(mesh, &components))?;
+    let (mesh, normalization, parts, counts) = timings.time("normalize", || {
+        split_and_normalize(mesh, &components, params.fill_holes.as_ref())
+    })?;
     let mut report = report;
-    report.faces_reoriented = crate::mesh::orient::orient_consistently(&mut mesh);
+    report.faces_reoriented = counts.faces_reoriented;
+    report.holes_filled = counts.holes_filled;
+    report.hole_patch_vertices = counts.patch_vertices;
     if parts.is_some() && mesh.n_vertices() < params.eigen.k {
         return Err(PrepareError::MainPartTooSmall {
             main_vertices: mesh.n_vertices(),
@@ -243,27 +271,89 @@ pub fn prepare_mesh_with_basis(
     })
 }
 
-/// The normalized main part, its normalization and, for an input that is more than its main
-/// part, the whole input in the same frame. `O(n)` beyond [`crate::mesh::components`].
+/// The normalized main part, its normalization, the whole input when it is more than its main
+/// part, and what was changed besides splitting.
+type MainPart = (
+    TriMesh,
+    Normalization,
+    Option<Arc<InputParts>>,
+    MainPartCounts,
+);
+
+/// What [`split_and_normalize`] changed besides splitting.
+struct MainPartCounts {
+    faces_reoriented: usize,
+    holes_filled: usize,
+    patch_vertices: usize,
+}
+
+/// The normalized main part (consistently oriented, short holes filled), its normalization and,
+/// for an input that is more than its main part, the whole input in the same frame. The
+/// normalization is the filled main part's, so a scan with holes gets the scale of the surface
+/// it came from. `O(n)` beyond [`crate::mesh::components`], orientation and hole search.
 fn split_and_normalize(
     mesh: TriMesh,
     components: &Components,
-) -> Result<(TriMesh, Normalization, Option<Arc<InputParts>>), MeshError> {
-    if components.is_trivial() {
-        let (mesh, normalization) = try_normalize(&mesh)?;
-        return Ok((mesh, normalization, None));
-    }
-    let main = main_part(&mesh, components);
-    let normalization = try_normalization(&main.mesh)?;
+    fill: Option<&HoleFillParams>,
+) -> Result<MainPart, MeshError> {
+    // (main part, maps between it and the input) or the input itself when it is its main part.
+    let (mut main, split) = if components.is_trivial() {
+        (mesh, None)
+    } else {
+        let main = main_part(&mesh, components);
+        (
+            main.mesh,
+            Some((mesh, main.input_from_main, main.main_from_input)),
+        )
+    };
+    let faces_reoriented = crate::mesh::orient::orient_consistently(&mut main);
+    let filled = fill.and_then(|p| fill_holes(&main, p));
+    let mut counts = MainPartCounts {
+        faces_reoriented,
+        holes_filled: 0,
+        patch_vertices: 0,
+    };
+    let Some(filled) = filled else {
+        let normalization = try_normalization(&main)?;
+        let parts = split.map(|(input, input_from_main, main_from_input)| {
+            Arc::new(InputParts {
+                mesh: normalization.apply(&input),
+                input_from_main,
+                patch_vertices: 0,
+                main_from_input,
+                component_of: components.component_of.clone(),
+            })
+        });
+        return Ok((normalization.apply(&main), normalization, parts, counts));
+    };
+    counts.holes_filled = filled.holes_filled;
+    counts.patch_vertices = filled.loop_vertex_of_patch.len();
+    let (input, mut input_from_main, main_from_input) = match split {
+        Some(s) => s,
+        None => {
+            let n = main.n_vertices() as u32;
+            (main, (0..n).collect(), (0..n).collect())
+        }
+    };
+    // A patch vertex reads back as the rim vertex it was sampled from (an input index).
+    let rim: Vec<u32> = filled
+        .loop_vertex_of_patch
+        .iter()
+        .map(|&m| input_from_main.get(m as usize).copied().unwrap_or(m))
+        .collect();
+    input_from_main.extend(rim);
+    let normalization = try_normalization(&filled.mesh)?;
     let parts = InputParts {
-        mesh: normalization.apply(&mesh),
-        input_from_main: main.input_from_main,
-        main_from_input: main.main_from_input,
+        mesh: normalization.apply(&input),
+        input_from_main,
+        patch_vertices: counts.patch_vertices,
+        main_from_input,
         component_of: components.component_of.clone(),
     };
     Ok((
-        normalization.apply(&main.mesh),
+        normalization.apply(&filled.mesh),
         normalization,
         Some(Arc::new(parts)),
+        counts,
     ))
 }

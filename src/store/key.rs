@@ -88,8 +88,8 @@ fn params_fingerprint(params: &PrepareParams) -> String {
     let mut eigen = params.eigen.clone();
     eigen.threads = 0;
     format!(
-        "{eigen:?}|kd={}|{:?}|grad={}",
-        params.k_descriptor, params.wks, params.gradients
+        "{eigen:?}|kd={}|{:?}|grad={}|holes={:?}",
+        params.k_descriptor, params.wks, params.gradients, params.fill_holes
     )
 }
 
@@ -137,6 +137,9 @@ mod tests {
         let mut threads = p.clone();
         threads.eigen.threads = 4;
         assert_eq!(a, shape_key(&m, &threads));
+        let mut open = p.clone();
+        open.fill_holes = None;
+        assert_ne!(a, shape_key(&m, &open));
         assert_eq!(parse_key(&key_hex(&a)), Some(a));
         assert_eq!(parse_key("zz"), None);
         assert_eq!(parse_key(&"é".repeat(32)), None);

@@ -106,7 +106,11 @@ pub fn prepare_cached(
 
 /// Loads every set of `spec`.
 pub fn load(spec: &DataSpec, progress: bool) -> Result<TrainData, TrainError> {
-    let mut params = PrepareParams::default();
+    let mut params = PrepareParams {
+        // The losses and the truth index the prepared vertices: no patch vertices.
+        fill_holes: None,
+        ..PrepareParams::default()
+    };
     params.eigen.threads = spec.threads;
     let cache = match &spec.cache_dir {
         Some(dir) => Some(
