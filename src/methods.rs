@@ -100,6 +100,9 @@ pub struct MatcherOptions {
     pub zoomout: Option<bool>,
     /// Its start size (`learned` only; default 100); ignored when `zoomout` is `Some(false)`.
     pub zoomout_from: Option<usize>,
+    /// How its point maps are searched (`learned` only; default
+    /// [`crate::learned::ZoomOutSearch::Warm`]).
+    pub zoomout_search: Option<crate::learned::ZoomOutSearch>,
     /// Threads of the per-pair kernels (1 = sequential, 0 = all cores / the caller's pool).
     pub threads: usize,
     /// Bytes of per-shape network features the learned method keeps across pairs (`None`:
@@ -239,6 +242,9 @@ fn learned_params(options: &MatcherOptions) -> crate::learned::LearnedParams {
         params.zoomout_from = None;
     } else if let Some(k_start) = options.zoomout_from {
         params.zoomout_from = Some(k_start);
+    }
+    if options.zoomout_search == Some(crate::learned::ZoomOutSearch::Exhaustive) {
+        params.zoomout_warm = None;
     }
     params.refine_params.em.threads = options.threads;
     if let Some(bytes) = options.feature_cache_bytes {

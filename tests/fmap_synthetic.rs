@@ -5,10 +5,11 @@
 use faer::{Mat, MatRef, Par};
 use pdcmatch::CancelFlag;
 use pdcmatch::fmap::{
-    FmapError, FmapRegularizer, FmapSolveParams, ZoomOutParams, fmap_from_pointmap,
-    regularized_fmap, source_from_target_from_fmap, spectral_descriptors,
+    FmapError, FmapRegularizer, FmapSolveParams, WarmSearch, WarmSearchParams, ZoomOutParams,
+    fmap_from_pointmap, regularized_fmap, source_from_target_from_fmap, spectral_descriptors,
     target_from_source_from_fmap, zoomout, zoomout_target_from_source,
 };
+use pdcmatch::knn::{GraphSearchParams, VertexGraph};
 use pdcmatch::mesh::TriMesh;
 use pdcmatch::shapes;
 use pdcmatch::spectral::eigen::{EigenParams, Eigenbasis, eigenbasis};
@@ -42,6 +43,7 @@ fn permutation(n: usize, seed: u64) -> Vec<u32> {
 
 struct Pair {
     source: TriMesh,
+    target: TriMesh,
     /// `source_from_target[v]`: ground truth (target vertex v is source vertex perm[v]).
     gt_source_from_target: Vec<u32>,
     bs: Eigenbasis,
@@ -68,6 +70,7 @@ fn pair(nx: usize, ny: usize, k: usize) -> Pair {
     let (bs, bt) = (solve_basis(&source, k), solve_basis(&target, k));
     Pair {
         source,
+        target,
         gt_source_from_target: perm,
         bs,
         bt,
@@ -399,8 +402,9 @@ fn zoomout_validates_parameters_and_honours_cancel() {
 /// its entries sent to random target vertices becomes nearly the ground truth, because the
 /// induced low-frequency fmap averages the scrambled entries out.
 #[test]
-fn zoomout_from_a_scrambled_pointmap_recovers_the_truth() {
-    let p = pair(45, 28, 60);
+/// The pair's true `target_from_source` and a copy with 30 % of its entries sent to random
+/// target vertices (seeded).
+fn scrambled_target_from_source(p: &Pair) -> (Vec<u32>, Vec<u32>) {
     let perm = &p.gt_source_from_target;
     let mut truth = vec![0u32; perm.len()];
     for (v, &u) in perm.iter().enumerate() {
@@ -413,14 +417,22 @@ fn zoomout_from_a_scrambled_pointmap_recovers_the_truth() {
             noisy[u] = scramble[(u * 7919) % scramble.len()];
         }
     }
+    (truth, noisy)
+}
+
+fn zoomout_from_a_scrambled_pointmap_recovers_the_truth() {
+    let p = pair(45, 28, 60);
+    let perm = &p.gt_source_from_target;
+    let (truth, noisy) = scrambled_target_from_source(&p);
     let params = ZoomOutParams {
         k_end: 60,
         step: 10,
         ..Default::default()
     };
-    let out = zoomout_target_from_source(&noisy, &p.bs, &p.bt, 20, &params, &CancelFlag::new())
-        .unwrap()
-        .source_from_target;
+    let out =
+        zoomout_target_from_source(&noisy, &p.bs, &p.bt, 20, &params, None, &CancelFlag::new())
+            .unwrap()
+            .source_from_target;
     // Errors on the flat source: where the matched target vertex truly comes from.
     let identity: Vec<u32> = (0..truth.len() as u32).collect();
     let back = |m: &[u32]| m.iter().map(|&v| perm[v as usize]).collect::<Vec<u32>>();
@@ -439,12 +451,108 @@ fn zoomout_from_a_scrambled_pointmap_recovers_the_truth() {
     // The start size must fit the bases and k_end.
     for k_start in [0, 61] {
         assert!(matches!(
-            zoomout_target_from_source(&noisy, &p.bs, &p.bt, k_start, &params, &CancelFlag::new()),
+            zoomout_target_from_source(
+                &noisy,
+                &p.bs,
+                &p.bt,
+                k_start,
+                &params,
+                None,
+                &CancelFlag::new()
+            ),
             Err(FmapError::InvalidParameter(_))
         ));
     }
     assert!(matches!(
-        zoomout_target_from_source(&noisy[1..], &p.bs, &p.bt, 20, &params, &CancelFlag::new()),
+        zoomout_target_from_source(
+            &noisy[1..],
+            &p.bs,
+            &p.bt,
+            20,
+            &params,
+            None,
+            &CancelFlag::new()
+        ),
+        Err(FmapError::ShapeMismatch(_))
+    ));
+}
+
+/// ZoomOut with warm-started searches against the exhaustive one on the scrambled-map pair.
+/// With every target vertex a seed, each search's seeded start is the exact nearest vertex and
+/// the local search only accepts strictly closer ones, so the result must equal the exhaustive
+/// ZoomOut's. From the previous map alone (the first search exhaustive) it is a local search and
+/// may differ; it must agree on nearly every vertex and be as accurate.
+#[test]
+fn warm_started_zoomout_against_the_exhaustive_one() {
+    let p = pair(45, 28, 60);
+    let (truth, noisy) = scrambled_target_from_source(&p);
+    let laplacian = cotan_laplacian(&p.target).unwrap();
+    let graph = VertexGraph::new(laplacian.symbolic());
+    let params = ZoomOutParams {
+        k_end: 60,
+        step: 10,
+        ..Default::default()
+    };
+    let cancel = CancelFlag::new();
+    let run = |warm: Option<WarmSearchParams>| {
+        let warm = warm.map(|params| WarmSearch { graph, params });
+        zoomout_target_from_source(&noisy, &p.bs, &p.bt, 20, &params, warm.as_ref(), &cancel)
+    };
+    let exhaustive = run(None).unwrap();
+    let all_seeds = run(Some(WarmSearchParams {
+        exhaustive_steps: 0,
+        descent: GraphSearchParams::default(),
+        seed_sample: Some(p.target.n_vertices()),
+        exhaustive_final: false,
+    }))
+    .unwrap();
+    assert_eq!(all_seeds.source_from_target, exhaustive.source_from_target);
+    assert_eq!(all_seeds.iterations, exhaustive.iterations);
+    let local = run(Some(WarmSearchParams {
+        exhaustive_steps: 1,
+        descent: GraphSearchParams::default(),
+        seed_sample: None,
+        exhaustive_final: false,
+    }))
+    .unwrap();
+    let agree = exact_fraction(&local.source_from_target, &exhaustive.source_from_target);
+    let (x_ex, x_local) = (
+        exact_fraction(&exhaustive.source_from_target, &truth),
+        exact_fraction(&local.source_from_target, &truth),
+    );
+    eprintln!(
+        "warm ZoomOut: {:.2}% as exhaustive; exact {:.2}% vs {:.2}%",
+        100.0 * agree,
+        100.0 * x_local,
+        100.0 * x_ex
+    );
+    assert!(agree > 0.98, "agreement {agree}");
+    assert!(x_local > x_ex - 0.01, "exact fraction {x_local} vs {x_ex}");
+    // Warm searches need full-resolution steps and the target's graph.
+    let sampled = ZoomOutParams {
+        subsample: Some(400),
+        ..params
+    };
+    let warm = WarmSearch {
+        graph,
+        params: WarmSearchParams {
+            exhaustive_steps: 1,
+            descent: GraphSearchParams::default(),
+            seed_sample: None,
+            exhaustive_final: true,
+        },
+    };
+    assert!(matches!(
+        zoomout_target_from_source(&noisy, &p.bs, &p.bt, 20, &sampled, Some(&warm), &cancel),
+        Err(FmapError::InvalidParameter(_))
+    ));
+    let other = cotan_laplacian(&shapes::grid(10, 10, 1.0, 1.0)).unwrap();
+    let wrong = WarmSearch {
+        graph: VertexGraph::new(other.symbolic()),
+        ..warm
+    };
+    assert!(matches!(
+        zoomout_target_from_source(&noisy, &p.bs, &p.bt, 20, &params, Some(&wrong), &cancel),
         Err(FmapError::ShapeMismatch(_))
     ));
 }

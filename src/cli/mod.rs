@@ -92,6 +92,11 @@ pub struct PipelineFlags {
     /// `learned` only: the ZoomOut's start size (default 100; at most 200).
     #[arg(long, conflicts_with = "no_zoomout", value_parser = clap::value_parser!(u16).range(1..))]
     zoomout_from: Option<u16>,
+    /// `learned` only: how the ZoomOut's point maps are searched: `warm` (the default) from the
+    /// previous step's map by a local search on the target mesh, or `exhaustive` against every
+    /// target vertex at every step (the previous default, about 2.5x the ZoomOut's time).
+    #[arg(long, value_enum, conflicts_with = "no_zoomout")]
+    zoomout_search: Option<pdcmatch::learned::ZoomOutSearch>,
     /// `learned` only: the shipped model to run (`pdcmatch models` lists them), or `auto`: run
     /// each and keep the map with the higher pair quality. Default: pdcmatch_faust_scape.
     /// Not with --weights.
@@ -117,6 +122,7 @@ impl PipelineFlags {
             refine: on_off_flag(self.refine, self.no_refine),
             zoomout: on_off_flag(self.zoomout, self.no_zoomout),
             zoomout_from: self.zoomout_from.map(usize::from),
+            zoomout_search: self.zoomout_search,
             threads,
             feature_cache_bytes: None,
             model: self.model.unwrap_or_default(),

@@ -1,13 +1,12 @@
 //! Point map <-> functional map conversions (nearest neighbours in spectral embeddings).
 
-use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, MatRef, Par};
+use faer::{Mat, MatRef, Par};
 
 use super::{FmapError, expect_dim};
 use crate::knn::{max_inner_product, nearest_neighbors};
 
 /// Columns `[0, k)` of `evecs`, or a shape error naming `what`.
-fn leading_cols<'a>(
+pub(super) fn leading_cols<'a>(
     what: &str,
     evecs: MatRef<'a, f64>,
     k: usize,
@@ -24,7 +23,7 @@ fn leading_cols<'a>(
 /// The source embedding pushed through the fmap: `Phi_s[:, :k_s] C^T`, `[n_s, k_t]`. Row u is
 /// the target-basis coefficients of the delta at u transported by `C`, comparable to the rows of
 /// `Phi_t[:, :k_t]`.
-fn pushed_embedding(
+pub(super) fn pushed_embedding(
     fmap_target_from_source: MatRef<'_, f64>,
     evecs_source: MatRef<'_, f64>,
     par: Par,
@@ -32,13 +31,14 @@ fn pushed_embedding(
     let (k_t, k_s) = fmap_target_from_source.shape();
     let phi_s = leading_cols("evecs_source", evecs_source, k_s)?;
     let mut emb = Mat::zeros(phi_s.nrows(), k_t);
-    matmul(
+    // Row chunks of `Phi_s` times the small `C^T` ([`crate::linalg::add_ab`]): faer's parallel
+    // GEMM is slower on this tall shape (docs/experiments.md, "Warm-started ZoomOut searches").
+    crate::linalg::add_ab(
         emb.as_mut(),
-        Accum::Replace,
         phi_s,
         fmap_target_from_source.transpose(),
         1.0,
-        par,
+        par.degree() > 1,
     );
     Ok(emb)
 }
@@ -109,7 +109,7 @@ pub fn fmap_from_pointmap(
     par: Par,
 ) -> Result<Mat<f64>, FmapError> {
     let (n_s, k_s) = evecs_source.shape();
-    let (k_t, n_t) = evecs_t_mass_target.shape();
+    let n_t = evecs_t_mass_target.ncols();
     expect_dim(
         "source_from_target length (target vertices)",
         source_from_target.len(),
@@ -128,16 +128,14 @@ pub fn fmap_from_pointmap(
     }
     // Phi_s[source_from_target] [n_t, k_s]: the source basis pulled back to the target.
     let pulled = crate::linalg::gather_rows(evecs_source, source_from_target, k_s);
-    let mut fmap = Mat::zeros(k_t, k_s);
-    matmul(
-        fmap.as_mut(),
-        Accum::Replace,
-        evecs_t_mass_target,
+    // `(M_t Phi_t)^T pulled` summed over fixed row chunks ([`crate::linalg::at_b`]): a `[k, n]
+    // x [n, k]` product with a long reduction, where faer's parallel GEMM is slower than these
+    // sequential chunk products (docs/experiments.md, "Warm-started ZoomOut searches").
+    Ok(crate::linalg::at_b(
+        evecs_t_mass_target.transpose(),
         pulled.as_ref(),
-        1.0,
-        par,
-    );
-    Ok(fmap)
+        par.degree() > 1,
+    ))
 }
 
 /// The hard map of maximal feature similarity: for each target vertex, the source vertex whose

@@ -19,7 +19,9 @@
 
 mod convert;
 pub mod reference_pair;
+mod sample;
 mod solve;
+mod warm_search;
 mod zoomout;
 
 pub use convert::{
@@ -30,6 +32,7 @@ pub use solve::{
     FmapRegularizer, FmapSolveParams, laplacian_mask, regularized_fmap, resolvent_mask,
     spectral_descriptors,
 };
+pub use warm_search::{WarmSearch, WarmSearchParams};
 pub use zoomout::{
     ZoomOutParams, ZoomOutResult, polish_source_from_target, zoomout, zoomout_target_from_source,
 };

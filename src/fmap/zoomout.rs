@@ -9,6 +9,8 @@ use super::FmapError;
 use super::convert::{
     fmap_from_pointmap, source_from_target_from_fmap, target_from_source_by_pushforward,
 };
+use super::sample::{rows, sample_by_area};
+use super::warm_search::{WarmSearch, warm_source_from_target};
 use crate::cancel::CancelFlag;
 use crate::knn::{GraphSearchParams, VertexGraph, nearest_neighbors_on_graph};
 use crate::spectral::eigen::Eigenbasis;
@@ -99,6 +101,29 @@ pub fn zoomout(
     params: &ZoomOutParams,
     cancel: &CancelFlag,
 ) -> Result<ZoomOutResult, FmapError> {
+    zoomout_from(
+        fmap_target_from_source,
+        None,
+        source,
+        target,
+        params,
+        None,
+        cancel,
+    )
+}
+
+/// [`zoomout`], optionally with warm-started searches ([`WarmSearch`], full-resolution steps
+/// only: not with `subsample` or `final_sample`) from `initial: [n_t]`, the point map the
+/// input fmap came from (the first search's start; `None`: the first search is exhaustive).
+fn zoomout_from(
+    fmap_target_from_source: MatRef<'_, f64>,
+    initial: Option<&[u32]>,
+    source: &Eigenbasis,
+    target: &Eigenbasis,
+    params: &ZoomOutParams,
+    warm: Option<&WarmSearch<'_>>,
+    cancel: &CancelFlag,
+) -> Result<ZoomOutResult, FmapError> {
     let (k0_t, k0_s) = fmap_target_from_source.shape();
     let k_end = params.k_end;
     if params.step == 0 {
@@ -134,6 +159,25 @@ pub fn zoomout(
     }
     let par = params.par;
     let (n_s, n_t) = (source.evecs.nrows(), target.evecs.nrows());
+    let sampled = params.subsample.is_some_and(|m| m < n_s || m < n_t)
+        || params.final_sample.is_some_and(|m| m < n_s);
+    if warm.is_some() && sampled {
+        return Err(FmapError::InvalidParameter(
+            "warm-started searches need full-resolution steps (no subsample or final_sample)"
+                .into(),
+        ));
+    }
+    if let Some(w) = warm
+        && w.graph.n_vertices() != n_s
+    {
+        return Err(FmapError::ShapeMismatch(format!(
+            "warm-search graph has {} vertices, the source {n_s}",
+            w.graph.n_vertices()
+        )));
+    }
+    if let Some(map) = initial {
+        super::expect_dim("initial point map length (target vertices)", map.len(), n_t)?;
+    }
     let mut fmap = fmap_target_from_source.to_owned();
     let iterations = match params.subsample {
         Some(m) if m < n_s || m < n_t => {
@@ -162,7 +206,10 @@ pub fn zoomout(
                 phi_t: phi_t.as_ref(),
                 fit: Fit::LeastSquares(&normal),
             };
-            let steps = upsample(&mut fmap, sampled, params, cancel)?;
+            let mut search = |f: MatRef<'_, f64>| {
+                source_from_target_from_fmap(f, sampled.phi_s, sampled.phi_t, par)
+            };
+            let steps = upsample(&mut fmap, sampled, params, &mut search, cancel)?;
             if !params.project_at_full {
                 return finish(fmap, source, target, params, steps);
             }
@@ -186,12 +233,43 @@ pub fn zoomout(
             steps
         }
         _ => {
+            let (phi_s, phi_t) = (source.evecs.as_ref(), target.evecs.as_ref());
             let full = Bases {
-                phi_s: source.evecs.as_ref(),
-                phi_t: target.evecs.as_ref(),
+                phi_s,
+                phi_t,
                 fit: Fit::Projection(target.evecs_t_mass.as_ref()),
             };
-            upsample(&mut fmap, full, params, cancel)?
+            let Some(w) = warm else {
+                let mut search =
+                    |f: MatRef<'_, f64>| source_from_target_from_fmap(f, phi_s, phi_t, par);
+                let steps = upsample(&mut fmap, full, params, &mut search, cancel)?;
+                return finish(fmap, source, target, params, steps);
+            };
+            // Each search starts from the previous one's map (the first from `initial`).
+            let seeds = w
+                .params
+                .seed_sample
+                .map(|m| sample_by_area(source, m, 0x2D5_9A1B));
+            let mut previous: Option<Vec<u32>> = initial.map(<[u32]>::to_vec);
+            let mut done = 0;
+            let mut search = |f: MatRef<'_, f64>| {
+                let map = match previous.as_deref() {
+                    Some(p) if done >= w.params.exhaustive_steps => {
+                        warm_source_from_target(f, phi_s, phi_t, w, p, seeds.as_deref(), par)?
+                    }
+                    _ => source_from_target_from_fmap(f, phi_s, phi_t, par)?,
+                };
+                done += 1;
+                previous = Some(map.clone());
+                Ok(map)
+            };
+            let steps = upsample(&mut fmap, full, params, &mut search, cancel)?;
+            if w.params.exhaustive_final {
+                steps
+            } else {
+                let map = search(fmap.as_ref())?;
+                return assemble(fmap, map, source, target, params, steps);
+            }
         }
     };
     finish(fmap, source, target, params, iterations)
@@ -201,12 +279,15 @@ pub fn zoomout(
 /// eigenpairs to `params.k_end`: the roles of [`zoomout`] exchanged, so the result's
 /// `source_from_target` is the refined `target_from_source` (`[n_s]`, values `< n_t`) and its
 /// fmap is `[k_end, k_end]` from the target's coefficients to the source's.
+/// `warm`: the searches warm-started ([`WarmSearch`], its graph the *target* mesh's, whose
+/// vertices are the searched points), the first from `target_from_source` itself.
 pub fn zoomout_target_from_source(
     target_from_source: &[u32],
     source: &Eigenbasis,
     target: &Eigenbasis,
     k_start: usize,
     params: &ZoomOutParams,
+    warm: Option<&WarmSearch<'_>>,
     cancel: &CancelFlag,
 ) -> Result<ZoomOutResult, FmapError> {
     let k_avail = source.evecs_t_mass.nrows().min(target.evecs.ncols());
@@ -226,7 +307,15 @@ pub fn zoomout_target_from_source(
         both_directions: false,
         ..*params
     };
-    zoomout(start.as_ref(), target, source, &params, cancel)
+    zoomout_from(
+        start.as_ref(),
+        Some(target_from_source),
+        target,
+        source,
+        &params,
+        warm,
+        cancel,
+    )
 }
 
 /// [`zoomout`]'s final `source_from_target` (made among `final_sample` source vertices)
@@ -274,14 +363,27 @@ fn finish(
     params: &ZoomOutParams,
     iterations: usize,
 ) -> Result<ZoomOutResult, FmapError> {
-    let par = params.par;
     let source_from_target = source_from_target_among(
         fmap.as_ref(),
         source,
         target,
         params.final_sample.map(|m| (m, 0x1B8_73D5)),
-        par,
+        params.par,
     )?;
+    assemble(fmap, source_from_target, source, target, params, iterations)
+}
+
+/// The result of the final `fmap` and its point map `source_from_target` (and, with
+/// `both_directions`, `target_from_source`).
+fn assemble(
+    fmap: Mat<f64>,
+    source_from_target: Vec<u32>,
+    source: &Eigenbasis,
+    target: &Eigenbasis,
+    params: &ZoomOutParams,
+    iterations: usize,
+) -> Result<ZoomOutResult, FmapError> {
+    let par = params.par;
     let target_from_source = if params.both_directions {
         Some(target_from_source_by_pushforward(
             fmap.as_ref(),
@@ -343,12 +445,14 @@ enum Fit<'a> {
     LeastSquares(&'a SampledNormalEquations),
 }
 
-/// The ZoomOut loop: grows `fmap` to `[k_end, k_end]`, returns the number of steps. The last
-/// point map is left to the caller (it is always computed at full resolution).
+/// The ZoomOut loop: grows `fmap` to `[k_end, k_end]`, returns the number of steps. `search`
+/// is the point map of an fmap in `bases`' rows. The last point map is left to the caller
+/// (it is always computed at full resolution).
 fn upsample(
     fmap: &mut Mat<f64>,
     bases: Bases<'_>,
     params: &ZoomOutParams,
+    search: &mut dyn FnMut(MatRef<'_, f64>) -> Result<Vec<u32>, FmapError>,
     cancel: &CancelFlag,
 ) -> Result<usize, FmapError> {
     let k_end = params.k_end;
@@ -358,8 +462,7 @@ fn upsample(
         if cancel.is_cancelled() {
             return Err(FmapError::Cancelled);
         }
-        let map =
-            source_from_target_from_fmap(fmap.as_ref(), bases.phi_s, bases.phi_t, params.par)?;
+        let map = search(fmap.as_ref())?;
         k = (k + params.step).min(k_end);
         *fmap = match bases.fit {
             Fit::Projection(pinv_t) => fmap_from_pointmap(
@@ -423,117 +526,5 @@ impl SampledNormalEquations {
         tri::solve_lower_triangular_in_place(l, rhs.as_mut(), Par::Seq);
         tri::solve_upper_triangular_in_place(l.transpose(), rhs.as_mut(), Par::Seq);
         rhs
-    }
-}
-
-/// The lumped vertex masses of `basis`: every column satisfies `evecs_t_mass[j, v] =
-/// evecs[v, j] m_v`, so `m_v` is their least-squares ratio over the first 16 columns (0 for
-/// unreferenced vertices). The eigenbasis does not carry the mass vector itself.
-fn vertex_masses(basis: &Eigenbasis) -> Vec<f64> {
-    // A few columns suffice (all ratios are equal); more than one guards against a vertex
-    // where one eigenfunction vanishes (e.g. phi_0 on a second component).
-    let k = basis.evecs.ncols().min(basis.evecs_t_mass.nrows()).min(16);
-    (0..basis.evecs.nrows())
-        .map(|v| {
-            let (mut num, mut den) = (0.0, 0.0);
-            for j in 0..k {
-                let phi = basis.evecs[(v, j)];
-                num += basis.evecs_t_mass[(j, v)] * phi;
-                den += phi * phi;
-            }
-            if den > 0.0 { (num / den).max(0.0) } else { 0.0 }
-        })
-        .collect()
-}
-
-/// `m` distinct vertices drawn with probability proportional to their mass (seeded
-/// Efraimidis-Spirakis: the `m` largest keys `ln(u) / m_v`), sorted.
-fn sample_by_area(basis: &Eigenbasis, m: usize, seed: u64) -> Vec<usize> {
-    let mass = vertex_masses(basis);
-    let mut s = seed;
-    let mut keys: Vec<(f64, usize)> = mass
-        .iter()
-        .enumerate()
-        .map(|(v, &w)| {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            let u = ((s >> 11) as f64 + 0.5) / (1u64 << 53) as f64;
-            let key = if w > 0.0 {
-                u.ln() / w
-            } else {
-                f64::NEG_INFINITY
-            };
-            (key, v)
-        })
-        .collect();
-    let m = m.min(keys.len());
-    if m == 0 {
-        return Vec::new();
-    }
-    keys.select_nth_unstable_by(m.saturating_sub(1), |a, b| b.0.total_cmp(&a.0));
-    let mut idx: Vec<usize> = keys[..m].iter().map(|&(_, v)| v).collect();
-    idx.sort_unstable();
-    idx
-}
-
-/// The rows `idx` of `m`.
-fn rows(m: MatRef<'_, f64>, idx: &[usize]) -> Mat<f64> {
-    crate::linalg::gather_rows(m, idx, m.ncols())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// A basis whose `evecs_t_mass` is `evecs^T diag(mass)` for a known mass.
-    fn basis_with_mass(mass: &[f64], k: usize) -> Eigenbasis {
-        let n = mass.len();
-        let mut s = 99u64;
-        let evecs = Mat::from_fn(n, k, |_, _| {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (s >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-        });
-        let evecs_t_mass = Mat::from_fn(k, n, |j, v| evecs[(v, j)] * mass[v]);
-        Eigenbasis {
-            evals: vec![0.0; k],
-            evecs,
-            evecs_t_mass,
-            residuals: vec![0.0; k],
-            stats: Default::default(),
-        }
-    }
-
-    #[test]
-    fn vertex_masses_are_recovered_from_the_basis() {
-        let mass: Vec<f64> = (0..50).map(|v| 0.1 + (v % 7) as f64).collect();
-        let got = vertex_masses(&basis_with_mass(&mass, 20));
-        for (g, m) in got.iter().zip(&mass) {
-            assert!((g - m).abs() <= 1e-12 * m, "{g} vs {m}");
-        }
-    }
-
-    #[test]
-    fn area_samples_are_distinct_sorted_seeded_and_follow_the_mass() {
-        // The first 100 vertices hold 100x the mass of the other 900: they are 10/11 of the
-        // area, so about 91 % of the samples should fall there.
-        let mass: Vec<f64> = (0..1000)
-            .map(|v| if v < 100 { 100.0 } else { 1.0 })
-            .collect();
-        let basis = basis_with_mass(&mass, 8);
-        let a = sample_by_area(&basis, 60, 7);
-        assert_eq!(a.len(), 60);
-        assert!(a.windows(2).all(|w| w[0] < w[1]));
-        assert_eq!(a, sample_by_area(&basis, 60, 7));
-        assert_ne!(a, sample_by_area(&basis, 60, 8));
-        let heavy = a.iter().filter(|&&v| v < 100).count();
-        assert!(heavy >= 45, "{heavy} of 60 samples on the heavy vertices");
-        assert_eq!(
-            sample_by_area(&basis, 5000, 7),
-            (0..1000).collect::<Vec<_>>()
-        );
-        assert!(sample_by_area(&basis, 0, 7).is_empty());
     }
 }

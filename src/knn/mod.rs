@@ -19,7 +19,9 @@ mod graph;
 mod screen;
 mod spatial;
 
-pub use graph::{GraphSearchParams, VertexGraph, nearest_neighbors_on_graph};
+pub use graph::{
+    GraphSearchParams, VertexGraph, nearest_neighbors_on_graph, nearest_neighbors_on_graph_from,
+};
 pub use spatial::{nearest_neighbors_spatial, nearest_vertices};
 
 use faer::linalg::matmul::matmul;

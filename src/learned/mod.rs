@@ -31,8 +31,8 @@ use crate::features::{DiffusionNet, FeatureError, InputKind, ShapeInputs};
 pub use crate::fmap::reference_pair::{
     BasisRef, Branch, PairMaps, normalized_rows, reference_pair,
 };
-use crate::fmap::{ZoomOutParams, zoomout_target_from_source};
-use crate::knn::GraphSearchParams;
+use crate::fmap::{WarmSearch, WarmSearchParams, ZoomOutParams, zoomout_target_from_source};
+use crate::knn::{GraphSearchParams, VertexGraph};
 use crate::matcher::{MatchError, MatchResult, Matcher, polish_target_from_source};
 use crate::pdc::refine::{Descriptors, RefineParams, pdc_refine};
 use crate::prepare::PreparedShape;
@@ -73,6 +73,12 @@ pub struct LearnedParams {
     /// The polish of a sampled final map ([`crate::fmap::polish_source_from_target`]); `None`:
     /// the sampled matches are kept.
     pub zoomout_final_polish: Option<GraphSearchParams>,
+    /// ZoomOut's full-resolution searches warm-started on the target mesh, the first from the
+    /// network's map and every later one from the previous step's ([`WarmSearchParams`]):
+    /// `O(n_s k)` distances per step instead of the exhaustive `O(n_s n_t k)`. `None`: every
+    /// search exhaustive. Ignored when `zoomout_subsample` or `zoomout_final_sample` is set
+    /// (that variant searches among samples).
+    pub zoomout_warm: Option<WarmSearchParams>,
     /// Run the PDC refinement from the network's map. Off: confidences are the EM posteriors
     /// of the unrefined map (`max_rounds = 0`).
     pub refine: bool,
@@ -86,6 +92,26 @@ pub struct LearnedParams {
     pub threads: usize,
     /// Bytes of per-shape features kept across pairs (0: none; a 5k-vertex shape takes 10 MB).
     pub feature_cache_bytes: u64,
+}
+
+/// [`LearnedParams::zoomout_warm`]'s default.
+pub const DEFAULT_ZOOMOUT_WARM: WarmSearchParams = WarmSearchParams {
+    exhaustive_steps: 0,
+    descent: GraphSearchParams {
+        rings: 1,
+        max_moves: 16,
+    },
+    seed_sample: None,
+    exhaustive_final: false,
+};
+
+/// How the learned method's ZoomOut searches its point maps (`--zoomout-search`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ZoomOutSearch {
+    /// [`LearnedParams::zoomout_warm`] = [`DEFAULT_ZOOMOUT_WARM`].
+    Warm,
+    /// Every point map against every target vertex (`zoomout_warm = None`).
+    Exhaustive,
 }
 
 /// [`LearnedParams::refine_below_quality`]'s default: below the quality of nearly every
@@ -110,6 +136,10 @@ impl Default for LearnedParams {
             zoomout_subsample: None,
             zoomout_final_sample: None,
             zoomout_final_polish: Some(GraphSearchParams::default()),
+            // Every search warm-started, one ring and a walk: on the first 20 FAUST_a test
+            // pairs as accurate as the exhaustive searches, for 0.4 of the ZoomOut's time
+            // (docs/experiments.md, "Warm-started ZoomOut searches").
+            zoomout_warm: Some(DEFAULT_ZOOMOUT_WARM),
             // Off: on the maps of a well-trained model refinement moves more correct matches
             // than it repairs; it repairs weak maps, so the quality gate below runs it where
             // the map looks bad, and `--refine` always (docs/experiments.md, "Refinement of
@@ -453,6 +483,15 @@ impl Matcher for LearnedMatcher {
                     project_sample: None,
                     final_sample: p.zoomout_final_sample,
                 };
+                // The searched points are the target's vertices.
+                let sampled = p.zoomout_subsample.is_some() || p.zoomout_final_sample.is_some();
+                let warm = p
+                    .zoomout_warm
+                    .filter(|_| !sampled)
+                    .map(|params| WarmSearch {
+                        graph: VertexGraph::new(target.laplacian.symbolic()),
+                        params,
+                    });
                 let mut zo = timings
                     .time("zoomout", || {
                         zoomout_target_from_source(
@@ -461,6 +500,7 @@ impl Matcher for LearnedMatcher {
                             &target.basis,
                             k_start.min(k),
                             &zoomout_params,
+                            warm.as_ref(),
                             cancel,
                         )
                     })

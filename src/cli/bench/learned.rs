@@ -146,8 +146,8 @@ pub fn run(
 /// The default method as the service runs it (embedded model, defaults): a new scan against a
 /// cached template (read, validate and prepare the scan, its features, matching, ZoomOut,
 /// confidences; the template prepared once and its features cached) and a whole uncached match,
-/// each next to the same run with the sampled ZoomOut variant (ratio = sampled / default), and
-/// the scan's own preparation. Scans are FAUST_r tr_reg_081, 082, ... (a new shape every repeat, so no scan
+/// each next to the same run with the previous default, exhaustive ZoomOut searches (ratio =
+/// exhaustive / default), and the scan's own preparation; the ZoomOut stage alone likewise. Scans are FAUST_r tr_reg_081, 082, ... (a new shape every repeat, so no scan
 /// feature is ever cached); the template is tr_reg_080.
 fn default_method(
     shared: &Path,
@@ -164,10 +164,9 @@ fn default_method(
         threads,
         ..Default::default()
     };
-    // The sampled ZoomOut variant (not the default: docs/experiments.md) in the same run.
-    let sampled = LearnedParams {
-        zoomout_subsample: Some(3000),
-        zoomout_final_sample: Some(2500),
+    // The previous default in the same run: every ZoomOut search exhaustive.
+    let exhaustive = LearnedParams {
+        zoomout_warm: None,
         ..default.clone()
     };
     println!();
@@ -177,21 +176,29 @@ fn default_method(
     );
     println!(
         "{:<34} {:>10} {:>12} {:>10}",
-        "row", "ms", "sampled ZO", "ratio"
+        "row", "ms", "exhaust. ZO", "ratio"
     );
     let mut results = Vec::new();
-    for learned in [&default, &sampled] {
+    for learned in [&default, &exhaustive] {
         let matcher = LearnedMatcher::embedded(learned.clone())?;
         let template = prepare(&template_path, params)?;
         // Warm-up: caches the template's features, as a serving replica has them.
         pdcmatch::assemble::match_inputs(&matcher, &template, &template, &CancelFlag::new())?;
         let (mut prep, mut scan_total, mut uncached) = (Vec::new(), Vec::new(), Vec::new());
+        let mut zoomout = Vec::new();
         for scan in &scans {
             let t = Instant::now();
             let s = prepare(scan, params)?;
             prep.push(t.elapsed().as_secs_f64() * 1e3);
-            pdcmatch::assemble::match_inputs(&matcher, &s, &template, &CancelFlag::new())?;
+            let r = pdcmatch::assemble::match_inputs(&matcher, &s, &template, &CancelFlag::new())?;
             scan_total.push(t.elapsed().as_secs_f64() * 1e3);
+            zoomout.extend(
+                r.timings
+                    .0
+                    .iter()
+                    .filter(|(n, _)| n == "zoomout")
+                    .map(|(_, ms)| *ms),
+            );
         }
         let cold = LearnedMatcher::embedded(LearnedParams {
             feature_cache_bytes: 0,
@@ -203,22 +210,28 @@ fn default_method(
             pdcmatch::assemble::match_inputs(&cold, &s, &x, &CancelFlag::new())?;
             uncached.push(t.elapsed().as_secs_f64() * 1e3);
         }
-        results.push([median(prep), median(scan_total), median(uncached)]);
+        results.push([
+            median(prep),
+            median(scan_total),
+            median(uncached),
+            median(zoomout),
+        ]);
     }
     let names = [
         "scan_preparation",
         "scan_vs_cached_template (<= 500)",
         "match_uncached (<= 900)",
+        "zoomout (scan vs template)",
     ];
     for (i, name) in names.iter().enumerate() {
-        let (ours, sampled) = (results[0][i], results[1][i]);
+        let (ours, exhaustive) = (results[0][i], results[1][i]);
         println!(
-            "{name:<34} {ours:>10.1} {sampled:>12.1} {:>9.2}x",
-            sampled / ours
+            "{name:<34} {ours:>10.1} {exhaustive:>12.1} {:>9.2}x",
+            exhaustive / ours
         );
     }
     println!(
-        "scan_vs_cached_template / scan_preparation: {:.2} (sampled ZoomOut: {:.2})",
+        "scan_vs_cached_template / scan_preparation: {:.2} (exhaustive ZoomOut: {:.2})",
         results[0][1] / results[0][0],
         results[1][1] / results[1][0]
     );
