@@ -398,10 +398,6 @@ fn zoomout_validates_parameters_and_honours_cancel() {
     ));
 }
 
-/// ZoomOut from a point map (the learned method's post-step): a `target_from_source` with 30% of
-/// its entries sent to random target vertices becomes nearly the ground truth, because the
-/// induced low-frequency fmap averages the scrambled entries out.
-#[test]
 /// The pair's true `target_from_source` and a copy with 30 % of its entries sent to random
 /// target vertices (seeded).
 fn scrambled_target_from_source(p: &Pair) -> (Vec<u32>, Vec<u32>) {
@@ -420,6 +416,10 @@ fn scrambled_target_from_source(p: &Pair) -> (Vec<u32>, Vec<u32>) {
     (truth, noisy)
 }
 
+/// ZoomOut from a point map (the learned method's post-step): a `target_from_source` with 30% of
+/// its entries sent to random target vertices becomes nearly the ground truth, because the
+/// induced low-frequency fmap averages the scrambled entries out.
+#[test]
 fn zoomout_from_a_scrambled_pointmap_recovers_the_truth() {
     let p = pair(45, 28, 60);
     let perm = &p.gt_source_from_target;

@@ -17,6 +17,7 @@ const ONE_THREAD: MatcherOptions = MatcherOptions {
     refine: None,
     zoomout: None,
     zoomout_from: None,
+    zoomout_search: None,
     threads: 1,
     feature_cache_bytes: None,
     model: pdcmatch::learned::registry::ModelChoice::Default,

@@ -99,7 +99,11 @@ fn fixture_inputs_reproduce_pyx_cxy_and_p2p() {
 }
 
 fn prepare(shared: &Path, name: &str) -> PreparedShape {
-    let path = shared.join(format!("data/FAUST_r/off/{name}.off"));
+    prepare_in(shared, "FAUST_r", name)
+}
+
+fn prepare_in(shared: &Path, set: &str, name: &str) -> PreparedShape {
+    let path = shared.join(format!("data/{set}/off/{name}.off"));
     let bytes = std::fs::read(&path).expect("read mesh");
     prepare_bytes(
         &bytes,
@@ -247,4 +251,65 @@ fn faust_r_subset_matches_reference_run() {
     );
     assert_eq!(report.pairs.len(), 20);
     assert!(max_dev <= 0.05, "max deviation {max_dev} at {worst}");
+}
+
+/// The default (warm-started) ZoomOut searches against exhaustive ones on a FAUST_a pair (the
+/// anisotropic remeshing, where sampled ZoomOut variants lost accuracy): the local searches may
+/// keep a match the exhaustive search would move to another basin, so the maps may differ, but
+/// on nearly no vertex and without a loss of accuracy.
+#[test]
+fn warm_zoomout_searches_agree_with_exhaustive_ones_on_a_faust_a_pair() {
+    let Some(shared) = common::shared_dir("warm_zoomout_searches_agree_with_exhaustive_ones")
+    else {
+        return;
+    };
+    let (target, source) = (
+        prepare_in(&shared, "FAUST_a", "tr_reg_080"),
+        prepare_in(&shared, "FAUST_a", "tr_reg_081"),
+    );
+    let run = |params: LearnedParams| {
+        let matcher = LearnedMatcher::embedded(LearnedParams {
+            threads: 0,
+            feature_cache_bytes: 0,
+            ..params
+        })
+        .expect("embedded model");
+        pdcmatch::matcher::Matcher::match_shapes(&matcher, &source, &target, &CancelFlag::new())
+            .expect("match")
+            .target_from_source
+    };
+    let warm = run(LearnedParams::default());
+    let exhaustive = run(LearnedParams {
+        zoomout_warm: None,
+        ..Default::default()
+    });
+    let set = BenchmarkSet::open(&shared.join("data/FAUST_a"), None).expect("open FAUST_a");
+    let lm = |name: &str, n: usize| {
+        set.shape(name)
+            .expect("shape")
+            .correspondence
+            .landmarks(n, name)
+            .expect("landmarks")
+    };
+    let corr_t = lm("tr_reg_080", target.n_vertices());
+    let corr_s = lm("tr_reg_081", source.n_vertices());
+    let rows = DistanceCache::new(None)
+        .rows("tr_reg_080", &target.mesh, &corr_t)
+        .expect("rows");
+    let mean100 = |map: &[u32]| {
+        let err = pair_errors(&rows, &corr_t, &corr_s, map).expect("errors");
+        100.0 * err.iter().sum::<f64>() / err.len() as f64
+    };
+    let (e_warm, e_exhaustive) = (mean100(&warm), mean100(&exhaustive));
+    let agree = agreement(&warm, &exhaustive);
+    eprintln!(
+        "FAUST_a 081 -> 080: warm searches agree on {:.2} % of vertices; error x100 {e_warm:.4} \
+         (exhaustive {e_exhaustive:.4})",
+        100.0 * agree
+    );
+    assert!(agree >= 0.95, "agreement {agree}");
+    assert!(
+        e_warm <= 1.02 * e_exhaustive + 0.01,
+        "error {e_warm} vs {e_exhaustive}"
+    );
 }

@@ -445,6 +445,9 @@ enum Fit<'a> {
     LeastSquares(&'a SampledNormalEquations),
 }
 
+/// The point map of an fmap, as ZoomOut's loop searches it (exhaustive or warm-started).
+type PointMapSearch<'a> = dyn FnMut(MatRef<'_, f64>) -> Result<Vec<u32>, FmapError> + 'a;
+
 /// The ZoomOut loop: grows `fmap` to `[k_end, k_end]`, returns the number of steps. `search`
 /// is the point map of an fmap in `bases`' rows. The last point map is left to the caller
 /// (it is always computed at full resolution).
@@ -452,7 +455,7 @@ fn upsample(
     fmap: &mut Mat<f64>,
     bases: Bases<'_>,
     params: &ZoomOutParams,
-    search: &mut dyn FnMut(MatRef<'_, f64>) -> Result<Vec<u32>, FmapError>,
+    search: &mut PointMapSearch<'_>,
     cancel: &CancelFlag,
 ) -> Result<usize, FmapError> {
     let k_end = params.k_end;

@@ -133,7 +133,7 @@ pub fn nearest_neighbors_on_graph_from(
             if starts[..i].iter().any(|earlier| earlier[q] == s) {
                 continue;
             }
-            let found = local_search(s as usize, &dist, graph, params, visited);
+            let found = local_search(s as usize, dist, graph, params, visited);
             // The first start's result stands unless a later one is strictly closer (also
             // when distances are NaN).
             if i == 0 || found.0 < winner.0 {
