@@ -8,43 +8,15 @@
 //! the visibility timeout. An outage of Redis pauses the loop, which resumes by itself.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use tokio::sync::{Notify, OwnedSemaphorePermit, Semaphore};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use super::backend::redis_queue::{Entry, RedisQueue, Start};
 use super::error::AppError;
 use super::jobs::JobOutcome;
 use super::state::AppState;
 use crate::cancel::CancelFlag;
-
-/// A one-way switch the consumer loop watches.
-#[derive(Default)]
-pub struct StopSignal {
-    stopped: AtomicBool,
-    notify: Notify,
-}
-
-impl StopSignal {
-    pub fn stop(&self) {
-        self.stopped.store(true, Ordering::SeqCst);
-        self.notify.notify_waiters();
-    }
-
-    pub fn is_stopped(&self) -> bool {
-        self.stopped.load(Ordering::SeqCst)
-    }
-
-    /// Resolves once [`Self::stop`] was called.
-    pub async fn stopped(&self) {
-        let notified = self.notify.notified();
-        if self.is_stopped() {
-            return;
-        }
-        notified.await;
-    }
-}
 
 /// Takes and runs jobs until stopped: at most one per worker of the pool at a time, and none
 /// while synchronous requests wait for a worker.

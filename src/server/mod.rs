@@ -18,6 +18,7 @@ pub mod models;
 pub mod openapi;
 pub mod pool;
 pub mod proto;
+pub mod ready;
 pub mod schema;
 pub mod scope;
 pub mod state;

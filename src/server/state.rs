@@ -5,10 +5,11 @@ use std::ops::Deref;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use tokio::sync::Notify;
+
 use super::backend::StateBackend;
 use super::backend::redis_queue::RedisQueue;
 use super::config::ServerConfig;
-use super::consumer::StopSignal;
 use super::error::AppError;
 use super::models::ServedModels;
 use super::pool::WorkerPool;
@@ -58,7 +59,7 @@ impl Deref for AppState {
 
 impl AppState {
     /// Builds the state and starts the workers. Not ready until
-    /// [`AppState::self_test`] (in [`super::work`]) passes.
+    /// [`AppState::self_test`] (in [`super::ready`]) passes.
     pub fn new(config: ServerConfig, matcher: Arc<dyn Matcher>) -> anyhow::Result<Self> {
         Self::with_models(config, ServedModels::single(matcher))
     }
@@ -118,16 +119,14 @@ impl AppState {
         })))
     }
 
-    /// Marks the server ready (after its self-test passed) and, with the shared queue, starts
-    /// taking jobs from it (once; a replica that never passed its self-test takes none).
-    pub(crate) fn mark_ready(&self) {
+    /// Marks the server ready (after its self-test passed). Returns the shared queue when this
+    /// call is the one that should start taking jobs from it (once; never after a stop; a
+    /// replica that never passed its self-test takes none).
+    pub(crate) fn mark_ready(&self) -> Option<Arc<RedisQueue>> {
         self.ready.store(true, Ordering::Relaxed);
-        if let Some(queue) = &self.queue
-            && !self.stop.is_stopped()
-            && !self.consuming.swap(true, Ordering::SeqCst)
-        {
-            tokio::spawn(super::consumer::run(self.clone(), queue.clone()));
-        }
+        let queue = self.queue.as_ref()?;
+        (!self.stop.is_stopped() && !self.consuming.swap(true, Ordering::SeqCst))
+            .then(|| queue.clone())
     }
 
     /// Stops taking jobs from the shared queue (what is queued stays for the other replicas;
@@ -245,5 +244,32 @@ impl Shutdown {
     pub async fn triggered(&self) {
         let mut rx = self.0.subscribe();
         let _ = rx.wait_for(|v| *v).await;
+    }
+}
+
+/// A one-way switch the consumer loop watches.
+#[derive(Default)]
+pub struct StopSignal {
+    stopped: AtomicBool,
+    notify: Notify,
+}
+
+impl StopSignal {
+    pub fn stop(&self) {
+        self.stopped.store(true, Ordering::SeqCst);
+        self.notify.notify_waiters();
+    }
+
+    pub fn is_stopped(&self) -> bool {
+        self.stopped.load(Ordering::SeqCst)
+    }
+
+    /// Resolves once [`Self::stop`] was called.
+    pub async fn stopped(&self) {
+        let notified = self.notify.notified();
+        if self.is_stopped() {
+            return;
+        }
+        notified.await;
     }
 }

@@ -9,10 +9,9 @@ use super::input::{MatchOptions, MeshInput, ReturnField};
 use super::meshes::StoredMesh;
 use super::state::AppState;
 use crate::cancel::CancelFlag;
-use crate::mesh::{ReadInfo, ReadLimits, TriMesh, read_mesh};
+use crate::mesh::{ReadInfo, ReadLimits, read_mesh};
 use crate::prepare::{PrepareParams, PreparedShape};
 pub use crate::response::{CacheReport, Include, MatchResponse};
-use crate::shapes;
 use crate::store::{CacheOutcome, CanonicalMesh, shape_key};
 use crate::timing::Timings;
 
@@ -178,38 +177,5 @@ fn check_result(
             "matcher {} returned a malformed result",
             r.method
         )))
-    }
-}
-
-impl AppState {
-    /// Runs the configured matcher on a built-in pair (a bent torus against itself, bent
-    /// further) through the whole worker path, and marks the server ready when the result is
-    /// well formed. (Accuracy is measured by `pdcmatch eval`; here only the
-    /// shape of the result is checked.)
-    pub async fn self_test(&self) -> Result<(), AppError> {
-        let base = shapes::torus(24, 12, 1.0, 0.4);
-        let inline = |m: TriMesh| Side::Input(MeshInput::Inline(m));
-        let work = MatchWork {
-            source: inline(shapes::bend(&base, 0.3)),
-            target: inline(shapes::bend(&base, 0.6)),
-            options: MatchOptions::default(),
-            k: self.config.k.min(30.max(self.matcher.min_eigenpairs())),
-        };
-        let state = self.clone();
-        let deadline = tokio::time::Instant::now() + self.config.deadline;
-        let res = self
-            .pool
-            .run(CancelFlag::new(), deadline, move |c| {
-                run_match(&state, &work, c, &|_, _| {})
-            })
-            .await?;
-        if res.n_source != 288 || res.target_from_source.as_ref().map(Vec::len) != Some(288) {
-            return Err(AppError::internal(
-                "self-test produced a wrong-sized result",
-            ));
-        }
-        self.mark_ready();
-        tracing::info!(method = %res.method, ms = res.timings_ms.get("total"), "self-test passed; ready");
-        Ok(())
     }
 }
