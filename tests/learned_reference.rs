@@ -114,6 +114,33 @@ fn prepare_in(shared: &Path, set: &str, name: &str) -> PreparedShape {
     .expect("prepare")
 }
 
+/// The mean geodesic error x100 of a map `target_from_source` from `set`'s tr_reg_081
+/// (`source`) to its tr_reg_080 (`target`), against the set's ground truth.
+fn error_081_to_080(
+    shared: &Path,
+    set: &str,
+    source: &PreparedShape,
+    target: &PreparedShape,
+) -> impl Fn(&[u32]) -> f64 {
+    let set = BenchmarkSet::open(&shared.join("data").join(set), None).expect("open set");
+    let lm = |name: &str, n: usize| {
+        set.shape(name)
+            .expect("shape")
+            .correspondence
+            .landmarks(n, name)
+            .expect("landmarks")
+    };
+    let corr_t = lm("tr_reg_080", target.n_vertices());
+    let corr_s = lm("tr_reg_081", source.n_vertices());
+    let rows = DistanceCache::new(None)
+        .rows("tr_reg_080", &target.mesh, &corr_t)
+        .expect("rows");
+    move |map: &[u32]| {
+        let err = pair_errors(&rows, &corr_t, &corr_s, map).expect("errors");
+        100.0 * err.iter().sum::<f64>() / err.len() as f64
+    }
+}
+
 /// Sign-invariant comparison of two fmaps whose bases differ by per-column signs: rel
 /// Frobenius of `|C|` over the leading `k x k` block (clusters of near-equal eigenvalues in
 /// the high end may rotate, so the block is where the comparison is meaningful).
@@ -158,21 +185,7 @@ fn end_to_end_from_raw_off_matches_the_fixture() {
     let c20 = abs_rel_frobenius(&maps.cxy, &reference_c, 20);
     let c100 = abs_rel_frobenius(&maps.cxy, &reference_c, 100);
 
-    let set = BenchmarkSet::open(&shared.join("data/FAUST_r"), None).expect("open FAUST_r");
-    let lm = |name: &str, n: usize| {
-        set.shape(name)
-            .expect("shape")
-            .correspondence
-            .landmarks(n, name)
-            .expect("landmarks")
-    };
-    let corr_t = lm("tr_reg_080", target.n_vertices());
-    let corr_s = lm("tr_reg_081", source.n_vertices());
-    let rows = DistanceCache::new(None)
-        .rows("tr_reg_080", &target.mesh, &corr_t)
-        .expect("rows");
-    let err = pair_errors(&rows, &corr_t, &corr_s, &maps.target_from_source).expect("errors");
-    let mean100 = 100.0 * err.iter().sum::<f64>() / err.len() as f64;
+    let mean100 = error_081_to_080(&shared, "FAUST_r", &source, &target)(&maps.target_from_source);
     // The MatchResult path (ZoomOut and refinement off) must give the same map.
     let result =
         pdcmatch::matcher::Matcher::match_shapes(&matcher, &source, &target, &CancelFlag::new())
@@ -283,23 +296,7 @@ fn warm_zoomout_searches_agree_with_exhaustive_ones_on_a_faust_a_pair() {
         zoomout_warm: None,
         ..Default::default()
     });
-    let set = BenchmarkSet::open(&shared.join("data/FAUST_a"), None).expect("open FAUST_a");
-    let lm = |name: &str, n: usize| {
-        set.shape(name)
-            .expect("shape")
-            .correspondence
-            .landmarks(n, name)
-            .expect("landmarks")
-    };
-    let corr_t = lm("tr_reg_080", target.n_vertices());
-    let corr_s = lm("tr_reg_081", source.n_vertices());
-    let rows = DistanceCache::new(None)
-        .rows("tr_reg_080", &target.mesh, &corr_t)
-        .expect("rows");
-    let mean100 = |map: &[u32]| {
-        let err = pair_errors(&rows, &corr_t, &corr_s, map).expect("errors");
-        100.0 * err.iter().sum::<f64>() / err.len() as f64
-    };
+    let mean100 = error_081_to_080(&shared, "FAUST_a", &source, &target);
     let (e_warm, e_exhaustive) = (mean100(&warm), mean100(&exhaustive));
     let agree = agreement(&warm, &exhaustive);
     eprintln!(
