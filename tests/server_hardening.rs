@@ -175,6 +175,7 @@ fn limits() -> ConnLimits {
     ConnLimits {
         header_timeout: Duration::from_millis(500),
         idle_timeout: Duration::from_secs(1),
+        body_timeout: Duration::from_millis(700),
         max_connections: 3,
     }
 }
@@ -202,6 +203,47 @@ async fn a_dribbled_request_head_is_cut_off() {
         }
     }
     assert!(cut, "the server waited for the whole dribbled head");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_trickled_body_is_answered_408_and_the_connection_closed() {
+    let state = AppState::new(config(), default_method()).unwrap();
+    let addr = listen(state, limits()).await;
+    let mut s = TcpStream::connect(addr).await.unwrap();
+    // The head at once, then one byte of the 1000-byte body every 100 ms (100 s in all; the
+    // body timeout is 0.7 s).
+    s.write_all(
+        b"POST /v1/meshes HTTP/1.1\r\nhost: x\r\ncontent-type: application/octet-stream\r\n\
+          content-length: 1000\r\n\r\n",
+    )
+    .await
+    .unwrap();
+    let mut got = Vec::new();
+    let mut closed = false;
+    for _ in 0..1000 {
+        if s.write_all(b"O").await.is_err() {
+            closed = true;
+            break;
+        }
+        let mut buf = [0u8; 4096];
+        match tokio::time::timeout(Duration::from_millis(100), s.read(&mut buf)).await {
+            Ok(Ok(0)) | Ok(Err(_)) => {
+                closed = true;
+                break;
+            }
+            Ok(Ok(n)) => got.extend_from_slice(&buf[..n]),
+            Err(_) => {}
+        }
+    }
+    assert!(closed, "the server waited for the whole trickled body");
+    // The 408 comes before the close; a reset for the unread rest may discard it here.
+    let text = String::from_utf8_lossy(&got);
+    eprintln!("trickled body: {} bytes of answer before the close", got.len());
+    if !text.is_empty() {
+        assert!(text.starts_with("HTTP/1.1 408"), "{text}");
+        assert!(text.contains("\"code\":\"request_timeout\""), "{text}");
+        assert!(text.contains("--body-timeout-s"), "{text}");
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -508,3 +508,55 @@ async fn real_responses_conform_to_their_schemas() {
     assert_eq!(r.status, StatusCode::NO_CONTENT);
     assert!(response(&doc, "delete", "/v1/meshes/{id}", r.status).is_object());
 }
+
+/// A keys file with one tenant, `key`, allowed one request (burst 1, then one per 1000 s).
+fn one_slow_tenant(key: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("pdcm-openapi-{}", uuid::Uuid::new_v4()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("api-keys");
+    let digest = pdcmatch::store::key_hex(&pdcmatch::server::auth::key_digest(key));
+    std::fs::write(&path, format!("t blake3:{digest} rate=0.001 burst=1\n")).unwrap();
+    path
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_keyed_operation_documents_401_and_429_and_real_ones_conform() {
+    let config = pdcmatch::server::ServerConfig {
+        api_keys_file: Some(one_slow_tenant("k1")),
+        ..config()
+    };
+    let state = ready_state(config, default_method()).await;
+    let doc = spec(&state).await;
+    let mut keyed = 0;
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        for (method, op) in item.as_object().unwrap() {
+            let responses = &op["responses"];
+            if path.starts_with("/v1/") {
+                keyed += 1;
+                assert!(responses["401"].is_object(), "{method} {path}: no 401");
+                let limited = &responses["429"];
+                assert!(limited.is_object(), "{method} {path}: no 429");
+                assert!(
+                    limited["headers"]["Retry-After"].is_object(),
+                    "{method} {path}: 429 without Retry-After"
+                );
+            } else {
+                assert!(
+                    responses.get("401").is_none(),
+                    "{method} {path} needs no key"
+                );
+            }
+        }
+    }
+    assert!(keyed >= 9, "only {keyed} /v1/ operations");
+    let r = call(&state, "GET", "/v1/models", &[], Vec::new()).await;
+    assert_eq!(r.status, StatusCode::UNAUTHORIZED);
+    is_problem(&doc, "get", "/v1/models", &r);
+    let auth = [("authorization", "Bearer k1")];
+    let r = call(&state, "GET", "/v1/models", &auth, Vec::new()).await;
+    assert_eq!(r.status, StatusCode::OK);
+    let r = call(&state, "GET", "/v1/models", &auth, Vec::new()).await;
+    assert_eq!(r.status, StatusCode::TOO_MANY_REQUESTS, "burst 1: the second is over");
+    is_problem(&doc, "get", "/v1/models", &r);
+    assert!(r.headers.contains_key("retry-after"));
+}

@@ -286,3 +286,39 @@ async fn without_a_keys_file_nothing_is_checked() {
     let (s, _, _) = call(&state, "GET", "/v1/jobs/x", None, None, &[]).await;
     assert_eq!(s, StatusCode::NOT_FOUND);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn on_redis_a_tenants_rate_is_shared_by_the_replicas() {
+    let Some(redis) = redis_support::Redis::start("on_redis_a_tenants_rate_is_shared_by_the_replicas")
+    else {
+        return;
+    };
+    // Three requests, then one per 1000 s: for the cluster, not for each replica.
+    let keys = keys_file(&[("a", "key-a", "rate=0.001 burst=3")]);
+    let replica = || {
+        let config = ServerConfig {
+            redis: Some(RedisSettings {
+                prefix: "pdcmatch-rate:".into(),
+                timeout: Duration::from_millis(500),
+                ..RedisSettings::new(redis.url())
+            }),
+            ..tenants_config(keys.clone())
+        };
+        ready_state(config, default_method())
+    };
+    let (a, b) = (replica().await, replica().await);
+    let mut admitted = 0;
+    for i in 0..8 {
+        let state = if i % 2 == 0 { &a } else { &b };
+        let (s, headers, v) = call(state, "GET", "/v1/models", Some("key-a"), None, &[]).await;
+        match s {
+            StatusCode::OK => admitted += 1,
+            StatusCode::TOO_MANY_REQUESTS => {
+                assert_eq!(v["code"], "rate_limited", "{v}");
+                assert!(headers.contains_key(header::RETRY_AFTER));
+            }
+            other => panic!("{other}: {v}"),
+        }
+    }
+    assert_eq!(admitted, 3, "two replicas gave the tenant its burst once, not twice");
+}

@@ -9,7 +9,8 @@
 //! lab       blake3:0c1d...
 //! ```
 //!
-//! `rate` is requests per second (a token bucket of `burst` tokens, default `2 * rate`), and
+//! `rate` is requests per second (a token bucket of `burst` tokens, default `2 * rate`; with a
+//! shared backend one bucket in Redis for all replicas, else one per replica), and
 //! `concurrency` the requests of the tenant in flight at once on this replica; both unlimited
 //! when absent. Several lines may name one tenant (key rotation). The file is read again on
 //! SIGHUP and when its modification time changes; a file that no longer parses keeps the keys
@@ -33,6 +34,7 @@ use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
+use super::backend::RateBuckets;
 use super::error::AppError;
 
 /// The caller a request acts for; handlers scope mesh ids, jobs and idempotency keys by it.
@@ -198,6 +200,8 @@ pub struct Auth {
     table: RwLock<Arc<KeyTable>>,
     loaded_mtime: Mutex<Option<SystemTime>>,
     usage: Mutex<HashMap<Arc<str>, Usage>>,
+    /// The cluster-wide buckets of the rate limits (`None`: this replica's own).
+    shared: Option<Arc<dyn RateBuckets>>,
 }
 
 fn mtime(path: &Path) -> Option<SystemTime> {
@@ -214,7 +218,15 @@ impl Auth {
             table: RwLock::new(Arc::new(table)),
             loaded_mtime: Mutex::new(stamp),
             usage: Mutex::new(HashMap::new()),
+            shared: None,
         })
+    }
+
+    /// Takes rate-limit tokens from `shared` (the whole cluster's buckets) instead of this
+    /// replica's; while it fails, this replica's own buckets apply.
+    pub fn with_shared_rate(mut self, shared: Option<Arc<dyn RateBuckets>>) -> Self {
+        self.shared = shared;
+        self
     }
 
     fn table(&self) -> Arc<KeyTable> {
@@ -278,15 +290,16 @@ impl Auth {
         });
     }
 
-    /// Charges one request to `tenant` against its rate and concurrency limits.
-    fn admit(&self, tenant: &Tenant, limits: &Limits) -> Admission {
+    /// Charges one request to `tenant` against its rate (unless `rate_taken`: the shared
+    /// bucket did) and concurrency limits.
+    fn admit(&self, tenant: &Tenant, limits: &Limits, rate_taken: bool) -> Admission {
         let mut usage = self.usage.lock().unwrap_or_else(|p| p.into_inner());
         let u = usage.entry(tenant.0.clone()).or_insert_with(|| Usage {
             tokens: limits.burst,
             refilled: Instant::now(),
             slots: None,
         });
-        if let Some(rate) = limits.rate {
+        if let Some(rate) = limits.rate.filter(|_| !rate_taken) {
             let now = Instant::now();
             let dt = now.duration_since(u.refilled).as_secs_f64();
             u.tokens = (u.tokens + dt * rate).min(limits.burst);
@@ -363,20 +376,20 @@ pub async fn require_key(
         );
         return res;
     };
-    let permit = match auth.admit(&tenant, &limits) {
+    let rate_taken = match (&auth.shared, limits.rate) {
+        (Some(buckets), Some(rate)) => match buckets.take(tenant.name(), rate, limits.burst).await {
+            Ok(0) => true,
+            Ok(wait) => return over_rate(&tenant, &limits, wait),
+            Err(e) => {
+                tracing::warn!(detail = %e.detail, "shared rate limit unavailable; this replica's bucket applies");
+                false
+            }
+        },
+        _ => false,
+    };
+    let permit = match auth.admit(&tenant, &limits, rate_taken) {
         Admission::Admitted(p) => p,
-        Admission::RateLimited(wait) => {
-            return too_many(
-                &tenant,
-                "rate",
-                wait,
-                format!(
-                    "tenant {} is over its rate of {} requests per second; retry after {wait} s",
-                    tenant.name(),
-                    limits.rate.unwrap_or_default()
-                ),
-            );
-        }
+        Admission::RateLimited(wait) => return over_rate(&tenant, &limits, wait),
         Admission::TooManyInFlight(max) => {
             return too_many(
                 &tenant,
@@ -394,6 +407,15 @@ pub async fn require_key(
     let res = next.run(req).await;
     drop(permit);
     res
+}
+
+fn over_rate(tenant: &Tenant, limits: &Limits, wait: u64) -> Response {
+    let detail = format!(
+        "tenant {} is over its rate of {} requests per second; retry after {wait} s",
+        tenant.name(),
+        limits.rate.unwrap_or_default()
+    );
+    too_many(tenant, "rate", wait, detail)
 }
 
 fn too_many(tenant: &Tenant, limit: &'static str, wait: u64, detail: String) -> Response {

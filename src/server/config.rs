@@ -45,9 +45,21 @@ pub struct ServeArgs {
     /// Directory for the on-disk cache of prepared shapes (off when not given).
     #[arg(long, env = "PDCMATCH_CACHE_DIR")]
     pub cache_dir: Option<PathBuf>,
-    /// Uploaded meshes kept (`POST /v1/meshes`); more uploads get 503 until some are deleted.
+    /// Uploaded meshes kept (`POST /v1/meshes`), all tenants together; more uploads get 503
+    /// until some are deleted or expire.
     #[arg(long, default_value_t = 4096, env = "PDCMATCH_MAX_MESHES")]
     pub max_meshes: usize,
+    /// Uploaded meshes one tenant (or, without API keys, all callers) may keep; more uploads
+    /// get 409 quota_exceeded until some are deleted or expire.
+    #[arg(long, default_value_t = 1024, env = "PDCMATCH_TENANT_MAX_MESHES")]
+    pub tenant_max_meshes: usize,
+    /// Bytes of uploaded meshes (24 per vertex, 12 per face) one tenant may keep.
+    #[arg(long, default_value_t = 1 << 30, env = "PDCMATCH_TENANT_MAX_MESH_BYTES")]
+    pub tenant_max_mesh_bytes: u64,
+    /// Seconds an uploaded mesh is kept after its last use (upload, read, or a match or job
+    /// naming it); 0: until deleted.
+    #[arg(long, default_value_t = 7 * 86_400, env = "PDCMATCH_MESH_TTL_S")]
+    pub mesh_ttl_s: u64,
     /// Finished jobs kept for polling; the oldest are forgotten first.
     #[arg(long, default_value_t = 1024, env = "PDCMATCH_MAX_FINISHED_JOBS")]
     pub max_finished_jobs: usize,
@@ -71,6 +83,10 @@ pub struct ServeArgs {
     /// Seconds a keep-alive connection may idle between requests before it is closed.
     #[arg(long, default_value_t = 60, env = "PDCMATCH_IDLE_TIMEOUT_S")]
     pub idle_timeout_s: u64,
+    /// Seconds a request's body may take to arrive after its head; slower bodies are answered
+    /// 408 request_timeout and their connection closed.
+    #[arg(long, default_value_t = 60, env = "PDCMATCH_BODY_TIMEOUT_S")]
+    pub body_timeout_s: u64,
     /// Open client connections at once; more are answered 503 and closed.
     #[arg(long, default_value_t = 1024, env = "PDCMATCH_MAX_CONNECTIONS")]
     pub max_connections: usize,
@@ -136,7 +152,8 @@ pub struct ServerConfig {
     /// The learned method's feature cache's share (0 for other methods).
     pub feature_cache_bytes: u64,
     pub cache_dir: Option<PathBuf>,
-    pub max_meshes: usize,
+    /// Bounds on uploaded meshes: quotas per tenant, the total, the expiry.
+    pub meshes: super::mesh_quota::MeshLimits,
     pub max_finished_jobs: usize,
     pub max_inflight: usize,
     /// Prepare the tangent gradient operators (the axiomatic method's orientation term and
@@ -163,7 +180,7 @@ impl Default for ServerConfig {
             cache_bytes: 256 << 20,
             feature_cache_bytes: 0,
             cache_dir: None,
-            max_meshes: 256,
+            meshes: super::mesh_quota::MeshLimits::unbounded(256),
             max_finished_jobs: 256,
             max_inflight: 256,
             gradients: true,
@@ -179,6 +196,7 @@ impl ServeArgs {
         super::listen::ConnLimits {
             header_timeout: Duration::from_secs(self.header_timeout_s.max(1)),
             idle_timeout: Duration::from_secs(self.idle_timeout_s.max(1)),
+            body_timeout: Duration::from_secs(self.body_timeout_s.max(1)),
             max_connections: self.max_connections.max(1),
         }
     }
@@ -212,7 +230,12 @@ impl ServeArgs {
             cache_bytes: self.cache_bytes - feature_cache_bytes,
             feature_cache_bytes,
             cache_dir: self.cache_dir.clone(),
-            max_meshes: self.max_meshes,
+            meshes: super::mesh_quota::MeshLimits {
+                max_meshes: self.max_meshes,
+                tenant_max_meshes: self.tenant_max_meshes.max(1),
+                tenant_max_bytes: self.tenant_max_mesh_bytes.max(1),
+                ttl: (self.mesh_ttl_s > 0).then(|| Duration::from_secs(self.mesh_ttl_s)),
+            },
             max_finished_jobs: self.max_finished_jobs,
             max_inflight: self.max_inflight.max(1),
             gradients: true,

@@ -3,9 +3,11 @@
 //! outcome and acknowledges the entry. Started when the replica becomes ready; stopped by
 //! [`AppState::stop_consuming`] (at shutdown: what is still queued stays for the others).
 //!
-//! A job is acknowledged only once its outcome is in Redis, so a replica that dies (or is
-//! stopped past its grace period) leaves its jobs pending; another replica takes them after
-//! the visibility timeout. An outage of Redis pauses the loop, which resumes by itself.
+//! A job is acknowledged only once its outcome is in Redis, so a replica that dies leaves its
+//! jobs pending; another replica takes them after the visibility timeout. A draining replica
+//! hands back at once ([`RedisQueue::release`]) what it took but will not finish: entries a
+//! read returned after the drain began, jobs not yet started, jobs cancelled at the drain's
+//! end. An outage of Redis pauses the loop, which resumes by itself.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -62,13 +64,23 @@ pub async fn run(state: AppState, queue: Arc<RedisQueue>) {
             queue.read_new(held.len()).await
         };
         match got {
+            Ok(entries) if state.stop.is_stopped() => {
+                // Taken by a read that was waiting when the drain began: hand them back at
+                // once instead of starting work on a replica that is going away.
+                for entry in &entries {
+                    hand_back(&queue, entry, false).await;
+                }
+                break;
+            }
             Ok(entries) => {
                 backoff = Duration::from_millis(100);
                 for entry in entries {
                     // Never more entries than permits (the reads ask for `held.len()`); an
                     // extra one would stay pending and be reclaimed.
                     let Some(permit) = held.pop() else { break };
-                    tokio::spawn(run_entry(state.clone(), queue.clone(), entry, permit));
+                    // Counted as this replica's from now on, so a drain waits for it.
+                    let taken = Taken::new(&state, &entry.job);
+                    tokio::spawn(run_entry(state.clone(), queue.clone(), entry, permit, taken));
                 }
             }
             Err(e) => {
@@ -79,7 +91,46 @@ pub async fn run(state: AppState, queue: Arc<RedisQueue>) {
             }
         }
     }
+    state.consumer_stopped();
     tracing::info!("stopped taking jobs from the shared queue");
+}
+
+/// A taken entry's place in [`AppState::running`], from the read until its outcome is
+/// recorded or it is handed back (whichever way `run_entry` ends).
+struct Taken {
+    state: AppState,
+    id: String,
+    cancel: CancelFlag,
+}
+
+impl Taken {
+    fn new(state: &AppState, id: &str) -> Self {
+        let cancel = CancelFlag::new();
+        state.running.insert(id, cancel.clone());
+        Self {
+            state: state.clone(),
+            id: id.to_string(),
+            cancel,
+        }
+    }
+}
+
+impl Drop for Taken {
+    fn drop(&mut self) {
+        self.state.running.remove(&self.id);
+    }
+}
+
+/// Gives an entry back to the queue for another replica (logged when Redis cannot take it:
+/// then it stays pending and is reclaimed after the visibility timeout).
+async fn hand_back(queue: &RedisQueue, entry: &Entry, started: bool) {
+    match queue.release(entry, started).await {
+        Ok(true) => tracing::info!(job = %entry.job, "job handed back to the shared queue"),
+        Ok(false) => {}
+        Err(e) => {
+            tracing::warn!(job = %entry.job, detail = %e.detail, "job not handed back; left for a reclaim")
+        }
+    }
 }
 
 async fn pause(state: &AppState, backoff: &mut Duration) {
@@ -97,6 +148,7 @@ async fn run_entry(
     queue: Arc<RedisQueue>,
     entry: Entry,
     _permit: OwnedSemaphorePermit,
+    taken: Taken,
 ) {
     let id = entry.job.clone();
     let max = queue.settings().max_attempts;
@@ -137,18 +189,19 @@ async fn run_entry(
             return;
         }
     };
-    let cancel = CancelFlag::new();
+    let cancel = taken.cancel.clone();
     let handle = loop {
+        if state.stop.is_stopped() {
+            // The drain began before any work: another replica runs it now.
+            hand_back(&queue, &entry, true).await;
+            return;
+        }
         match super::jobrun::start(&state, &id, work.clone(), cancel.clone()) {
             Ok(h) => break h,
             // The pool's queue is full of synchronous requests: wait for room.
-            Err(_) if !state.stop.is_stopped() => {
-                tokio::time::sleep(Duration::from_millis(50)).await;
-            }
-            Err(_) => return,
+            Err(_) => tokio::time::sleep(Duration::from_millis(50)).await,
         }
     };
-    state.running.insert(&id, cancel.clone());
     let heartbeat = tokio::spawn(renew(
         queue.clone(),
         entry.entry.clone(),
@@ -156,12 +209,12 @@ async fn run_entry(
     ));
     let outcome = super::jobrun::watch(&state, &id, &cancel, handle).await;
     heartbeat.abort();
-    state.running.remove(&id);
     if matches!(outcome, JobOutcome::Cancelled)
         && !state.backend.cancel_requested(&id).await.unwrap_or(false)
     {
         // Cancelled by this replica's shutdown, not by a client: another replica runs it.
-        tracing::info!(job = %id, "job interrupted by shutdown; left for another replica");
+        tracing::info!(job = %id, "job interrupted by shutdown; handing it to another replica");
+        hand_back(&queue, &entry, false).await;
         return;
     }
     finish_and_ack(&state, &queue, &entry, outcome).await;

@@ -32,7 +32,7 @@ pub struct AppError {
 }
 
 /// Every `code` a problem can carry; the OpenAPI `Problem` schema lists exactly these.
-pub const CODES: [&str; 18] = [
+pub const CODES: [&str; 20] = [
     "unsupported_format",
     "invalid_mesh",
     "mesh_too_large",
@@ -51,6 +51,8 @@ pub const CODES: [&str; 18] = [
     "method_not_allowed",
     "unauthorized",
     "rate_limited",
+    "quota_exceeded",
+    "request_timeout",
 ];
 
 /// An RFC 9457 problem document (`application/problem+json`; also stored in failed jobs and
@@ -413,6 +415,12 @@ mod tests {
         errors.push(AppError::new(
             StatusCode::TOO_MANY_REQUESTS,
             "rate_limited",
+            "",
+        ));
+        errors.push(crate::server::mesh_quota::quota_exceeded(""));
+        errors.push(AppError::new(
+            StatusCode::REQUEST_TIMEOUT,
+            "request_timeout",
             "",
         ));
         for e in &errors {

@@ -5,6 +5,9 @@
 //!   and headers) within `header_timeout`, or the connection is closed (slowloris).
 //! - **Idle timeout**: a keep-alive connection with no request in flight and no bytes moving for
 //!   `idle_timeout` is closed.
+//! - **Body timeout**: a request's body must arrive within `body_timeout` of the end of its
+//!   head, or the request is answered `408 request_timeout` and the connection closed
+//!   ([`super::body_timeout`]).
 //! - **Connection cap**: past `max_connections` open connections, a new one is answered `503
 //!   overloaded` (problem+json, `Retry-After`) and closed at once, so file descriptors and
 //!   memory stay bounded.
@@ -18,7 +21,6 @@ use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 use axum::Router;
-use axum::body::Body;
 use axum::response::IntoResponse;
 use hyper_util::rt::{TokioExecutor, TokioIo};
 use hyper_util::server::conn::auto::Builder;
@@ -27,27 +29,32 @@ use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::Semaphore;
 use tower::ServiceExt;
 
+use super::body_timeout;
 use super::error::AppError;
 
 /// Bounds on client connections (`--header-timeout-s`, `--idle-timeout-s`,
-/// `--max-connections`).
+/// `--body-timeout-s`, `--max-connections`).
 #[derive(Clone, Copy, Debug)]
 pub struct ConnLimits {
     /// Time from a request's first byte to the end of its head.
     pub header_timeout: Duration,
     /// Time a connection may sit with no request in flight and no bytes moving.
     pub idle_timeout: Duration,
+    /// Time from the end of a request's head to the end of its body.
+    pub body_timeout: Duration,
     /// Open connections at once; more are refused with 503.
     pub max_connections: usize,
 }
 
 impl Default for ConnLimits {
     /// 5 s for a request head (a real client sends it in one packet), 60 s idle (longer than
-    /// common proxies' upstream keep-alive, so the proxy closes first), 1024 connections.
+    /// common proxies' upstream keep-alive, so the proxy closes first), 60 s for a body (the
+    /// 64 MiB body limit at about 1 MB/s), 1024 connections.
     fn default() -> Self {
         Self {
             header_timeout: Duration::from_secs(5),
             idle_timeout: Duration::from_secs(60),
+            body_timeout: Duration::from_secs(60),
             max_connections: 1024,
         }
     }
@@ -94,8 +101,12 @@ pub async fn serve(
             hyper::service::service_fn(move |req: hyper::Request<hyper::body::Incoming>| {
                 let guard = InFlight::enter(act.clone());
                 let router = router.clone();
+                let version = req.version();
+                let (req, expired) = body_timeout::wrap(req, limits.body_timeout);
                 async move {
-                    let res = router.oneshot(req.map(Body::new)).await;
+                    let res = router.oneshot(req).await.map(|res| {
+                        body_timeout::answer(res, &expired, version, limits.body_timeout)
+                    });
                     drop(guard);
                     res
                 }

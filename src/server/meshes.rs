@@ -1,7 +1,8 @@
 //! Uploaded meshes (`/v1/meshes`): content-addressed entries whose preparation runs in the
 //! background, so pipelines can match many scans against one template without re-sending it.
-//! [`MeshStore`] is the embedded backend's store; a shared backend rebuilds [`StoredMesh`]
-//! entries from what it read ([`StoredMesh::from_parts`]).
+//! [`MeshStore`] is the embedded backend's store (quotas and expiry: [`super::mesh_quota`]); a
+//! shared backend rebuilds [`StoredMesh`] entries from what it read
+//! ([`StoredMesh::from_parts`]).
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -9,6 +10,7 @@ use std::sync::{Arc, Mutex};
 use serde::Serialize;
 
 use super::error::{AppError, Problem};
+use super::mesh_quota::{MeshLimits, mesh_bytes};
 use super::time::{Timestamp, now};
 use crate::mesh::MeshReport;
 use crate::store::{CanonicalMesh, ShapeKey, key_hex};
@@ -148,65 +150,155 @@ impl StoredMesh {
     }
 }
 
-/// All uploaded meshes, bounded in number.
+/// One entry of [`MeshStore`]: the mesh, whose upload it is, what it counts, when it expires.
+struct Slot {
+    entry: Arc<StoredMesh>,
+    owner: Arc<str>,
+    bytes: u64,
+    expires: Option<std::time::Instant>,
+}
+
+/// All uploaded meshes of the embedded backend, under [`MeshLimits`]: quotas per owner (the
+/// tenant), a bound on all of them, and an expiry refreshed by every use.
 pub struct MeshStore {
-    map: Mutex<HashMap<String, Arc<StoredMesh>>>,
-    max: usize,
+    map: Mutex<HashMap<String, Slot>>,
+    limits: MeshLimits,
 }
 
 impl MeshStore {
-    pub fn new(max: usize) -> Self {
+    pub fn new(limits: MeshLimits) -> Self {
         Self {
             map: Mutex::new(HashMap::new()),
-            max,
+            limits,
         }
     }
 
-    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<String, Arc<StoredMesh>>> {
+    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<String, Slot>> {
         self.map.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    pub fn get(&self, id: &str) -> Option<Arc<StoredMesh>> {
-        self.lock().get(id).cloned()
+    fn expiry(&self) -> Option<std::time::Instant> {
+        self.limits.ttl.map(|t| std::time::Instant::now() + t)
     }
 
-    /// Inserts a new entry, or returns the existing one with this id (`false` = not new). A
-    /// failed entry is replaced, so a retried upload prepares again.
+    /// Forgets the expired entries.
+    fn purge(map: &mut HashMap<String, Slot>) {
+        let now = std::time::Instant::now();
+        map.retain(|_, s| s.expires.is_none_or(|e| e > now));
+    }
+
+    /// The entry `id`, its expiry pushed back (a use); `None` when missing or expired.
+    pub fn get(&self, id: &str) -> Option<Arc<StoredMesh>> {
+        let expires = self.expiry();
+        let mut map = self.lock();
+        let now = std::time::Instant::now();
+        let slot = map.get_mut(id)?;
+        if slot.expires.is_some_and(|e| e <= now) {
+            map.remove(id);
+            return None;
+        }
+        slot.expires = expires;
+        Some(slot.entry.clone())
+    }
+
+    /// Inserts a new entry of `owner`, or returns the existing one with this id (`false` = not
+    /// new; its expiry is pushed back). A failed entry is replaced, so a retried upload
+    /// prepares again. Over the owner's quota: `quota_exceeded`; the store full: `overloaded`.
     pub fn insert(
         &self,
+        owner: &str,
         key: ShapeKey,
         mesh: CanonicalMesh,
         k: usize,
     ) -> Result<(Arc<StoredMesh>, bool), AppError> {
         let id = key_hex(&key);
+        let bytes = mesh_bytes(&mesh);
+        let expires = self.expiry();
         let mut map = self.lock();
-        if let Some(e) = map.get(&id)
-            && e.status() != MeshStatus::Failed
+        Self::purge(&mut map);
+        if let Some(s) = map.get_mut(&id)
+            && s.entry.status() != MeshStatus::Failed
         {
-            return Ok((e.clone(), false));
+            s.expires = expires;
+            return Ok((s.entry.clone(), false));
         }
-        if map.len() >= self.max && !map.contains_key(&id) {
-            metrics::counter!("pdcmatch_rejected_requests_total", "reason" => "mesh_store_full")
-                .increment(1);
-            return Err(AppError::overloaded(format!(
-                "the mesh store holds its maximum of {} meshes; delete some first",
-                self.max
-            )));
+        // A failed entry being replaced does not count against its own replacement.
+        let (count, used) = map
+            .iter()
+            .filter(|(i, s)| &*s.owner == owner && **i != id)
+            .fold((0usize, 0u64), |(n, b), (_, s)| (n + 1, b + s.bytes));
+        self.limits.check_tenant(owner, count, used, bytes)?;
+        if map.len() >= self.limits.max_meshes && !map.contains_key(&id) {
+            return Err(self.limits.store_full());
         }
         let entry = Arc::new(StoredMesh::preparing(key, mesh, k));
-        map.insert(id, entry.clone());
+        let slot = Slot {
+            entry: entry.clone(),
+            owner: Arc::from(owner),
+            bytes,
+            expires,
+        };
+        map.insert(id, slot);
         Ok((entry, true))
     }
 
     pub fn remove(&self, id: &str) -> Option<Arc<StoredMesh>> {
-        self.lock().remove(id)
+        self.lock().remove(id).map(|s| s.entry)
     }
 
+    /// Entries stored (expired ones are forgotten first).
     pub fn len(&self) -> usize {
-        self.lock().len()
+        let mut map = self.lock();
+        Self::purge(&mut map);
+        map.len()
     }
 
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::{Duration, Instant};
+
+    use super::*;
+
+    fn mesh() -> CanonicalMesh {
+        CanonicalMesh {
+            mesh: crate::shapes::torus(8, 4, 1.0, 0.4),
+            info: Default::default(),
+        }
+    }
+
+    fn set_expiry(store: &MeshStore, id: &str, at: Instant) {
+        store.lock().get_mut(id).map(|s| s.expires = Some(at)).unwrap();
+    }
+
+    #[test]
+    fn uses_push_the_expiry_back_and_expired_entries_free_their_slot() {
+        let ttl = Duration::from_secs(600);
+        let store = MeshStore::new(MeshLimits {
+            max_meshes: 10,
+            tenant_max_meshes: 1,
+            tenant_max_bytes: u64::MAX,
+            ttl: Some(ttl),
+        });
+        let (a, new) = store.insert("t", [1; 32], mesh(), 8).unwrap();
+        assert!(new);
+        // A get is a use: an entry about to expire gets the whole TTL again.
+        set_expiry(&store, &a.id, Instant::now() + Duration::from_secs(1));
+        assert!(store.get(&a.id).is_some());
+        let left = store.lock()[&a.id].expires.unwrap() - Instant::now();
+        assert!(left > ttl / 2, "expiry not pushed back: {left:?}");
+        // The owner's quota is full; another owner's is not.
+        let e = store.insert("t", [2; 32], mesh(), 8).unwrap_err();
+        assert_eq!(e.code, "quota_exceeded");
+        assert!(store.insert("u", [2; 32], mesh(), 8).is_ok());
+        // Expired: gone, and its slot counts no more.
+        set_expiry(&store, &a.id, Instant::now() - Duration::from_millis(1));
+        assert!(store.get(&a.id).is_none());
+        assert!(store.insert("t", [3; 32], mesh(), 8).unwrap().1);
+        assert_eq!(store.len(), 2);
     }
 }

@@ -4,6 +4,7 @@
 
 pub mod auth;
 pub mod backend;
+pub mod body_timeout;
 pub mod config;
 pub mod consumer;
 pub mod error;
@@ -13,6 +14,7 @@ pub mod jobrun;
 pub mod jobs;
 pub mod jobspec;
 pub mod listen;
+pub mod mesh_quota;
 pub mod meshes;
 pub mod models;
 pub mod openapi;

@@ -50,8 +50,65 @@ use super::{handlers, telemetry, uploads, viewer};
         (name = "meta", description = "Metrics and this document"),
         (name = "viewer", description = "The match viewer in the browser (static files)"),
     ),
+    modifiers(&KeyedResponses),
 )]
 pub struct ApiDoc;
+
+/// Adds the answers of the API-key middleware (`super::auth`), which runs before every `/v1/`
+/// handler, to each `/v1/` operation: `401 unauthorized` and `429 rate_limited`.
+struct KeyedResponses;
+
+impl utoipa::Modify for KeyedResponses {
+    fn modify(&self, doc: &mut utoipa::openapi::OpenApi) {
+        let problem = |description: &str, retry: bool| {
+            let mut r = serde_json::json!({
+                "description": description,
+                "content": {"application/problem+json": {
+                    "schema": {"$ref": "#/components/schemas/Problem"}}},
+            });
+            if retry {
+                r["headers"] = serde_json::json!({"Retry-After": {
+                    "description": "Seconds to wait before retrying",
+                    "schema": {"type": "integer", "format": "int64", "minimum": 0}}});
+            }
+            serde_json::from_value::<utoipa::openapi::Response>(r).ok()
+        };
+        let (Some(unauthorized), Some(limited)) = (
+            problem(
+                "`unauthorized`: the server has API keys (`--api-keys-file`) and the request \
+                 presents none or an unknown one (`Authorization: Bearer KEY` or `X-API-Key`)",
+                false,
+            ),
+            problem(
+                "`rate_limited`: the tenant is over its rate or its concurrency limit",
+                true,
+            ),
+        ) else {
+            return;
+        };
+        for (path, item) in doc.paths.paths.iter_mut() {
+            if !super::auth::is_protected(path) {
+                continue;
+            }
+            let ops = [
+                &mut item.get,
+                &mut item.put,
+                &mut item.post,
+                &mut item.delete,
+                &mut item.patch,
+            ];
+            for op in ops.into_iter().flatten() {
+                let responses = &mut op.responses.responses;
+                responses
+                    .entry("401".into())
+                    .or_insert_with(|| unauthorized.clone().into());
+                responses
+                    .entry("429".into())
+                    .or_insert_with(|| limited.clone().into());
+            }
+        }
+    }
+}
 
 /// The document as JSON, built once (it depends only on the code).
 fn document() -> Result<&'static str, AppError> {

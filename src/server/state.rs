@@ -39,6 +39,8 @@ pub struct Inner {
     /// Stops the consumer (shutdown).
     pub stop: StopSignal,
     consuming: AtomicBool,
+    /// The consumer loop has ended (after a stop): no read of the queue is in flight.
+    consumer_done: AtomicBool,
     /// The cancel flags of the jobs this replica accepted and has not finished.
     pub running: RunningJobs,
     /// The API keys in force (`--api-keys-file`); `None`: one anonymous tenant.
@@ -81,18 +83,22 @@ impl AppState {
             ),
             None => None,
         };
-        let auth = match &config.api_keys_file {
-            Some(path) => Some(Arc::new(super::auth::Auth::open(path).map_err(|e| {
-                anyhow::anyhow!("--api-keys-file / PDCMATCH_API_KEYS_FILE: {e}")
-            })?)),
-            None => None,
-        };
         let pool = WorkerPool::new(config.workers, config.threads_per_worker, config.queue_size);
         let backends = super::backend::open(
             config.redis.as_ref(),
-            config.max_meshes,
+            config.meshes,
             config.max_finished_jobs,
         )?;
+        let auth = match &config.api_keys_file {
+            Some(path) => Some(Arc::new(
+                super::auth::Auth::open(path)
+                    .map_err(|e| {
+                        anyhow::anyhow!("--api-keys-file / PDCMATCH_API_KEYS_FILE: {e}")
+                    })?
+                    .with_shared_rate(backends.rate.clone()),
+            )),
+            None => None,
+        };
         let mut cache = ShapeCache::new(
             config.cache_bytes,
             disk,
@@ -107,6 +113,7 @@ impl AppState {
             queue: backends.queue,
             stop: StopSignal::default(),
             consuming: AtomicBool::new(false),
+            consumer_done: AtomicBool::new(false),
             running: RunningJobs::default(),
             shutdown: Shutdown::default(),
             auth,
@@ -152,10 +159,18 @@ impl AppState {
         self.shutdown.trigger();
     }
 
-    /// No work is queued or running on this replica and every accepted job has recorded its
-    /// outcome (the drain waits for this).
+    /// Called by the consumer loop as it ends.
+    pub(crate) fn consumer_stopped(&self) {
+        self.consumer_done.store(true, Ordering::SeqCst);
+    }
+
+    /// No work is queued or running on this replica, every job it accepted or took from the
+    /// shared queue has recorded its outcome (or was handed back), and its consumer, if it
+    /// had one, has stopped reading (the drain waits for this).
     pub fn is_idle(&self) -> bool {
-        self.pool.is_idle() && self.running.is_empty()
+        let reading = self.consuming.load(Ordering::SeqCst)
+            && !self.consumer_done.load(Ordering::SeqCst);
+        self.pool.is_idle() && self.running.is_empty() && !reading
     }
 
     /// Ready and the state backend answers (`/health/ready`).

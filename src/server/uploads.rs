@@ -58,6 +58,9 @@ pub struct UploadQuery {
             body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "`invalid_mesh`",
             body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "`quota_exceeded`: the tenant stores as many meshes or \
+            bytes as its quota allows; delete some (or let unused ones expire), then retry",
+            body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "`overloaded`: queue or mesh store full, or draining; \
             `backend_unavailable`: the shared state backend (Redis) is unreachable",
             body = Problem, content_type = "application/problem+json",
@@ -88,7 +91,10 @@ pub async fn upload_mesh(
         .await?;
     // The backend entry is the tenant's; the prepared shape is shared by content.
     let backend_key = super::scope::mesh_key(&tenant, &key);
-    let (entry, new) = state.backend.insert_mesh(backend_key, mesh, k).await?;
+    let (entry, new) = state
+        .backend
+        .insert_mesh(tenant.name(), backend_key, mesh, k)
+        .await?;
     let client_id = crate::store::key_hex(&key);
     if new {
         let (st, e) = (state.clone(), entry.clone());

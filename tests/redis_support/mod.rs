@@ -153,6 +153,27 @@ impl ChildReplica {
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
+
+    /// `kill -TERM`: the replica drains.
+    pub fn sigterm(&self) {
+        let sent = Command::new("kill")
+            .args(["-TERM", &self.0.id().to_string()])
+            .status()
+            .expect("run kill");
+        assert!(sent.success(), "kill -TERM failed");
+    }
+
+    /// Waits for the process to exit (polling; panics after `within`).
+    pub async fn wait_exit(&mut self, within: Duration) -> std::process::ExitStatus {
+        let t = Instant::now();
+        loop {
+            if let Some(status) = self.0.try_wait().expect("wait for pdcmatch serve") {
+                return status;
+            }
+            assert!(t.elapsed() < within, "the replica did not exit within {within:?}");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
 }
 
 impl Drop for ChildReplica {
@@ -164,6 +185,15 @@ impl Drop for ChildReplica {
 /// `pdcmatch serve` as a child process (the axiomatic method, `workers` workers, k = 12) on
 /// `redis`; returns it and its base URL once ready.
 pub async fn replica_process(redis: &Redis, workers: usize) -> (ChildReplica, String) {
+    replica_process_with(redis, workers, &[]).await
+}
+
+/// [`replica_process`] with `extra` flags.
+pub async fn replica_process_with(
+    redis: &Redis,
+    workers: usize,
+    extra: &[&str],
+) -> (ChildReplica, String) {
     let child = Command::new(env!("CARGO_BIN_EXE_pdcmatch"))
         .args(["serve", "--bind", "127.0.0.1:0", "--method", "axiomatic"])
         .args([
@@ -186,6 +216,7 @@ pub async fn replica_process(redis: &Redis, workers: usize) -> (ChildReplica, St
             "--job-visibility-timeout-s",
             "2",
         ])
+        .args(extra)
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())

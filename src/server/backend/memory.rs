@@ -8,6 +8,7 @@ use super::{BoxFut, StateBackend};
 use crate::mesh::MeshReport;
 use crate::server::error::AppError;
 use crate::server::jobs::{JobOutcome, JobRecord, JobState, JobStore};
+use crate::server::mesh_quota::MeshLimits;
 use crate::server::meshes::{MeshStore, StoredMesh};
 use crate::server::time::now;
 use crate::store::{CanonicalMesh, ShapeKey};
@@ -19,9 +20,9 @@ pub struct MemoryBackend {
 }
 
 impl MemoryBackend {
-    pub fn new(max_meshes: usize, max_finished_jobs: usize) -> Self {
+    pub fn new(limits: MeshLimits, max_finished_jobs: usize) -> Self {
         Self {
-            meshes: MeshStore::new(max_meshes),
+            meshes: MeshStore::new(limits),
             jobs: JobStore::new(max_finished_jobs),
         }
     }
@@ -44,13 +45,14 @@ impl StateBackend for MemoryBackend {
         ready(Ok(()))
     }
 
-    fn insert_mesh(
-        &self,
+    fn insert_mesh<'a>(
+        &'a self,
+        owner: &'a str,
         key: ShapeKey,
         mesh: CanonicalMesh,
         k: usize,
-    ) -> BoxFut<'_, (Arc<StoredMesh>, bool)> {
-        ready(self.meshes.insert(key, mesh, k))
+    ) -> BoxFut<'a, (Arc<StoredMesh>, bool)> {
+        ready(self.meshes.insert(owner, key, mesh, k))
     }
 
     fn get_mesh<'a>(&'a self, id: &'a str) -> BoxFut<'a, Option<Arc<StoredMesh>>> {

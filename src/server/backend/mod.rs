@@ -12,12 +12,14 @@
 //! prepared-shape cache ([`redis_shapes`]: size-bounded, versioned, checksummed entries). The
 //! memory backend keeps jobs on the accepting replica's pool.
 //!
-//! Not here: API keys and tenants.
+//! With Redis, the tenants' rate limits are also kept there ([`RateBuckets`], one bucket per
+//! tenant for the whole cluster); which tenant a request is, is `super::auth`'s business.
 
 pub mod memory;
 pub mod redis;
 mod redis_meshes;
 pub mod redis_queue;
+mod redis_rate;
 pub mod redis_shapes;
 
 use std::collections::HashMap;
@@ -26,6 +28,7 @@ use std::sync::Arc;
 
 use super::error::AppError;
 use super::jobs::{JobOutcome, JobRecord, JobState};
+use super::mesh_quota::MeshLimits;
 use super::meshes::StoredMesh;
 use crate::mesh::MeshReport;
 use crate::store::{CanonicalMesh, ShapeKey};
@@ -45,16 +48,20 @@ pub trait StateBackend: Send + Sync + 'static {
     /// Succeeds when the backend answers (readiness).
     fn ping(&self) -> BoxFut<'_, ()>;
 
-    /// Stores a new mesh under its content id, or returns the existing entry (`false`: not
-    /// new); a failed entry is replaced so a retried upload prepares again. At most
-    /// `--max-meshes` entries: more are an `overloaded` error.
-    fn insert_mesh(
-        &self,
+    /// Stores a new mesh of `owner` (the tenant's name, empty for the anonymous one) under
+    /// its id, or returns the existing entry (`false`: not new); a failed entry is replaced
+    /// so a retried upload prepares again. Under the [`MeshLimits`] the backend was opened
+    /// with: over the owner's quota is `quota_exceeded`, the store full `overloaded`. Storing
+    /// or finding an entry pushes its expiry back.
+    fn insert_mesh<'a>(
+        &'a self,
+        owner: &'a str,
         key: ShapeKey,
         mesh: CanonicalMesh,
         k: usize,
-    ) -> BoxFut<'_, (Arc<StoredMesh>, bool)>;
+    ) -> BoxFut<'a, (Arc<StoredMesh>, bool)>;
 
+    /// The entry `id` (`None`: missing or expired); a use, so its expiry is pushed back.
     fn get_mesh<'a>(&'a self, id: &'a str) -> BoxFut<'a, Option<Arc<StoredMesh>>>;
 
     /// Records the outcome of a mesh's preparation (no-op when it was deleted meanwhile).
@@ -97,6 +104,13 @@ pub trait StateBackend: Send + Sync + 'static {
 
     /// Jobs per state, when the backend tracks them cheaply (metrics; `None`: not tracked).
     fn job_counts(&self) -> BoxFut<'_, Option<HashMap<JobState, usize>>>;
+}
+
+/// Token buckets shared by every replica (the tenants' rate limits, cluster-wide).
+pub trait RateBuckets: Send + Sync + 'static {
+    /// Takes one token from `tenant`'s bucket (refilled at `rate` per second up to `burst`):
+    /// 0 when taken, else the seconds until one is there.
+    fn take<'a>(&'a self, tenant: &'a str, rate: f64, burst: f64) -> BoxFut<'a, u64>;
 }
 
 /// Settings of the shared backend.
@@ -157,24 +171,27 @@ pub struct Backends {
     pub queue: Option<Arc<redis_queue::RedisQueue>>,
     /// `None`: prepared shapes are cached per process only.
     pub shapes: Option<Arc<dyn crate::store::SharedTier>>,
+    /// `None`: each replica keeps its own rate-limit buckets.
+    pub rate: Option<Arc<dyn RateBuckets>>,
 }
 
-/// The shared backend when `redis` is set, else the in-memory one; `max_meshes` bounds the
+/// The shared backend when `redis` is set, else the in-memory one; `meshes` bounds the
 /// stored uploads, `max_finished_jobs` the in-memory job records. The shared cache tier needs
 /// a multi-threaded tokio runtime to block on (without one it is off).
 pub fn open(
     redis: Option<&RedisSettings>,
-    max_meshes: usize,
+    meshes: MeshLimits,
     max_finished_jobs: usize,
 ) -> anyhow::Result<Backends> {
     let Some(r) = redis else {
         return Ok(Backends {
-            state: Arc::new(memory::MemoryBackend::new(max_meshes, max_finished_jobs)),
+            state: Arc::new(memory::MemoryBackend::new(meshes, max_finished_jobs)),
             queue: None,
             shapes: None,
+            rate: None,
         });
     };
-    let backend = Arc::new(redis::RedisBackend::new(r.clone(), max_meshes)?);
+    let backend = Arc::new(redis::RedisBackend::new(r.clone(), meshes)?);
     let runtime = tokio::runtime::Handle::try_current()
         .ok()
         .filter(|h| h.runtime_flavor() == tokio::runtime::RuntimeFlavor::MultiThread);
@@ -189,6 +206,7 @@ pub fn open(
     };
     Ok(Backends {
         queue: Some(Arc::new(redis_queue::RedisQueue::new(backend.clone()))),
+        rate: Some(backend.clone() as Arc<dyn RateBuckets>),
         state: backend,
         shapes,
     })

@@ -6,7 +6,8 @@
 //!   `cancel`, `fp`, `result` JSON, `error` JSON), expiring `--job-ttl-s` after its last write;
 //! - `idem:{blake3(key)}`: the job id of an `Idempotency-Key`, set with `SET NX` semantics in
 //!   the same script that creates the job, with the same TTL;
-//! - `mesh:{id}` and the set `meshes` (see `redis_meshes`).
+//! - `mesh:{id}`, the sorted set `meshes:expiry` and each owner's `owner:{tenant}:meshes`
+//!   and `owner:{tenant}:bytes` (see `redis_meshes`).
 //!
 //! Every state transition is one Lua script, so it is atomic across replicas: a stage update or
 //! a second completion of a job that is already final changes nothing. Every call is bounded by
@@ -76,7 +77,7 @@ pub struct RedisBackend {
     client: redis::Client,
     conn: OnceCell<ConnectionManager>,
     pub(super) settings: RedisSettings,
-    pub(super) max_meshes: usize,
+    pub(super) meshes: crate::server::mesh_quota::MeshLimits,
 }
 
 /// A Redis failure as the client sees it: 503 with `Retry-After`. The detail names the
@@ -93,7 +94,10 @@ pub(super) fn unavailable(what: &str, e: &redis::RedisError) -> AppError {
 impl RedisBackend {
     /// Parses the URL now; connects on first use (so the service starts, not ready, while
     /// Redis is still coming up).
-    pub fn new(settings: RedisSettings, max_meshes: usize) -> anyhow::Result<Self> {
+    pub fn new(
+        settings: RedisSettings,
+        meshes: crate::server::mesh_quota::MeshLimits,
+    ) -> anyhow::Result<Self> {
         let client = redis::Client::open(settings.url.as_str()).map_err(|e| {
             anyhow::anyhow!(
                 "--redis-url / PDCMATCH_REDIS_URL is not a valid Redis URL ({:?}); expected \
@@ -105,7 +109,7 @@ impl RedisBackend {
             client,
             conn: OnceCell::new(),
             settings,
-            max_meshes,
+            meshes,
         })
     }
 
@@ -357,13 +361,14 @@ impl StateBackend for RedisBackend {
         }))
     }
 
-    fn insert_mesh(
-        &self,
+    fn insert_mesh<'a>(
+        &'a self,
+        owner: &'a str,
         key: ShapeKey,
         mesh: CanonicalMesh,
         k: usize,
-    ) -> BoxFut<'_, (Arc<StoredMesh>, bool)> {
-        Box::pin(self.insert_mesh_impl(key, mesh, k))
+    ) -> BoxFut<'a, (Arc<StoredMesh>, bool)> {
+        Box::pin(self.insert_mesh_impl(owner, key, mesh, k))
     }
 
     fn get_mesh<'a>(&'a self, id: &'a str) -> BoxFut<'a, Option<Arc<StoredMesh>>> {

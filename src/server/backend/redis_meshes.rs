@@ -1,40 +1,98 @@
 //! Uploaded meshes in Redis: `mesh:{id}` is a hash of the canonical mesh bytes
 //! ([`CanonicalMesh::encode`], checksummed), `k`, `created` (ms), `status`, the report or
-//! error (JSON); the set `meshes` holds every id, bounding their number (`--max-meshes`).
-//! Meshes do not expire; `DELETE /v1/meshes/{id}` removes them.
+//! error (JSON), `owner` (the tenant) and `bytes` (what it counts against the owner's quota,
+//! [`mesh_bytes`]). Each use (store, read) pushes its expiry back by `--mesh-ttl-s` (`PEXPIRE`,
+//! Redis's clock). The sorted set `meshes:expiry` holds every id scored by its expiry (ms; never:
+//! 2^52), bounding their number (`--max-meshes`); each owner's `owner:{tenant}:meshes` (same
+//! scores) and `owner:{tenant}:bytes` (id -> bytes) bound its quota. Entries past their score
+//! are dropped from the sets by the next store (their hashes expired by themselves), so
+//! expired meshes free their slots. The scripts reach keys they compute from the prefix (the
+//! owner's), so this needs a single Redis primary, as the shape cache does.
 
 use std::sync::Arc;
 
 use super::redis::{RedisBackend, damaged};
 use crate::mesh::MeshReport;
 use crate::server::error::{AppError, Problem};
+use crate::server::mesh_quota::mesh_bytes;
 use crate::server::meshes::{MeshStatus, StoredMesh};
-use crate::server::time::{Timestamp, now};
+use crate::server::time::Timestamp;
 use crate::store::{CanonicalMesh, ShapeKey, key_hex, parse_key};
 
-/// Stores the entry unless a live one exists (0), or the store is full (-1). A failed entry, or
-/// one left `preparing` for longer than ARGV[4] ms (its replica died), is replaced.
+/// Shared by the scripts: the time on Redis's clock (ms) and the expiry score of a use now.
+const CLOCK: &str = r"
+local t = redis.call('TIME')
+local now = tonumber(t[1]) * 1000 + math.floor(tonumber(t[2]) / 1000)
+local ttl = tonumber(ARGV[1])
+local score = 4503599627370496
+if ttl > 0 then score = now + ttl end
+";
+
+/// KEYS: mesh, meshes:expiry, owner meshes, owner bytes. ARGV: ttl ms, id, max meshes, stale
+/// ms, tenant max meshes, tenant max bytes, bytes, then the hash's fields and values. Returns
+/// `{code, count, bytes}`: 1 stored, 0 a live entry exists (its expiry pushed back), -1 the
+/// store is full, -2 over the owner's quota (with its count and bytes). A failed entry, or one
+/// left `preparing` for longer than the stale time (its replica died), is replaced.
 const INSERT: &str = r"
+redis.call('ZREMRANGEBYSCORE', KEYS[2], '-inf', '(' .. now)
+local gone = redis.call('ZRANGEBYSCORE', KEYS[3], '-inf', '(' .. now)
+for _, g in ipairs(gone) do redis.call('HDEL', KEYS[4], g) end
+redis.call('ZREMRANGEBYSCORE', KEYS[3], '-inf', '(' .. now)
 local s = redis.call('HGET', KEYS[1], 'status')
 if s == 'preparing' then
   local created = tonumber(redis.call('HGET', KEYS[1], 'created') or '0')
-  if tonumber(ARGV[3]) - created > tonumber(ARGV[4]) then s = 'failed' end
+  if now - created > tonumber(ARGV[4]) then s = 'failed' end
 end
-if s and s ~= 'failed' then return 0 end
-if (not s) and redis.call('SCARD', KEYS[2]) >= tonumber(ARGV[2]) then return -1 end
+if s and s ~= 'failed' then
+  if ttl > 0 then redis.call('PEXPIRE', KEYS[1], ttl) end
+  redis.call('ZADD', KEYS[2], score, ARGV[2])
+  redis.call('ZADD', KEYS[3], score, ARGV[2])
+  return {0, 0, 0}
+end
+local count = redis.call('ZCARD', KEYS[3])
+if redis.call('ZSCORE', KEYS[3], ARGV[2]) then count = count - 1 end
+local bytes = 0
+for _, b in ipairs(redis.call('HVALS', KEYS[4])) do bytes = bytes + tonumber(b) end
+bytes = bytes - tonumber(redis.call('HGET', KEYS[4], ARGV[2]) or '0')
+if count >= tonumber(ARGV[5]) or bytes + tonumber(ARGV[7]) > tonumber(ARGV[6]) then
+  return {-2, count, bytes}
+end
+if (not redis.call('ZSCORE', KEYS[2], ARGV[2])) and redis.call('ZCARD', KEYS[2]) >= tonumber(ARGV[3]) then
+  return {-1, 0, 0}
+end
 redis.call('DEL', KEYS[1])
-redis.call('HSET', KEYS[1], unpack(ARGV, 5))
-redis.call('SADD', KEYS[2], ARGV[1])
-return 1";
+redis.call('HSET', KEYS[1], unpack(ARGV, 8))
+if ttl > 0 then redis.call('PEXPIRE', KEYS[1], ttl) end
+redis.call('ZADD', KEYS[2], score, ARGV[2])
+redis.call('ZADD', KEYS[3], score, ARGV[2])
+redis.call('HSET', KEYS[4], ARGV[2], ARGV[7])
+return {1, 0, 0}";
+
+/// KEYS: mesh, meshes:expiry. ARGV: ttl ms, id, prefix. The hash as `HGETALL` returns it (empty:
+/// missing or expired), its expiry pushed back.
+const GET: &str = r"
+local h = redis.call('HGETALL', KEYS[1])
+if #h == 0 then return h end
+if ttl > 0 then redis.call('PEXPIRE', KEYS[1], ttl) end
+redis.call('ZADD', KEYS[2], score, ARGV[2])
+local owner = redis.call('HGET', KEYS[1], 'owner')
+if owner then redis.call('ZADD', ARGV[3] .. 'owner:' .. owner .. ':meshes', score, ARGV[2]) end
+return h";
 
 const FINISH: &str = r"
 if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
 redis.call('HSET', KEYS[1], 'status', ARGV[1], ARGV[2], ARGV[3])
 return 1";
 
+/// KEYS: mesh, meshes:expiry. ARGV: id, prefix.
 const REMOVE: &str = r"
+local owner = redis.call('HGET', KEYS[1], 'owner')
 local n = redis.call('DEL', KEYS[1])
-redis.call('SREM', KEYS[2], ARGV[1])
+redis.call('ZREM', KEYS[2], ARGV[1])
+if owner then
+  redis.call('ZREM', ARGV[2] .. 'owner:' .. owner .. ':meshes', ARGV[1])
+  redis.call('HDEL', ARGV[2] .. 'owner:' .. owner .. ':bytes', ARGV[1])
+end
 return n";
 
 fn status_label(s: MeshStatus) -> &'static str {
@@ -46,29 +104,43 @@ fn status_label(s: MeshStatus) -> &'static str {
 }
 
 impl RedisBackend {
-    fn set_key(&self) -> String {
-        format!("{}meshes", self.settings.prefix)
+    fn expiry_key(&self) -> String {
+        format!("{}meshes:expiry", self.settings.prefix)
+    }
+
+    fn owner_key(&self, owner: &str, what: &str) -> String {
+        format!("{}owner:{owner}:{what}", self.settings.prefix)
+    }
+
+    fn ttl_arg(&self) -> Vec<u8> {
+        self.meshes.ttl_ms().to_string().into_bytes()
     }
 
     pub(super) async fn insert_mesh_impl(
         &self,
+        owner: &str,
         key: ShapeKey,
         mesh: CanonicalMesh,
         k: usize,
     ) -> Result<(Arc<StoredMesh>, bool), AppError> {
         let entry = Arc::new(StoredMesh::preparing(key, mesh, k));
         let id = entry.id.clone();
+        let bytes = mesh_bytes(&entry.mesh);
         let enc = entry.mesh.encode();
         // A `preparing` entry older than two hours was abandoned by its replica (preparation
         // is bounded by the request deadline, minutes at most).
         let stale_ms = 2 * 3_600_000u64;
+        let limits = &self.meshes;
         let mut args: Vec<Vec<u8>> = vec![
+            self.ttl_arg(),
             id.clone().into_bytes(),
-            self.max_meshes.to_string().into_bytes(),
-            now().0.to_string().into_bytes(),
+            limits.max_meshes.to_string().into_bytes(),
             stale_ms.to_string().into_bytes(),
+            limits.tenant_max_meshes.to_string().into_bytes(),
+            limits.tenant_max_bytes.to_string().into_bytes(),
+            bytes.to_string().into_bytes(),
         ];
-        let fields: [(&str, Vec<u8>); 7] = [
+        let fields: [(&str, Vec<u8>); 9] = [
             ("k", k.to_string().into_bytes()),
             ("created", entry.created.0.to_string().into_bytes()),
             ("status", b"preparing".to_vec()),
@@ -76,23 +148,28 @@ impl RedisBackend {
             ("info", enc.info),
             ("sum", enc.checksum.into_bytes()),
             ("id", id.clone().into_bytes()),
+            ("owner", owner.as_bytes().to_vec()),
+            ("bytes", bytes.to_string().into_bytes()),
         ];
         for (f, v) in fields {
             args.push(f.as_bytes().to_vec());
             args.push(v);
         }
-        let keys = [self.key("mesh", &id), self.set_key()];
+        let keys = [
+            self.key("mesh", &id),
+            self.expiry_key(),
+            self.owner_key(owner, "meshes"),
+            self.owner_key(owner, "bytes"),
+        ];
+        let script = format!("{CLOCK}{INSERT}");
         for _ in 0..3 {
-            let r: i64 = self.script("store mesh", INSERT, &keys, &args).await?;
+            let r: (i64, u64, u64) = self.script("store mesh", &script, &keys, &args).await?;
             match r {
-                1 => return Ok((entry, true)),
-                -1 => {
-                    metrics::counter!("pdcmatch_rejected_requests_total", "reason" => "mesh_store_full")
-                        .increment(1);
-                    return Err(AppError::overloaded(format!(
-                        "the mesh store holds its maximum of {} meshes; delete some first",
-                        self.max_meshes
-                    )));
+                (1, _, _) => return Ok((entry, true)),
+                (-1, _, _) => return Err(limits.store_full()),
+                (-2, count, used) => {
+                    limits.check_tenant(owner, count as usize, used, bytes)?;
+                    // Within the quota by now (a delete meanwhile): try again.
                 }
                 _ => {
                     if let Some(existing) = self.get_mesh_impl(&id).await? {
@@ -115,7 +192,15 @@ impl RedisBackend {
         let Some(key) = parse_key(id).filter(|k| key_hex(k) == id) else {
             return Ok(None);
         };
-        let h = self.hgetall("get mesh", &self.key("mesh", id)).await?;
+        let keys = [self.key("mesh", id), self.expiry_key()];
+        let args = [
+            self.ttl_arg(),
+            id.as_bytes().to_vec(),
+            self.settings.prefix.as_bytes().to_vec(),
+        ];
+        let h: std::collections::HashMap<String, Vec<u8>> = self
+            .script("get mesh", &format!("{CLOCK}{GET}"), &keys, &args)
+            .await?;
         if h.is_empty() {
             return Ok(None);
         }
@@ -184,17 +269,25 @@ impl RedisBackend {
         let Some(key) = parse_key(id) else {
             return Ok(None);
         };
-        let keys = [self.key("mesh", id), self.set_key()];
-        let n: i64 = self
-            .script("delete mesh", REMOVE, &keys, &[id.as_bytes().to_vec()])
-            .await?;
+        let keys = [self.key("mesh", id), self.expiry_key()];
+        let args = [
+            id.as_bytes().to_vec(),
+            self.settings.prefix.as_bytes().to_vec(),
+        ];
+        let n: i64 = self.script("delete mesh", REMOVE, &keys, &args).await?;
         Ok((n > 0).then_some(key))
     }
 
     pub(super) async fn mesh_count_impl(&self) -> Result<usize, AppError> {
-        let set = self.set_key();
+        let set = self.expiry_key();
+        let now = crate::server::time::now().0;
         self.bounded("count meshes", |mut c| async move {
-            redis::cmd("SCARD").arg(&set).query_async(&mut c).await
+            redis::cmd("ZCOUNT")
+                .arg(&set)
+                .arg(now)
+                .arg("+inf")
+                .query_async(&mut c)
+                .await
         })
         .await
     }

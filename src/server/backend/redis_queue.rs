@@ -52,6 +52,26 @@ if not s then return -1 end
 if s == 'succeeded' or s == 'failed' or s == 'cancelled' then return -2 end
 return redis.call('HINCRBY', KEYS[1], 'attempts', 1)";
 
+/// Hands a taken entry back to the queue at once (a draining replica that will not run it):
+/// acknowledged and deleted, and the job added again as a new entry, which any replica takes.
+/// Only while this consumer still owns the entry (else it was reclaimed: 0). ARGV[4] = 1 when
+/// the job was counted as started (`attempts`) but did no work: the start is uncounted. A job
+/// left `running` by an interrupted run is `queued` again. KEYS: stream, job; ARGV: entry, job
+/// id, consumer, started.
+const RELEASE: &str = r"
+local p = redis.call('XPENDING', KEYS[1], 'workers', ARGV[1], ARGV[1], 1, ARGV[3])
+if #p == 0 then return 0 end
+redis.call('XACK', KEYS[1], 'workers', ARGV[1])
+redis.call('XDEL', KEYS[1], ARGV[1])
+local s = redis.call('HGET', KEYS[2], 'state')
+if not s then return 1 end
+if ARGV[4] == '1' and tonumber(redis.call('HGET', KEYS[2], 'attempts') or '0') > 0 then
+  redis.call('HINCRBY', KEYS[2], 'attempts', -1)
+end
+if s == 'running' then redis.call('HSET', KEYS[2], 'state', 'queued', 'stage', '', 'progress', '0') end
+redis.call('XADD', KEYS[1], '*', 'job', ARGV[2])
+return 1";
+
 /// One stream entry: its id and the job it carries.
 #[derive(Clone, Debug)]
 pub struct Entry {
@@ -297,6 +317,24 @@ impl RedisQueue {
                     .await
             })
             .await
+    }
+
+    /// Hands a taken entry back for any replica to take now (see [`RELEASE`]); `started`: its
+    /// start was counted but the job did no work. `false`: the entry was no longer this
+    /// replica's (another took it over).
+    pub async fn release(&self, entry: &Entry, started: bool) -> Result<bool, AppError> {
+        let keys = [self.stream(), self.backend.key("job", &entry.job)];
+        let args = [
+            entry.entry.clone().into_bytes(),
+            entry.job.clone().into_bytes(),
+            self.consumer.clone().into_bytes(),
+            if started { b"1".to_vec() } else { b"0".to_vec() },
+        ];
+        let n: i64 = self
+            .backend
+            .script("queue release", RELEASE, &keys, &args)
+            .await?;
+        Ok(n == 1)
     }
 
     /// Acknowledges and deletes a handled entry and its request.
