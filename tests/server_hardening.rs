@@ -238,7 +238,10 @@ async fn a_trickled_body_is_answered_408_and_the_connection_closed() {
     assert!(closed, "the server waited for the whole trickled body");
     // The 408 comes before the close; a reset for the unread rest may discard it here.
     let text = String::from_utf8_lossy(&got);
-    eprintln!("trickled body: {} bytes of answer before the close", got.len());
+    eprintln!(
+        "trickled body: {} bytes of answer before the close",
+        got.len()
+    );
     if !text.is_empty() {
         assert!(text.starts_with("HTTP/1.1 408"), "{text}");
         assert!(text.contains("\"code\":\"request_timeout\""), "{text}");

@@ -64,7 +64,12 @@ async fn call(
     )
 }
 
-async fn upload(state: &AppState, key: Option<&str>, bend: f64, n: usize) -> (StatusCode, bool, Value) {
+async fn upload(
+    state: &AppState,
+    key: Option<&str>,
+    bend: f64,
+    n: usize,
+) -> (StatusCode, bool, Value) {
     let m = json_mesh(&shape(n, n / 2, bend));
     call(state, "POST", "/v1/meshes", key, Some(&m)).await
 }
@@ -145,7 +150,10 @@ async fn expiry_checks(state: &AppState) -> String {
     let (s, _, p) = upload(state, None, 0.2, 12).await;
     assert_eq!(s, StatusCode::CONFLICT, "{p}");
     assert!(
-        p["detail"].as_str().unwrap_or("").contains("expire (after 1 s)"),
+        p["detail"]
+            .as_str()
+            .unwrap_or("")
+            .contains("expire (after 1 s)"),
         "{p}"
     );
     // Untouched for longer than its TTL: gone, and its slot with it.

@@ -556,7 +556,11 @@ async fn every_keyed_operation_documents_401_and_429_and_real_ones_conform() {
     let r = call(&state, "GET", "/v1/models", &auth, Vec::new()).await;
     assert_eq!(r.status, StatusCode::OK);
     let r = call(&state, "GET", "/v1/models", &auth, Vec::new()).await;
-    assert_eq!(r.status, StatusCode::TOO_MANY_REQUESTS, "burst 1: the second is over");
+    assert_eq!(
+        r.status,
+        StatusCode::TOO_MANY_REQUESTS,
+        "burst 1: the second is over"
+    );
     is_problem(&doc, "get", "/v1/models", &r);
     assert!(r.headers.contains_key("retry-after"));
 }

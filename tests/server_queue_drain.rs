@@ -112,16 +112,19 @@ async fn until_not_ready(client: &reqwest::Client, base: &str) {
         if r.status() == 503 {
             return;
         }
-        assert!(t.elapsed() < Duration::from_secs(10), "readiness stayed true");
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "readiness stayed true"
+        );
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_draining_replica_finishes_its_jobs_and_leaves_the_queue_to_the_others() {
-    let Some(redis) = Redis::start(
-        "a_draining_replica_finishes_its_jobs_and_leaves_the_queue_to_the_others",
-    ) else {
+    let Some(redis) =
+        Redis::start("a_draining_replica_finishes_its_jobs_and_leaves_the_queue_to_the_others")
+    else {
         return;
     };
     let client = reqwest::Client::new();

@@ -289,7 +289,8 @@ async fn without_a_keys_file_nothing_is_checked() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn on_redis_a_tenants_rate_is_shared_by_the_replicas() {
-    let Some(redis) = redis_support::Redis::start("on_redis_a_tenants_rate_is_shared_by_the_replicas")
+    let Some(redis) =
+        redis_support::Redis::start("on_redis_a_tenants_rate_is_shared_by_the_replicas")
     else {
         return;
     };
@@ -320,5 +321,8 @@ async fn on_redis_a_tenants_rate_is_shared_by_the_replicas() {
             other => panic!("{other}: {v}"),
         }
     }
-    assert_eq!(admitted, 3, "two replicas gave the tenant its burst once, not twice");
+    assert_eq!(
+        admitted, 3,
+        "two replicas gave the tenant its burst once, not twice"
+    );
 }

@@ -377,14 +377,16 @@ pub async fn require_key(
         return res;
     };
     let rate_taken = match (&auth.shared, limits.rate) {
-        (Some(buckets), Some(rate)) => match buckets.take(tenant.name(), rate, limits.burst).await {
-            Ok(0) => true,
-            Ok(wait) => return over_rate(&tenant, &limits, wait),
-            Err(e) => {
-                tracing::warn!(detail = %e.detail, "shared rate limit unavailable; this replica's bucket applies");
-                false
+        (Some(buckets), Some(rate)) => {
+            match buckets.take(tenant.name(), rate, limits.burst).await {
+                Ok(0) => true,
+                Ok(wait) => return over_rate(&tenant, &limits, wait),
+                Err(e) => {
+                    tracing::warn!(detail = %e.detail, "shared rate limit unavailable; this replica's bucket applies");
+                    false
+                }
             }
-        },
+        }
         _ => false,
     };
     let permit = match auth.admit(&tenant, &limits, rate_taken) {

@@ -116,8 +116,7 @@ pub fn answer(res: Response, expired: &AtomicBool, version: Version, limit: Dura
     if !expired.load(Ordering::Acquire) {
         return res;
     }
-    metrics::counter!("pdcmatch_rejected_requests_total", "reason" => "body_timeout")
-        .increment(1);
+    metrics::counter!("pdcmatch_rejected_requests_total", "reason" => "body_timeout").increment(1);
     let mut res = AppError::new(
         StatusCode::REQUEST_TIMEOUT,
         "request_timeout",

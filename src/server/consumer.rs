@@ -80,7 +80,13 @@ pub async fn run(state: AppState, queue: Arc<RedisQueue>) {
                     let Some(permit) = held.pop() else { break };
                     // Counted as this replica's from now on, so a drain waits for it.
                     let taken = Taken::new(&state, &entry.job);
-                    tokio::spawn(run_entry(state.clone(), queue.clone(), entry, permit, taken));
+                    tokio::spawn(run_entry(
+                        state.clone(),
+                        queue.clone(),
+                        entry,
+                        permit,
+                        taken,
+                    ));
                 }
             }
             Err(e) => {

@@ -127,7 +127,11 @@ mod tests {
         assert!(e.detail.contains("tenant a") && e.detail.contains("--tenant-max-meshes 2"));
         assert!(e.detail.contains("expire (after 60 s)"), "{}", e.detail);
         let e = l.check_tenant("", 1, 60, 41).unwrap_err();
-        assert!(e.detail.contains("--tenant-max-mesh-bytes 100"), "{}", e.detail);
+        assert!(
+            e.detail.contains("--tenant-max-mesh-bytes 100"),
+            "{}",
+            e.detail
+        );
         assert_eq!(l.ttl_ms(), 60_000);
         assert_eq!(MeshLimits::unbounded(5).ttl_ms(), 0);
     }

@@ -272,7 +272,11 @@ mod tests {
     }
 
     fn set_expiry(store: &MeshStore, id: &str, at: Instant) {
-        store.lock().get_mut(id).map(|s| s.expires = Some(at)).unwrap();
+        store
+            .lock()
+            .get_mut(id)
+            .map(|s| s.expires = Some(at))
+            .unwrap();
     }
 
     #[test]

@@ -92,9 +92,7 @@ impl AppState {
         let auth = match &config.api_keys_file {
             Some(path) => Some(Arc::new(
                 super::auth::Auth::open(path)
-                    .map_err(|e| {
-                        anyhow::anyhow!("--api-keys-file / PDCMATCH_API_KEYS_FILE: {e}")
-                    })?
+                    .map_err(|e| anyhow::anyhow!("--api-keys-file / PDCMATCH_API_KEYS_FILE: {e}"))?
                     .with_shared_rate(backends.rate.clone()),
             )),
             None => None,
@@ -168,8 +166,8 @@ impl AppState {
     /// shared queue has recorded its outcome (or was handed back), and its consumer, if it
     /// had one, has stopped reading (the drain waits for this).
     pub fn is_idle(&self) -> bool {
-        let reading = self.consuming.load(Ordering::SeqCst)
-            && !self.consumer_done.load(Ordering::SeqCst);
+        let reading =
+            self.consuming.load(Ordering::SeqCst) && !self.consumer_done.load(Ordering::SeqCst);
         self.pool.is_idle() && self.running.is_empty() && !reading
     }
 

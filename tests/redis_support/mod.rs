@@ -170,7 +170,10 @@ impl ChildReplica {
             if let Some(status) = self.0.try_wait().expect("wait for pdcmatch serve") {
                 return status;
             }
-            assert!(t.elapsed() < within, "the replica did not exit within {within:?}");
+            assert!(
+                t.elapsed() < within,
+                "the replica did not exit within {within:?}"
+            );
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
     }

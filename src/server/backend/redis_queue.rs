@@ -328,7 +328,11 @@ impl RedisQueue {
             entry.entry.clone().into_bytes(),
             entry.job.clone().into_bytes(),
             self.consumer.clone().into_bytes(),
-            if started { b"1".to_vec() } else { b"0".to_vec() },
+            if started {
+                b"1".to_vec()
+            } else {
+                b"0".to_vec()
+            },
         ];
         let n: i64 = self
             .backend
