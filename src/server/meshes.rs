@@ -296,7 +296,9 @@ mod tests {
         let left = store.lock()[&a.id].expires.unwrap() - Instant::now();
         assert!(left > ttl / 2, "expiry not pushed back: {left:?}");
         // The owner's quota is full; another owner's is not.
-        let e = store.insert("t", [2; 32], mesh(), 8).unwrap_err();
+        let Err(e) = store.insert("t", [2; 32], mesh(), 8) else {
+            panic!("a second mesh of owner t is over its quota of one");
+        };
         assert_eq!(e.code, "quota_exceeded");
         assert!(store.insert("u", [2; 32], mesh(), 8).is_ok());
         // Expired: gone, and its slot counts no more.
