@@ -18,9 +18,9 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatMut, MatRef, Par, Side};
 
 use super::SpectralError;
+use super::block_gram_schmidt::{Rng, orthonormalize_block, project_out};
 use super::cholesky::SpdFactor;
 use crate::cancel::CancelFlag;
-use crate::linalg::{add_ab, at_b};
 use faer::sparse::{SparseColMat, Triplet};
 
 /// Eigenpairs per shape unless a caller asks otherwise (the reference's k): the one default of
@@ -227,6 +227,7 @@ pub fn eigenbasis(
         sigma,
         &evals,
         evecs.as_ref(),
+        par,
     );
     Ok(Eigenbasis {
         evals,
@@ -261,62 +262,6 @@ impl ShiftInvert<'_> {
         self.factor.solve_in_place(x.as_mut(), self.par);
         scale(&mut x);
     }
-}
-
-/// Deterministic Gaussian samples (SplitMix64 + Box-Muller), so a seed fixes the result.
-struct Rng(u64);
-
-impl Rng {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    fn uniform(&mut self) -> f64 {
-        ((self.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-    }
-
-    fn gaussian(&mut self) -> f64 {
-        let (u, v) = (self.uniform(), self.uniform());
-        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
-    }
-}
-
-fn col_norm(x: MatRef<'_, f64>, c: usize) -> f64 {
-    x.col(c).iter().map(|v| v * v).sum::<f64>().sqrt()
-}
-
-/// Orthogonalizes the columns of `w: [n, b]` against the orthonormal `basis: [n, j]` and
-/// returns the coefficients `h: [j, b]` such that `w_in = basis h + w_out`.
-///
-/// Classical Gram-Schmidt with a second pass when any column lost more than `1/sqrt(2)` of
-/// its norm in the first (the DGKS criterion: one pass is then not enough to reach
-/// orthogonality to working precision, two always are).
-fn project_out(basis: MatRef<'_, f64>, mut w: MatMut<'_, f64>, par: Par) -> (Mat<f64>, usize) {
-    let (j, b) = (basis.ncols(), w.ncols());
-    let mut h = Mat::<f64>::zeros(j, b);
-    if j == 0 {
-        return (h, 0);
-    }
-    let parallel = !matches!(par, Par::Seq);
-    let norms_before: Vec<f64> = (0..b).map(|c| col_norm(w.as_ref(), c)).collect();
-    h.copy_from(at_b(basis, w.as_ref(), parallel));
-    add_ab(w.as_mut(), basis, h.as_ref(), -1.0, parallel);
-    let needs_second =
-        (0..b).any(|c| col_norm(w.as_ref(), c) < std::f64::consts::FRAC_1_SQRT_2 * norms_before[c]);
-    if needs_second {
-        let h2 = at_b(basis, w.as_ref(), parallel);
-        add_ab(w.as_mut(), basis, h2.as_ref(), -1.0, parallel);
-        for c in 0..b {
-            for r in 0..j {
-                h[(r, c)] += h2[(r, c)];
-            }
-        }
-    }
-    (h, 1 + usize::from(needs_second))
 }
 
 /// Block thick-restart Lanczos for the `k` largest eigenvalues of the SPD operator `op`.
@@ -355,7 +300,7 @@ fn lanczos(
         v.as_ref().subcols(0, 0),
         start.as_mut(),
         &mut rng,
-        &mut stats,
+        &mut stats.breakdowns,
         par,
     );
     v.as_mut().subcols_mut(0, b).copy_from(start.as_ref());
@@ -406,7 +351,7 @@ fn lanczos(
                 v.as_ref().subcols(0, j + b),
                 w.as_mut(),
                 &mut rng,
-                &mut stats,
+                &mut stats.breakdowns,
                 par,
             );
             v.as_mut().subcols_mut(j + b, b).copy_from(w.as_ref());
@@ -510,58 +455,6 @@ fn ritz_vectors(basis: MatRef<'_, f64>, s: MatRef<'_, f64>, par: Par) -> Mat<f64
     out
 }
 
-/// Orthonormalizes `w: [n, b]` in place (it is already orthogonal to `basis`), returning the
-/// upper-triangular `R: [b, b]` with `w_in = w_out R`. A column that is numerically dependent
-/// (breakdown: the Krylov space hit an invariant subspace) is replaced by a random unit vector
-/// orthogonal to everything, with a zero column in `R`.
-fn orthonormalize_block(
-    basis: MatRef<'_, f64>,
-    mut w: MatMut<'_, f64>,
-    rng: &mut Rng,
-    stats: &mut EigenStats,
-    par: Par,
-) -> Mat<f64> {
-    let (n, b) = (w.nrows(), w.ncols());
-    let mut r = Mat::<f64>::zeros(b, b);
-    let scale = (0..b)
-        .map(|c| col_norm(w.as_ref(), c))
-        .fold(0.0, f64::max)
-        .max(f64::MIN_POSITIVE);
-    for c in 0..b {
-        for _pass in 0..2 {
-            for q in 0..c {
-                let d: f64 = (0..n).map(|i| w[(i, q)] * w[(i, c)]).sum();
-                r[(q, c)] += d;
-                for i in 0..n {
-                    let wq = w[(i, q)];
-                    w[(i, c)] -= d * wq;
-                }
-            }
-        }
-        let nrm = col_norm(w.as_ref(), c);
-        if nrm > 1e-10 * scale {
-            r[(c, c)] = nrm;
-            for i in 0..n {
-                w[(i, c)] /= nrm;
-            }
-        } else {
-            stats.breakdowns += 1;
-            for q in 0..c {
-                r[(q, c)] = 0.0;
-            }
-            let mut fresh = Mat::<f64>::from_fn(n, 1, |_, _| rng.gaussian());
-            project_out(basis, fresh.as_mut(), par);
-            project_out(basis, fresh.as_mut(), par);
-            project_out(w.as_ref().subcols(0, c), fresh.as_mut(), par);
-            let f = col_norm(fresh.as_ref(), 0);
-            for i in 0..n {
-                w[(i, c)] = fresh[(i, 0)] / f;
-            }
-        }
-    }
-    r
-}
-
 /// Exact dense solve for problems too small for a Krylov basis (a few hundred vertices).
 fn dense_fallback(
     op: &ShiftInvert<'_>,
@@ -585,7 +478,8 @@ fn dense_fallback(
 
 /// Residual of each eigenpair in the shift-invert scale:
 /// `||(L + eps I) phi - lambda M phi||_{M^{-1}} / (lambda + sigma)`. Scale-invariant, and
-/// well defined for `lambda ~ 0` (a plain relative residual is not).
+/// well defined for `lambda ~ 0` (a plain relative residual is not). Columns are independent,
+/// so they run in parallel unless `par` is sequential (same values either way).
 fn residuals(
     laplacian: &SparseColMat<usize, f64>,
     mass: &[f64],
@@ -593,23 +487,25 @@ fn residuals(
     sigma: f64,
     evals: &[f64],
     evecs: MatRef<'_, f64>,
+    par: Par,
 ) -> Vec<f64> {
+    use rayon::prelude::*;
     let n = mass.len();
-    let mut lphi = vec![0.0; n];
-    let mut phi = vec![0.0; n];
-    (0..evals.len())
-        .map(|c| {
-            phi.iter_mut()
-                .zip(evecs.col(c).iter())
-                .for_each(|(d, s)| *d = *s);
-            super::laplacian::sparse_matvec(laplacian, &phi, &mut lphi);
-            let r2: f64 = (0..n)
-                .map(|i| {
-                    let r = lphi[i] + diag_eps * phi[i] - evals[c] * mass[i] * phi[i];
-                    r * r / mass[i]
-                })
-                .sum();
-            r2.sqrt() / (evals[c] + sigma)
-        })
-        .collect()
+    let residual = |c: usize| {
+        let phi: Vec<f64> = evecs.col(c).iter().copied().collect();
+        let mut lphi = vec![0.0; n];
+        super::laplacian::sparse_matvec(laplacian, &phi, &mut lphi);
+        let r2: f64 = (0..n)
+            .map(|i| {
+                let r = lphi[i] + diag_eps * phi[i] - evals[c] * mass[i] * phi[i];
+                r * r / mass[i]
+            })
+            .sum();
+        r2.sqrt() / (evals[c] + sigma)
+    };
+    if matches!(par, Par::Seq) {
+        (0..evals.len()).map(residual).collect()
+    } else {
+        (0..evals.len()).into_par_iter().map(residual).collect()
+    }
 }

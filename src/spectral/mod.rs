@@ -1,6 +1,7 @@
 //! Per-shape spectral operators (all in f64): cotangent Laplacian and lumped mass, the
 //! Laplace-Beltrami eigenbasis, DiffusionNet gradient operators, descriptors and geodesics.
 
+mod block_gram_schmidt;
 pub mod cholesky;
 pub mod descriptors;
 pub mod eigen;

@@ -71,6 +71,9 @@ pub struct BenchArgs {
     /// to a multiple of the block size).
     #[arg(long)]
     basis_size: Option<usize>,
+    /// Eigensolver convergence tolerance on the relative Ritz residual (tuning; default 1e-9).
+    #[arg(long)]
+    eigen_tol: Option<f64>,
     /// Also time scipy's eigsh on the same problem (needs python3 with numpy and scipy).
     #[arg(long)]
     scipy: bool,
@@ -115,6 +118,9 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         params.eigen.block_size = b;
     }
     params.eigen.basis_size = args.basis_size.or(params.eigen.basis_size);
+    if let Some(tol) = args.eigen_tol {
+        params.eigen.tol = tol;
+    }
     match args.kind {
         BenchKind::Prepare => bench_prepare(args, &mesh_path, &bytes, &params),
         BenchKind::Large => bench_large(args, &bytes, &params),
