@@ -5,6 +5,7 @@
 //! correspondences are indices into the caller's own vertex list.
 
 pub mod components;
+pub mod denoise;
 mod error;
 pub mod fair;
 pub mod format;

@@ -57,6 +57,12 @@ pub struct MeshReport {
     /// Vertices those patches added (matched like the surface, never returned: a match that
     /// lands on a patch is read back on the hole's rim).
     pub hole_patch_vertices: usize,
+    /// The main part's median dihedral angle in degrees ([`super::denoise`]): 6-12 on clean
+    /// scans, above 25 on noisy ones.
+    pub roughness_deg: f64,
+    /// Taubin smoothing step pairs run on the main part's positions for matching (0: smooth
+    /// enough as given); vertices and faces are unchanged.
+    pub denoise_iterations: usize,
     /// Faces with the same vertex set as an earlier face (kept).
     pub duplicate_faces: usize,
     /// No boundary, no non-manifold edge or vertex.
@@ -160,6 +166,8 @@ pub fn validate_components(
         faces_reoriented: 0,
         holes_filled: 0,
         hole_patch_vertices: 0,
+        roughness_deg: 0.0,
+        denoise_iterations: 0,
         duplicate_faces: topo.duplicate_faces,
         is_closed_manifold: topo.boundary_edges == 0
             && topo.non_manifold_edges == 0

@@ -9,6 +9,7 @@ use thiserror::Error;
 
 use crate::cancel::CancelFlag;
 use crate::mesh::components::{Components, UNREFERENCED, main_part};
+use crate::mesh::denoise::{DenoiseParams, denoise, roughness_deg};
 use crate::mesh::holes::{HoleFillParams, fill_holes};
 use crate::mesh::normalize::try_normalization;
 use crate::mesh::{
@@ -59,6 +60,9 @@ pub struct PrepareParams {
     /// Close the main part's short holes before computing operators ([`crate::mesh::holes`]);
     /// `None` keeps every boundary open (training, whose truth indexes the prepared vertices).
     pub fill_holes: Option<HoleFillParams>,
+    /// Smooth the main part's positions when it is rough (noisy scans) before computing
+    /// operators ([`crate::mesh::denoise`]); `None` takes positions as given.
+    pub denoise: Option<DenoiseParams>,
     pub limits: ReadLimits,
 }
 
@@ -70,6 +74,7 @@ impl Default for PrepareParams {
             wks: WksParams::default(),
             gradients: true,
             fill_holes: Some(HoleFillParams::default()),
+            denoise: Some(DenoiseParams::default()),
             limits: ReadLimits::default(),
         }
     }
@@ -218,10 +223,18 @@ pub fn prepare_mesh_with_basis(
     let mut timings = Timings::new();
     let (mesh, report, components) =
         timings.time("validate", || validate_components(mesh, info))?;
-    let (mesh, normalization, parts, counts) = timings.time("normalize", || {
+    let (mut mesh, normalization, parts, counts) = timings.time("normalize", || {
         split_and_normalize(mesh, &components, params.fill_holes.as_ref())
     })?;
     let mut report = report;
+    match &params.denoise {
+        Some(p) => {
+            let done = timings.time("denoise", || denoise(&mut mesh, p));
+            report.roughness_deg = done.roughness_before_deg;
+            report.denoise_iterations = done.iterations;
+        }
+        None => report.roughness_deg = roughness_deg(&mesh),
+    }
     report.faces_reoriented = counts.faces_reoriented;
     report.holes_filled = counts.holes_filled;
     report.hole_patch_vertices = counts.patch_vertices;

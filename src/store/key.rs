@@ -88,8 +88,8 @@ fn params_fingerprint(params: &PrepareParams) -> String {
     let mut eigen = params.eigen.clone();
     eigen.threads = 0;
     format!(
-        "{eigen:?}|kd={}|{:?}|grad={}|holes={:?}",
-        params.k_descriptor, params.wks, params.gradients, params.fill_holes
+        "{eigen:?}|kd={}|{:?}|grad={}|holes={:?}|denoise={:?}",
+        params.k_descriptor, params.wks, params.gradients, params.fill_holes, params.denoise
     )
 }
 
@@ -140,6 +140,9 @@ mod tests {
         let mut open = p.clone();
         open.fill_holes = None;
         assert_ne!(a, shape_key(&m, &open));
+        let mut raw = p.clone();
+        raw.denoise = None;
+        assert_ne!(a, shape_key(&m, &raw));
         assert_eq!(parse_key(&key_hex(&a)), Some(a));
         assert_eq!(parse_key("zz"), None);
         assert_eq!(parse_key(&"é".repeat(32)), None);
