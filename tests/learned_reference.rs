@@ -85,6 +85,7 @@ fn fixture_inputs_reproduce_pyx_cxy_and_p2p() {
         },
         200,
         Branch::Isometric,
+        None,
         Par::rayon(0),
         &mut Timings::new(),
     )

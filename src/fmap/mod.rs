@@ -28,6 +28,7 @@ pub use convert::{
     fmap_from_pointmap, source_from_target_by_features, source_from_target_from_fmap,
     target_from_source_by_pushforward, target_from_source_from_fmap,
 };
+pub use sample::sample_by_area;
 pub use solve::{
     FmapRegularizer, FmapSolveParams, laplacian_mask, regularized_fmap, resolvent_mask,
     spectral_descriptors,

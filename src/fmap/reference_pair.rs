@@ -7,6 +7,7 @@
 
 use faer::{Mat, MatRef, Par};
 
+use super::warm_search::{WarmSearch, warm_source_from_target};
 use super::{FmapError, fmap_from_pointmap, source_from_target_from_fmap};
 use crate::knn::{KnnError, max_inner_product, nearest_neighbors};
 use crate::timing::Timings;
@@ -78,6 +79,12 @@ pub fn normalized_rows(features: &[f32], n: usize, d: usize) -> Result<Mat<f64>,
 /// The reference's test-time path. `feat_source: [n_s, d]`, `feat_target: [n_t, d]` must be
 /// L2-normalized rows ([`normalized_rows`]); `k` eigenpairs of each basis are used
 /// (the reference: 200). Stage times go to `timings` (`similarity`, `fmap`, `pointmap`).
+///
+/// `pointmap_search`: `None` searches the isometric branch's point map among all target
+/// vertices (the reference's exact path); `Some((search, seeds))` (a search on the target mesh
+/// and sorted target vertices) starts local searches at the feature argmax `pyx` and at each
+/// source vertex's nearest seed instead, `O(n_s (m + s) k)` for `m` seeds and `s` scored
+/// neighbours rather than `O(n_s n_t k)`, for callers that refine the map further (ZoomOut).
 #[allow(clippy::too_many_arguments)]
 pub fn reference_pair(
     feat_source: MatRef<'_, f64>,
@@ -86,6 +93,7 @@ pub fn reference_pair(
     target: BasisRef<'_>,
     k: usize,
     branch: Branch,
+    pointmap_search: Option<(&WarmSearch<'_>, Option<&[usize]>)>,
     par: Par,
     timings: &mut Timings,
 ) -> Result<PairMaps, PairError> {
@@ -105,8 +113,11 @@ pub fn reference_pair(
             let cxy = timings.time("fmap", || fmap_from_pointmap(&pyx, phi_t, phi_s_plus, par))?;
             // p2p[v] = argmin_u ||(Phi_x Cxy^T)[u] - Phi_y[v]||: the fmap2pointmap of Cxy with
             // the target playing the reference's "source" side of the conversion.
-            let target_from_source = timings.time("pointmap", || {
-                source_from_target_from_fmap(cxy.as_ref(), phi_t, phi_s, par)
+            let target_from_source = timings.time("pointmap", || match pointmap_search {
+                None => source_from_target_from_fmap(cxy.as_ref(), phi_t, phi_s, par),
+                Some((warm, seeds)) => {
+                    warm_source_from_target(cxy.as_ref(), phi_t, phi_s, warm, &pyx, seeds, par)
+                }
             })?;
             Ok(PairMaps {
                 pyx,
@@ -184,6 +195,7 @@ mod tests {
                 b,
                 k,
                 branch,
+                None,
                 Par::Seq,
                 &mut Timings::new(),
             )
@@ -198,6 +210,67 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn warm_started_point_map_finds_the_exhaustive_one_from_a_scrambled_argmax() {
+        use crate::fmap::WarmSearchParams;
+        use crate::knn::{GraphSearchParams, VertexGraph};
+        use faer::sparse::{SparseColMat, Triplet};
+        // A path of n vertices, its cosine basis, features whose argmax is the identity except
+        // for a few far outliers: the local searches from the outliers alone stay wrong, the
+        // seeded second start fixes them, as the exhaustive search does.
+        let (n, d, k) = (60, 5, 10);
+        let (e, et) = basis(n, k);
+        let b = BasisRef {
+            evecs: e.as_ref(),
+            evecs_t_mass: et.as_ref(),
+        };
+        let raw: Vec<f32> = (0..n * d)
+            .map(|t| ((t * 7919 % 101) as f32 / 50.0) - 1.0)
+            .collect();
+        let f_t = normalized_rows(&raw, n, d).expect("features");
+        let mut f_s = f_t.clone();
+        for (a, z) in [(3, 50), (20, 55), (41, 7)] {
+            for j in 0..d {
+                f_s[(a, j)] = f_t[(z, j)];
+            }
+        }
+        let trips: Vec<Triplet<usize, usize, f64>> = (0..n - 1)
+            .flat_map(|i| [Triplet::new(i, i + 1, 1.0), Triplet::new(i + 1, i, 1.0)])
+            .collect();
+        let pattern = SparseColMat::try_new_from_triplets(n, n, &trips).expect("path");
+        let warm = WarmSearch {
+            graph: VertexGraph::new(pattern.symbolic()),
+            params: WarmSearchParams {
+                exhaustive_steps: 0,
+                descent: GraphSearchParams::default(),
+                seed_sample: None,
+                exhaustive_final: false,
+            },
+        };
+        let seeds: Vec<usize> = (0..n).step_by(6).collect();
+        let run = |search: Option<(&WarmSearch<'_>, Option<&[usize]>)>| {
+            reference_pair(
+                f_s.as_ref(),
+                f_t.as_ref(),
+                b,
+                b,
+                k,
+                Branch::Isometric,
+                search,
+                Par::Seq,
+                &mut Timings::new(),
+            )
+            .expect("pair")
+        };
+        let exhaustive = run(None);
+        let warm_seeded = run(Some((&warm, Some(&seeds))));
+        assert_eq!(exhaustive.pyx, warm_seeded.pyx);
+        assert_eq!(
+            exhaustive.target_from_source,
+            warm_seeded.target_from_source
+        );
     }
 
     #[test]
@@ -216,6 +289,7 @@ mod tests {
             b,
             5,
             Branch::Isometric,
+            None,
             Par::Seq,
             &mut Timings::new(),
         );
@@ -228,6 +302,7 @@ mod tests {
             b,
             4,
             Branch::Isometric,
+            None,
             Par::Seq,
             &mut Timings::new(),
         );

@@ -27,7 +27,7 @@ fn vertex_masses(basis: &Eigenbasis) -> Vec<f64> {
 
 /// `m` distinct vertices drawn with probability proportional to their mass (seeded
 /// Efraimidis-Spirakis: the `m` largest keys `ln(u) / m_v`), sorted.
-pub(super) fn sample_by_area(basis: &Eigenbasis, m: usize, seed: u64) -> Vec<usize> {
+pub fn sample_by_area(basis: &Eigenbasis, m: usize, seed: u64) -> Vec<usize> {
     let mass = vertex_masses(basis);
     let mut s = seed;
     let mut keys: Vec<(f64, usize)> = mass

@@ -31,7 +31,9 @@ use crate::features::{DiffusionNet, FeatureError, InputKind, ShapeInputs};
 pub use crate::fmap::reference_pair::{
     BasisRef, Branch, PairMaps, normalized_rows, reference_pair,
 };
-use crate::fmap::{WarmSearch, WarmSearchParams, ZoomOutParams, zoomout_target_from_source};
+use crate::fmap::{
+    WarmSearch, WarmSearchParams, ZoomOutParams, sample_by_area, zoomout_target_from_source,
+};
 use crate::knn::{GraphSearchParams, VertexGraph};
 use crate::matcher::{FirstLook, MatchError, MatchResult, Matcher, polish_target_from_source};
 use crate::pdc::refine::{Descriptors, RefineParams, pdc_refine};
@@ -108,6 +110,10 @@ pub const DEFAULT_ZOOMOUT_WARM: WarmSearchParams = WarmSearchParams {
     seed_sample: None,
     exhaustive_final: false,
 };
+
+/// Area-sampled target vertices whose nearest gives the warm-started first point map its
+/// second start per source vertex (a search costing `POINTMAP_SEEDS / n_t` of an exhaustive one).
+pub const POINTMAP_SEEDS: usize = 500;
 
 /// How the learned method's ZoomOut searches its point maps (`--zoomout-search`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -429,6 +435,25 @@ impl LearnedMatcher {
             .k_fmap
             .min(source.basis.k())
             .min(target.basis.k());
+        // With a warm-started ZoomOut to follow, the first point map starts from the feature
+        // argmax too: ZoomOut re-fits it from 100 eigenpairs anyway.
+        let pointmap_search = match (self.params.zoomout_from, self.params.zoomout_warm) {
+            (Some(_), Some(params))
+                if self.params.zoomout_subsample.is_none()
+                    && self.params.zoomout_final_sample.is_none() =>
+            {
+                Some(WarmSearch {
+                    graph: VertexGraph::new(target.laplacian.symbolic()),
+                    params,
+                })
+            }
+            _ => None,
+        };
+        // A second start per source vertex, its nearest among area-sampled target vertices,
+        // catches the feature argmax's outliers (a local search from them stays in their basin).
+        let seeds = pointmap_search
+            .as_ref()
+            .map(|_| sample_by_area(&target.basis, POINTMAP_SEEDS, 0x5EED_F00D));
         let maps = reference_pair(
             f_s.as_ref().as_ref(),
             f_t.as_ref().as_ref(),
@@ -442,6 +467,7 @@ impl LearnedMatcher {
             },
             k,
             self.branch,
+            pointmap_search.as_ref().map(|w| (w, seeds.as_deref())),
             par,
             timings,
         )

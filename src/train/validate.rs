@@ -147,6 +147,7 @@ impl Validator {
                 },
                 k,
                 self.branch,
+                None,
                 Par::rayon(0),
                 &mut Timings::new(),
             )
