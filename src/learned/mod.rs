@@ -115,6 +115,14 @@ pub const DEFAULT_ZOOMOUT_WARM: WarmSearchParams = WarmSearchParams {
 /// second start per source vertex (a search costing `POINTMAP_SEEDS / n_t` of an exhaustive one).
 pub const POINTMAP_SEEDS: usize = 500;
 
+/// Whether the warm-started point-map searches suit this pair: not when either shape has
+/// filled holes, where a local search from the previous map stays in the wrong basin around the
+/// patches (on 20 FAUST_r pairs with five holes per shape, 4.20 against 3.37 exhaustive;
+/// `docs/experiments.md`, "Warm-started ZoomOut searches"). Those pairs search exhaustively.
+fn warm_searches_fit(source: &PreparedShape, target: &PreparedShape) -> bool {
+    source.n_patch_vertices() == 0 && target.n_patch_vertices() == 0
+}
+
 /// How the learned method's ZoomOut searches its point maps (`--zoomout-search`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum ZoomOutSearch {
@@ -440,7 +448,8 @@ impl LearnedMatcher {
         let pointmap_search = match (self.params.zoomout_from, self.params.zoomout_warm) {
             (Some(_), Some(params))
                 if self.params.zoomout_subsample.is_none()
-                    && self.params.zoomout_final_sample.is_none() =>
+                    && self.params.zoomout_final_sample.is_none()
+                    && warm_searches_fit(source, target) =>
             {
                 Some(WarmSearch {
                     graph: VertexGraph::new(target.laplacian.symbolic()),
@@ -544,7 +553,7 @@ impl LearnedMatcher {
                 let sampled = p.zoomout_subsample.is_some() || p.zoomout_final_sample.is_some();
                 let warm = p
                     .zoomout_warm
-                    .filter(|_| !sampled)
+                    .filter(|_| !sampled && warm_searches_fit(source, target))
                     .map(|params| WarmSearch {
                         graph: VertexGraph::new(target.laplacian.symbolic()),
                         params,
