@@ -136,16 +136,24 @@ async fn deadline_disconnect_and_job_cancel_free_the_worker() {
             == 3)
         .await
     );
-    let v: Value = client
-        .get(format!("{base}{loc}"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    // The stage is recorded by a task beside the work: poll until it arrives.
+    let mut v = Value::Null;
+    for _ in 0..100 {
+        v = client
+            .get(format!("{base}{loc}"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        if v["stage"] == "match" {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
     assert_eq!(v["status"], "running", "{v}");
-    assert_eq!(v["stage"], "match");
+    assert_eq!(v["stage"], "match", "{v}");
     assert!(v["started_at"].is_string());
     let res = client.delete(format!("{base}{loc}")).send().await.unwrap();
     assert_eq!(res.status(), 200);

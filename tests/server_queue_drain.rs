@@ -25,12 +25,13 @@ fn long_job(bend: f64) -> Value {
     })
 }
 
-/// Longer than the two-second drain of the hand-back test, by a wide margin.
+/// Longer than the two-second drain of the hand-back test by a wide margin on any machine:
+/// two 45,000-vertex shapes (their preparation alone takes several seconds on one thread).
 fn very_long_job() -> Value {
     json!({
-        "source": json_mesh(&shape(140, 70, 0.2)),
-        "target": json_mesh(&shape(140, 70, 0.5)),
-        "options": {"k": 80},
+        "source": json_mesh(&shape(300, 150, 0.2)),
+        "target": json_mesh(&shape(300, 150, 0.5)),
+        "options": {"k": 100},
     })
 }
 
