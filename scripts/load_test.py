@@ -6,6 +6,10 @@ server), then for `--seconds` sends `POST /v1/match` requests from `--concurrenc
 with a scan uploaded inline as JSON and the template by id. Prints sustained pairs/s, latency
 p50/p90/p99, status counts and the server's peak RSS (VmHWM of `--pid`, if given).
 
+`--fresh` makes every request's scan new to the server (its first vertex moved by a unique
+relative 1e-9, so its content key differs and the scan is prepared, not found in the cache);
+without it the `--scans` repeat and are prepared once each.
+
 Several `--base` URLs (replicas sharing one Redis) take the requests in turn. `--jobs` sends
 `POST /v1/jobs` and polls the job instead (the shared queue's path; latency is submit to final
 state). With a shared backend it also prints, from the replicas' `/metrics`, each Redis operation's
@@ -64,6 +68,8 @@ def main():
     ap.add_argument("--seconds", type=float, default=60)
     ap.add_argument("--concurrency", type=int, default=2)
     ap.add_argument("--pid", type=int, default=0)
+    ap.add_argument("--fresh", action="store_true",
+                    help="every request a scan the server has not seen (no scan cache hits)")
     a = ap.parse_args()
     bases = a.base or ["http://127.0.0.1:8080"]
     for b in bases:
@@ -74,21 +80,35 @@ def main():
     while json.loads(urllib.request.urlopen(f"{bases[0]}/v1/meshes/{mesh_id}").read())["status"] != "ready":
         time.sleep(0.2)
     before = [backend_stats(b) for b in bases]
-    scans = [json.dumps({"source": read_off(p), "target": {"mesh_id": mesh_id},
-                         "options": {"return": ["map", "confidence"]}}).encode() for p in a.scans]
-
     latencies, statuses, stage_totals, lock = [], {}, [], threading.Lock()
+    sources = [read_off(p) for p in a.scans]
+    counter = iter(range(1, 1 << 62))
+
+    def body_for(i):
+        source = sources[i % len(sources)]
+        if a.fresh:
+            with lock:
+                n = next(counter)
+            v0 = source["vertices"][0]
+            source = {"vertices": [[v0[0] * (1 + 1e-9 * n) + 1e-12 * n, v0[1], v0[2]]]
+                      + source["vertices"][1:], "faces": source["faces"]}
+        return json.dumps({"source": source, "target": {"mesh_id": mesh_id},
+                           "options": {"return": ["map", "confidence"]}}).encode()
+
+    scans = None if a.fresh else [body_for(i) for i in range(len(sources))]
+
     deadline = time.time() + a.seconds
 
     def worker(w):
         i = w
         while time.time() < deadline:
             base = bases[i % len(bases)]
+            body = body_for(i) if a.fresh else scans[i % len(scans)]
             t = time.perf_counter()
             if a.jobs:
-                s, b = run_job(base, scans[i % len(scans)])
+                s, b = run_job(base, body)
             else:
-                s, b = post(f"{base}/v1/match", scans[i % len(scans)], "application/json")
+                s, b = post(f"{base}/v1/match", body, "application/json")
             dt = time.perf_counter() - t
             with lock:
                 statuses[s] = statuses.get(s, 0) + 1
@@ -109,7 +129,7 @@ def main():
     q = statistics.quantiles(latencies, n=100) if len(latencies) >= 2 else [float("nan")] * 99
     state = state_report([backend_stats(b) for b in bases], before, len(latencies))
     print(json.dumps({
-        "replicas": len(bases), "mode": "jobs" if a.jobs else "match",
+        "replicas": len(bases), "mode": "jobs" if a.jobs else "match", "fresh_scans": a.fresh,
         "pairs": len(latencies), "seconds": round(wall, 1), "pairs_per_s": round(len(latencies) / wall, 3),
         "p50_s": round(q[49], 3), "p90_s": round(q[89], 3), "p99_s": round(q[98], 3),
         "server_side_total_median_s": round(statistics.median(stage_totals), 3) if stage_totals else None,
