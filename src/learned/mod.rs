@@ -683,3 +683,32 @@ impl LearnedMatcher {
         Ok(complete(best))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::ReadInfo;
+    use crate::prepare::{PrepareParams, prepare_mesh};
+    use crate::shapes;
+
+    fn prepared(mesh: crate::mesh::TriMesh) -> PreparedShape {
+        let mut params = PrepareParams::default();
+        params.eigen.k = 20;
+        params.k_descriptor = 20;
+        params.gradients = false;
+        prepare_mesh(mesh, &ReadInfo::default(), &params, &CancelFlag::new()).expect("prepare")
+    }
+
+    #[test]
+    fn pairs_with_a_filled_hole_search_exhaustively() {
+        let closed = shapes::icosphere(3, 1.0);
+        // Drop the faces around vertex 0: a one-ring hole that preparation fills.
+        let mut holed = closed.clone();
+        holed.faces.retain(|f| !f.contains(&0));
+        let (closed, holed) = (prepared(closed), prepared(holed));
+        assert!(holed.n_patch_vertices() > 0, "the hole was filled");
+        assert!(warm_searches_fit(&closed, &closed));
+        assert!(!warm_searches_fit(&holed, &closed));
+        assert!(!warm_searches_fit(&closed, &holed));
+    }
+}
