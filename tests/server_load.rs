@@ -137,42 +137,35 @@ async fn deadline_disconnect_and_job_cancel_free_the_worker() {
         .await
     );
     // The stage is recorded by a task beside the work: poll until it arrives.
-    let mut v = Value::Null;
-    for _ in 0..100 {
-        v = client
-            .get(format!("{base}{loc}"))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        if v["stage"] == "match" {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    let url = format!("{base}{loc}");
+    let v = poll_job(&client, &url, |v| v["stage"] == "match", 100, 20).await;
     assert_eq!(v["status"], "running", "{v}");
     assert_eq!(v["stage"], "match", "{v}");
     assert!(v["started_at"].is_string());
     let res = client.delete(format!("{base}{loc}")).send().await.unwrap();
     assert_eq!(res.status(), 200);
-    let mut last = Value::Null;
-    for _ in 0..200 {
-        last = client
-            .get(format!("{base}{loc}"))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        if last["status"] == "cancelled" {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
+    let last = poll_job(&client, &url, |v| v["status"] == "cancelled", 200, 10).await;
     assert_eq!(last["status"], "cancelled", "{last}");
     assert!(eventually(Duration::from_secs(1), || state.pool.busy() == 0).await);
     assert_eq!(slow.cancelled.load(Ordering::SeqCst), 3);
+}
+
+/// GETs `url` until `done` holds for the body or `tries` polls `pause_ms` apart have passed;
+/// returns the last body.
+async fn poll_job(
+    client: &reqwest::Client,
+    url: &str,
+    done: impl Fn(&Value) -> bool,
+    tries: usize,
+    pause_ms: u64,
+) -> Value {
+    let mut v = Value::Null;
+    for _ in 0..tries {
+        v = client.get(url).send().await.unwrap().json().await.unwrap();
+        if done(&v) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(pause_ms)).await;
+    }
+    v
 }

@@ -445,19 +445,10 @@ impl LearnedMatcher {
             .min(target.basis.k());
         // With a warm-started ZoomOut to follow, the first point map starts from the feature
         // argmax too: ZoomOut re-fits it from 100 eigenpairs anyway.
-        let pointmap_search = match (self.params.zoomout_from, self.params.zoomout_warm) {
-            (Some(_), Some(params))
-                if self.params.zoomout_subsample.is_none()
-                    && self.params.zoomout_final_sample.is_none()
-                    && warm_searches_fit(source, target) =>
-            {
-                Some(WarmSearch {
-                    graph: VertexGraph::new(target.laplacian.symbolic()),
-                    params,
-                })
-            }
-            _ => None,
-        };
+        let pointmap_search = self
+            .params
+            .zoomout_from
+            .and(self.warm_search(source, target));
         // A second start per source vertex, its nearest among area-sampled target vertices,
         // catches the feature argmax's outliers (a local search from them stays in their basin).
         let seeds = pointmap_search
@@ -519,6 +510,24 @@ impl Matcher for LearnedMatcher {
 }
 
 impl LearnedMatcher {
+    /// The warm-started point-map searches of this pair (ZoomOut's, and the first point map's
+    /// when a ZoomOut follows), searched on the target mesh: `None` when the settings ask for
+    /// exhaustive or sampled searches or the pair does not suit them ([`warm_searches_fit`]).
+    fn warm_search<'a>(
+        &self,
+        source: &PreparedShape,
+        target: &'a PreparedShape,
+    ) -> Option<WarmSearch<'a>> {
+        let p = &self.params;
+        let sampled = p.zoomout_subsample.is_some() || p.zoomout_final_sample.is_some();
+        p.zoomout_warm
+            .filter(|_| !sampled && warm_searches_fit(source, target))
+            .map(|params| WarmSearch {
+                graph: VertexGraph::new(target.laplacian.symbolic()),
+                params,
+            })
+    }
+
     /// The match, with the quality-gated refinement when `gated` (else the result says whether
     /// the gate would have left it as it is).
     fn run(
@@ -550,14 +559,7 @@ impl LearnedMatcher {
                     final_sample: p.zoomout_final_sample,
                 };
                 // The searched points are the target's vertices.
-                let sampled = p.zoomout_subsample.is_some() || p.zoomout_final_sample.is_some();
-                let warm = p
-                    .zoomout_warm
-                    .filter(|_| !sampled && warm_searches_fit(source, target))
-                    .map(|params| WarmSearch {
-                        graph: VertexGraph::new(target.laplacian.symbolic()),
-                        params,
-                    });
+                let warm = self.warm_search(source, target);
                 let mut zo = timings
                     .time("zoomout", || {
                         zoomout_target_from_source(

@@ -125,7 +125,7 @@ pub fn denoise(mesh: &mut TriMesh, params: &DenoiseParams) -> DenoiseReport {
             }
         }
     }
-    report.roughness_after_deg = roughness_deg(mesh);
+    // The last pass was measured: the loop checks at its cap too.
     report
 }
 
