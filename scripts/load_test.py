@@ -13,7 +13,8 @@ without it the `--scans` repeat and are prepared once each.
 Several `--base` URLs (replicas sharing one Redis) take the requests in turn. `--jobs` sends
 `POST /v1/jobs` and polls the job instead (the shared queue's path; latency is submit to final
 state). With a shared backend it also prints, from the replicas' `/metrics`, each Redis operation's
-count per pair and mean and p99 (bucket bound) round trip, and the state time per pair.
+count per pair and mean and p99 (bucket bound) round trip, the same for the summed state time of
+one request by route (and of one queued job's run), and the state time per pair.
 
     pdcmatch serve --bind 127.0.0.1:8080 &
     python3 scripts/load_test.py --template ../shared/data/FAUST_r/off/tr_reg_080.off \
@@ -154,21 +155,23 @@ def run_job(base, body):
             return 500, json.dumps(v).encode()
 
 
-METRIC = "pdcmatch_backend_request_duration_seconds"
+OP_METRIC = "pdcmatch_backend_request_duration_seconds"  # one observation per Redis call, by op
+PATH_METRIC = "pdcmatch_backend_state_seconds"  # summed calls of one request (route) or job run
 
 
 def backend_stats(base):
-    """{op: {"count": n, "sum": s, "buckets": [(le, cumulative)]}} from a replica's /metrics."""
+    """{(metric, label): {"count": n, "sum": s, "buckets": {le: cumulative}}} from /metrics."""
     out = {}
     text = urllib.request.urlopen(f"{base}/metrics", timeout=10).read().decode()
     for line in text.splitlines():
-        if not line.startswith(METRIC) or "{" not in line:
+        metric = next((m for m in (OP_METRIC, PATH_METRIC) if line.startswith(m + "_")), None)
+        if metric is None or "{" not in line:
             continue
         name, rest = line.split("{", 1)
         labels, value = rest.rsplit("} ", 1)
         kv = dict(p.split("=", 1) for p in labels.split(","))
-        op = kv.get("op", "").strip('"')
-        d = out.setdefault(op, {"count": 0.0, "sum": 0.0, "buckets": {}})
+        label = kv.get("op" if metric == OP_METRIC else "path", "").strip('"')
+        d = out.setdefault((metric, label), {"count": 0.0, "sum": 0.0, "buckets": {}})
         if name.endswith("_count"):
             d["count"] += float(value)
         elif name.endswith("_sum"):
@@ -179,39 +182,56 @@ def backend_stats(base):
     return out
 
 
+def p99_le(o):
+    """The smallest bucket bound holding 99 % of the observations (seconds)."""
+    edges = sorted((float(le), n) for le, n in o["buckets"].items() if le != "+Inf")
+    return next((le for le, n in edges if n >= 0.99 * o["count"]), float("inf"))
+
+
 def state_report(after, before, pairs):
-    """Per-op counts per pair, mean and p99 (bucket bound) in ms, and state ms per pair."""
-    ops = {}
+    """Per Redis op: calls per pair, mean and p99 (bucket bound) in ms; per request path (a
+    route, or `job run`): the same for the summed state time of one request; and the state ms
+    per pair."""
+    hists = {}
     for aft, bef in zip(after, before):
-        for op, d in aft.items():
-            b = bef.get(op, {"count": 0.0, "sum": 0.0, "buckets": {}})
-            o = ops.setdefault(op, {"count": 0.0, "sum": 0.0, "buckets": {}})
+        for key, d in aft.items():
+            b = bef.get(key, {"count": 0.0, "sum": 0.0, "buckets": {}})
+            o = hists.setdefault(key, {"count": 0.0, "sum": 0.0, "buckets": {}})
             o["count"] += d["count"] - b["count"]
             o["sum"] += d["sum"] - b["sum"]
             for le, n in d["buckets"].items():
                 o["buckets"][le] = o["buckets"].get(le, 0.0) + n - b["buckets"].get(le, 0.0)
-    if not ops or not pairs:
+    if not hists or not pairs:
         return {}
-    report, total, critical, critical_p99 = {}, 0.0, 0.0, 0.0
-    for op, o in sorted(ops.items()):
+    ops, paths, total, critical = {}, {}, 0.0, 0.0
+    for (metric, label), o in sorted(hists.items()):
         if o["count"] <= 0:
             continue
-        edges = sorted((float(le), n) for le, n in o["buckets"].items() if le != "+Inf")
-        p99 = next((le for le, n in edges if n >= 0.99 * o["count"]), float("inf"))
-        report[op] = {"per_pair": round(o["count"] / pairs, 2),
-                      "mean_ms": round(1e3 * o["sum"] / o["count"], 3), "p99_ms_le": p99 * 1e3}
-        if op != "queue read":  # a blocking wait for work, not a cost
+        row = {"per_pair": round(o["count"] / pairs, 2),
+               "mean_ms": round(1e3 * o["sum"] / o["count"], 3), "p99_ms_le": p99_le(o) * 1e3}
+        if metric == PATH_METRIC:
+            paths[label] = row
+            continue
+        ops[label] = row
+        if label != "queue read":  # a blocking wait for work, not a cost
             total += o["sum"]
-        if op in CRITICAL:
+        if label in CRITICAL:
             critical += o["sum"]
-            critical_p99 += o["count"] / pairs * p99 * 1e3
-    return {"state_ops": report, "state_ms_per_pair": round(1e3 * total / pairs, 2),
-            "critical_state_ms_per_pair": round(1e3 * critical / pairs, 2),
-            "critical_state_p99_ms_bound": round(critical_p99, 2)}
+    out = {"state_ops": ops, "state_per_request": paths,
+           "state_ms_per_pair": round(1e3 * total / pairs, 2),
+           "critical_state_ms_per_pair": round(1e3 * critical / pairs, 2)}
+    # One pair's own state calls: the match request's; a job's submission plus its run (the
+    # sum of the two p99 bounds bounds the p99 of their sum). Polls are the client's choice.
+    if "/v1/match" in paths:
+        out["pair_state_p99_ms_le"] = paths["/v1/match"]["p99_ms_le"]
+    elif "/v1/jobs" in paths and "job run" in paths:
+        out["pair_state_p99_ms_le"] = round(
+            paths["/v1/jobs"]["p99_ms_le"] + paths["job run"]["p99_ms_le"], 2)
+    return out
 
 
 # The Redis calls a request waits for (the rest run beside the work or are the client's polls).
-CRITICAL = {"queue job", "queue start", "queue request", "get mesh", "finish job", "queue ack"}
+CRITICAL = {"queue job", "queue start", "get mesh", "finish job", "queue ack"}
 
 
 if __name__ == "__main__":

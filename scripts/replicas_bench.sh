@@ -2,7 +2,9 @@
 # Two replicas sharing one Redis against one replica alone, same total workers, cached template:
 # runs scripts/load_test.py against each configuration in turn (interleaved, ROUNDS times, since
 # a busy machine drifts), in both modes (synchronous /v1/match and queued /v1/jobs). Prints one
-# JSON line per run, prefixed with its configuration.
+# JSON line per run, prefixed with its configuration; after a jobs run, the exact per-job state time
+# (submission plus run, joined from the replicas' logs). ROUNDS, RUN_S, MODES ("match jobs"),
+# CONFIGS ("memory redis-1x2 redis-2x1") and CONCURRENCY choose what runs.
 #
 #   cargo build --release && scripts/replicas_bench.sh
 #
@@ -52,6 +54,7 @@ stop_all() {
         while kill -0 "$p" 2>/dev/null; do sleep 0.1; done
         rm -f "$f"
     done
+    rm -f "$DIR"/*.err "$DIR"/*.out
     redis-cli -p "$PORT" flushall >/dev/null
 }
 
@@ -65,12 +68,42 @@ run() { # LABEL MODE BASE...
     echo -n "$label $mode "
     python3 scripts/load_test.py "${bases[@]}" "${flag[@]}" --template "$DATA/tr_reg_080.off" \
         --scans "$DATA"/tr_reg_08[1-9].off --seconds "$RUN_S" --concurrency "$CONCURRENCY"
+    if [[ $mode == jobs ]]; then job_state_time; fi
+}
+
+# One queued job's whole state time, exactly: its submission's and its run's summed Redis calls,
+# joined by job id from the replicas' `job queued` and `job run ended` log lines.
+job_state_time() {
+    cat "$DIR"/*.err | python3 -c '
+import json, statistics, sys
+queued, run = {}, {}
+for line in sys.stdin:
+    try:
+        f = json.loads(line)["fields"]
+    except (ValueError, KeyError):
+        continue
+    if f.get("message") == "job queued" and f.get("new"):
+        queued[f["job"]] = f["state_ms"]
+    elif f.get("message") == "job run ended":
+        run[f["job"]] = run.get(f["job"], 0.0) + f["state_ms"]
+both = sorted(queued[j] + run[j] for j in queued if j in run)
+if len(both) >= 2:
+    q = statistics.quantiles(both, n=100, method="inclusive")
+    print("  per job state ms:", json.dumps({"jobs": len(both), "mean": round(statistics.mean(both), 2),
+          "p50": round(q[49], 2), "p99": round(q[98], 2),
+          "largest": [round(x, 2) for x in both[:-6:-1]]}))
+'
 }
 
 for round in $(seq "$ROUNDS"); do
-    for mode in match jobs; do
-        a=$(start a 2); run memory "$mode" "$a"; stop_all
-        a=$(start a 2 redis); run redis-1x2 "$mode" "$a"; stop_all
-        a=$(start a 1 redis); b=$(start b 1 redis); run redis-2x1 "$mode" "$a" "$b"; stop_all
+    for mode in ${MODES:-match jobs}; do
+        for config in ${CONFIGS:-memory redis-1x2 redis-2x1}; do
+            case $config in
+                memory) a=$(start a 2); run memory "$mode" "$a" ;;
+                redis-1x2) a=$(start a 2 redis); run redis-1x2 "$mode" "$a" ;;
+                redis-2x1) a=$(start a 1 redis); b=$(start b 1 redis); run redis-2x1 "$mode" "$a" "$b" ;;
+            esac
+            stop_all
+        done
     done
 done

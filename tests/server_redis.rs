@@ -1,7 +1,8 @@
 //! Two replicas sharing one Redis (`--redis-url`): a mesh uploaded through one is matched by id
 //! through the other, a job created on one is polled and cancelled through the other, one
 //! `Idempotency-Key` through both makes one job, and a Redis outage turns readiness false and
-//! requests into `503 backend_unavailable` (not a hang) until Redis is back.
+//! requests into `503 backend_unavailable` (not a hang) until Redis is back. Every request's
+//! summed Redis time is recorded per route (and per job run).
 //!
 //! Jobs go through the shared queue, so either replica may run one: counts are summed over
 //! both. Each test starts its own `redis-server` (see `redis_support`).
@@ -110,6 +111,26 @@ async fn two_replicas_share_meshes_jobs_and_idempotency_keys() {
         m["target_from_source"]
     );
     assert_eq!(runs(), 2, "the job ran once");
+
+    // Each request's and each job run's summed Redis time is one observation (both replicas
+    // live in this process and share its recorder).
+    let text = client
+        .get(format!("{a}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    for path in ["/v1/match", "/v1/jobs", "/v1/jobs/{id}", "job run"] {
+        let line = format!("pdcmatch_backend_state_seconds_count{{path=\"{path}\"}}");
+        let n: f64 = text
+            .lines()
+            .find_map(|l| l.strip_prefix(&line))
+            .and_then(|v| v.trim().parse().ok())
+            .unwrap_or_else(|| panic!("no {line} in /metrics"));
+        assert!(n >= 1.0, "{line} {n}");
+    }
 
     // A job created on A (held until cancelled) is seen running and cancelled through B.
     for m in [&ma, &mb] {

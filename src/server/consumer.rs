@@ -18,6 +18,7 @@ use super::backend::redis_queue::{Entry, RedisQueue, Start};
 use super::error::AppError;
 use super::jobs::JobOutcome;
 use super::state::AppState;
+use super::state_clock::StateClock;
 use crate::cancel::CancelFlag;
 
 /// Takes and runs jobs until stopped: at most one per worker of the pool at a time, and none
@@ -80,13 +81,15 @@ pub async fn run(state: AppState, queue: Arc<RedisQueue>) {
                     let Some(permit) = held.pop() else { break };
                     // Counted as this replica's from now on, so a drain waits for it.
                     let taken = Taken::new(&state, &entry.job);
-                    tokio::spawn(run_entry(
-                        state.clone(),
-                        queue.clone(),
-                        entry,
-                        permit,
-                        taken,
-                    ));
+                    let job = entry.job.clone();
+                    let run = run_entry(state.clone(), queue.clone(), entry, permit, taken);
+                    tokio::spawn(async move {
+                        let clock = StateClock::default();
+                        clock.clone().scope(run).await;
+                        clock.record("job run");
+                        let state_ms = clock.elapsed().as_secs_f64() * 1e3;
+                        tracing::info!(%job, state_ms, "job run ended");
+                    });
                 }
             }
             Err(e) => {
@@ -158,16 +161,16 @@ async fn run_entry(
 ) {
     let id = entry.job.clone();
     let max = queue.settings().max_attempts;
-    match queue.start(&id).await {
+    let request = match queue.start(&id).await {
         Err(e) => {
             tracing::warn!(job = %id, detail = %e.detail, "job not started; left for a reclaim");
             return;
         }
-        Ok(Start::Gone | Start::Final) => {
+        Ok((Start::Gone | Start::Final, _)) => {
             let _ = queue.ack(&entry).await;
             return;
         }
-        Ok(Start::Attempt(n)) if n > max => {
+        Ok((Start::Attempt(n), _)) if n > max => {
             metrics::counter!("pdcmatch_jobs_poisoned_total").increment(1);
             let e = AppError::internal(format!(
                 "job {id} was started {} times without finishing (each replica running it \
@@ -178,14 +181,13 @@ async fn run_entry(
             finish_and_ack(&state, &queue, &entry, JobOutcome::Failed(e.problem())).await;
             return;
         }
-        Ok(Start::Attempt(_)) => {}
-    }
-    let work = match queue.request(&id).await {
-        Ok(Some(fields)) => super::jobspec::decode(&state, &id, &fields).await,
-        Ok(None) => Err(AppError::internal(format!(
+        Ok((Start::Attempt(_), request)) => request,
+    };
+    let work = match request {
+        Some(fields) => super::jobspec::decode(&state, &id, &fields).await,
+        None => Err(AppError::internal(format!(
             "the stored request of job {id} expired or was lost; submit the job again"
         ))),
-        Err(e) => Err(e),
     };
     let work = match work {
         Ok(w) => w,
@@ -226,13 +228,11 @@ async fn run_entry(
     finish_and_ack(&state, &queue, &entry, outcome).await;
 }
 
+/// Writes the outcome and acknowledges the entry in one script, retried while Redis is away;
+/// an entry left pending meanwhile is reclaimed, found final and acknowledged then.
 async fn finish_and_ack(state: &AppState, queue: &RedisQueue, entry: &Entry, outcome: JobOutcome) {
-    if super::jobrun::record(state, &entry.job, outcome).await
-        && let Err(e) = queue.ack(entry).await
-    {
-        // Still pending: a reclaim finds the job final and acknowledges it then.
-        tracing::warn!(job = %entry.job, detail = %e.detail, "job entry not acknowledged");
-    }
+    let write = |o: JobOutcome| async move { queue.finish(entry, &o).await };
+    super::jobrun::record_with(state, &entry.job, outcome, write).await;
 }
 
 /// Renews the claim of `entry` every `every` until aborted.

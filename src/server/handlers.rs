@@ -13,6 +13,7 @@ use super::input::{self, JsonMatch, MatchMultipart, MatchRequest, MeshInput};
 use super::jobs::JobView;
 use super::schema::Binary;
 use super::state::AppState;
+use super::state_clock::StateClock;
 use super::work::{MatchResponse, MatchWork, Side, run_match};
 use crate::cancel::CancelFlag;
 
@@ -233,6 +234,10 @@ pub async fn create_job(
         let (job, new) = queue
             .submit(fp, idem.as_deref(), super::jobspec::encode(&work)?)
             .await?;
+        // With the run's line, the job's whole state time (`scripts/replicas_bench.sh`).
+        if let Some(clock) = StateClock::current() {
+            tracing::info!(job = %job.id, new, state_ms = clock.elapsed().as_secs_f64() * 1e3, "job queued");
+        }
         return Ok(job_accepted(&tenant, &job, new));
     }
     let (job, new) = state.backend.create_job(fp, idem.as_deref()).await?;

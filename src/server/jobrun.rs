@@ -11,6 +11,7 @@ use tokio::time::Instant;
 use super::error::AppError;
 use super::jobs::JobOutcome;
 use super::state::AppState;
+use super::state_clock::StateClock;
 use super::work::{MatchResponse, MatchWork, run_match};
 use crate::cancel::CancelFlag;
 
@@ -78,8 +79,10 @@ pub async fn watch(
         tokio::select! {
             r = &mut work => break r,
             _ = tokio::time::sleep(CANCEL_POLL), if shared && !cancel.is_cancelled() => {
-                // An unreachable backend is no cancellation; the next poll asks again.
-                if let Ok(true) = state.backend.cancel_requested(id).await {
+                // An unreachable backend is no cancellation; the next poll asks again. The
+                // poll runs beside the work, so it is not charged to the job's state time.
+                let asked = StateClock::default().scope(state.backend.cancel_requested(id));
+                if let Ok(true) = asked.await {
                     cancel.cancel();
                 }
             }
@@ -92,6 +95,15 @@ pub async fn watch(
 /// would live; a second completion of a final job is a no-op in every backend. `true` when
 /// the backend took it (this call or an earlier completion wrote the final state).
 pub async fn record(state: &AppState, id: &str, outcome: JobOutcome) -> bool {
+    record_with(state, id, outcome, |o| state.backend.finish_job(id, o)).await
+}
+
+/// [`record`] through `write` (the shared queue's finish, which also acknowledges the entry).
+pub async fn record_with<F, Fut>(state: &AppState, id: &str, outcome: JobOutcome, write: F) -> bool
+where
+    F: Fn(JobOutcome) -> Fut,
+    Fut: Future<Output = Result<bool, AppError>>,
+{
     let give_up = Instant::now()
         + state
             .config
@@ -100,7 +112,7 @@ pub async fn record(state: &AppState, id: &str, outcome: JobOutcome) -> bool {
             .map_or(Duration::ZERO, |r| r.job_ttl);
     let mut wait = Duration::from_millis(100);
     loop {
-        match state.backend.finish_job(id, outcome.clone()).await {
+        match write(outcome.clone()).await {
             Ok(_) => return true,
             Err(e) if Instant::now() < give_up => {
                 tracing::warn!(job = %id, detail = %e.detail, "job outcome not recorded yet; retrying");

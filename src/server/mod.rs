@@ -24,6 +24,7 @@ pub mod ready;
 pub mod schema;
 pub mod scope;
 pub mod state;
+pub mod state_clock;
 pub mod telemetry;
 pub mod time;
 pub mod uploads;

@@ -16,6 +16,7 @@ use tokio::sync::oneshot;
 use tokio::time::Instant;
 
 use super::error::AppError;
+use super::state_clock::StateClock;
 use crate::cancel::CancelFlag;
 
 type Task = Box<dyn FnOnce() + Send + 'static>;
@@ -135,13 +136,18 @@ impl WorkerPool {
     {
         let (tx, rx) = oneshot::channel();
         let flag = cancel.clone();
+        // Backend calls the work makes (shared-cache lookups) are charged to the submitter.
+        let clock = StateClock::current();
         self.submit(Box::new(move || {
             let out = if flag.is_cancelled() {
                 Err(AppError::cancelled(
                     "cancelled before a worker picked it up",
                 ))
             } else {
-                work(&flag)
+                match clock {
+                    Some(c) => c.enter(|| work(&flag)),
+                    None => work(&flag),
+                }
             };
             // The receiver is gone when the request was dropped; nothing to report then.
             let _ = tx.send(out);

@@ -11,6 +11,7 @@ use metrics_exporter_prometheus::{Matcher as MetricMatcher, PrometheusBuilder, P
 
 use super::jobs::JobState;
 use super::state::AppState;
+use super::state_clock::{self, StateClock};
 
 /// Latency buckets in seconds, from a cached small pair to a large cold one.
 const BUCKETS: &[f64] = &[
@@ -20,7 +21,8 @@ const BUCKETS: &[f64] = &[
 /// Buckets of the state backend's round trips: loopback Redis answers in tens of
 /// microseconds, the timeout is seconds.
 const BACKEND_BUCKETS: &[f64] = &[
-    0.0001, 0.00025, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 1.0, 2.5,
+    0.0001, 0.00025, 0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.025, 0.05, 0.1,
+    0.25, 1.0, 2.5,
 ];
 
 static HANDLE: OnceLock<Option<PrometheusHandle>> = OnceLock::new();
@@ -35,6 +37,11 @@ pub fn handle() -> Option<&'static PrometheusHandle> {
                 .ok()?
                 .set_buckets_for_metric(
                     MetricMatcher::Full("pdcmatch_backend_request_duration_seconds".into()),
+                    BACKEND_BUCKETS,
+                )
+                .ok()?
+                .set_buckets_for_metric(
+                    MetricMatcher::Full(state_clock::METRIC.into()),
                     BACKEND_BUCKETS,
                 )
                 .ok()?;
@@ -62,6 +69,12 @@ pub fn handle() -> Option<&'static PrometheusHandle> {
                 "pdcmatch_backend_request_duration_seconds",
                 metrics::Unit::Seconds,
                 "Round trips to the shared state backend (Redis) by operation"
+            );
+            metrics::describe_histogram!(
+                state_clock::METRIC,
+                metrics::Unit::Seconds,
+                "Summed round trips to the shared state backend that one request (by route) or \
+                 one queued job's run (path `job run`) waited for"
             );
             metrics::describe_counter!(
                 "pdcmatch_backend_errors_total",
@@ -105,7 +118,9 @@ pub async fn track(req: Request, next: Next) -> Response {
         .map_or_else(|| "unmatched".to_string(), |p| p.as_str().to_string());
     let method = req.method().to_string();
     let start = Instant::now();
-    let res = next.run(req).await;
+    let clock = StateClock::default();
+    let res = clock.clone().scope(next.run(req)).await;
+    clock.record(&route);
     let status = res.status().as_u16().to_string();
     metrics::counter!("pdcmatch_http_requests_total", "route" => route.clone(), "method" => method, "status" => status)
         .increment(1);

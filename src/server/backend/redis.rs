@@ -47,14 +47,25 @@ end
 if s == 'running' then redis.call('HSET', KEYS[1], 'stage', ARGV[1], 'progress', ARGV[2]) end
 return 1";
 
-const FINISH: &str = r"
+/// Writes a job's outcome unless it is already final (1: written, 0: not). With KEYS[2] (the
+/// stream) and KEYS[3] (the request), the queue entry ARGV[8] of group ARGV[7] is then
+/// acknowledged and deleted with the request, whichever way: the job is final either way.
+pub(super) const FINISH: &str = r"
 local s = redis.call('HGET', KEYS[1], 'state')
-if (not s) or s == 'succeeded' or s == 'failed' or s == 'cancelled' then return 0 end
-redis.call('HSET', KEYS[1], 'state', ARGV[1], 'finished', ARGV[2], 'stage', '')
-if ARGV[3] ~= '' then redis.call('HSET', KEYS[1], 'progress', ARGV[3]) end
-if ARGV[4] ~= '' then redis.call('HSET', KEYS[1], ARGV[4], ARGV[5]) end
-redis.call('EXPIRE', KEYS[1], ARGV[6])
-return 1";
+local written = 0
+if s and s ~= 'succeeded' and s ~= 'failed' and s ~= 'cancelled' then
+  redis.call('HSET', KEYS[1], 'state', ARGV[1], 'finished', ARGV[2], 'stage', '')
+  if ARGV[3] ~= '' then redis.call('HSET', KEYS[1], 'progress', ARGV[3]) end
+  if ARGV[4] ~= '' then redis.call('HSET', KEYS[1], ARGV[4], ARGV[5]) end
+  redis.call('EXPIRE', KEYS[1], ARGV[6])
+  written = 1
+end
+if KEYS[2] then
+  redis.call('XACK', KEYS[2], ARGV[7], ARGV[8])
+  redis.call('XDEL', KEYS[2], ARGV[8])
+  redis.call('DEL', KEYS[3])
+end
+return written";
 
 const CANCEL: &str = r"
 local s = redis.call('HGET', KEYS[1], 'state')
@@ -72,12 +83,16 @@ redis.call('DEL', KEYS[1])
 if KEYS[2] and redis.call('GET', KEYS[2]) == ARGV[1] then redis.call('DEL', KEYS[2]) end
 return 1";
 
+/// What each replica keeps of the mesh bodies it has read (about 250 meshes of 5k vertices).
+const MESH_BODIES_BYTES: u64 = 64 << 20;
+
 /// Job records, idempotency keys and meshes in Redis.
 pub struct RedisBackend {
     client: redis::Client,
     conn: OnceCell<ConnectionManager>,
     pub(super) settings: RedisSettings,
     pub(super) meshes: crate::server::mesh_quota::MeshLimits,
+    pub(super) bodies: super::redis_meshes::MeshBodies,
 }
 
 /// A Redis failure as the client sees it: 503 with `Retry-After`. The detail names the
@@ -110,6 +125,7 @@ impl RedisBackend {
             conn: OnceCell::new(),
             settings,
             meshes,
+            bodies: super::redis_meshes::MeshBodies::new(MESH_BODIES_BYTES),
         })
     }
 
@@ -148,6 +164,37 @@ impl RedisBackend {
         Ok(c.clone())
     }
 
+    /// The `FINISH` script's first six arguments for `outcome` of job `id`.
+    pub(super) fn finish_args(
+        &self,
+        id: &str,
+        outcome: &JobOutcome,
+    ) -> Result<Vec<Vec<u8>>, AppError> {
+        let state = outcome.state().label();
+        let (progress, field, payload) = match outcome {
+            JobOutcome::Succeeded(r) => {
+                let json = serde_json::to_vec(r.as_ref()).map_err(|e| {
+                    AppError::internal(format!("serializing the result of job {id}: {e}"))
+                })?;
+                ("1", "result", json)
+            }
+            JobOutcome::Failed(p) => (
+                "",
+                "error",
+                serde_json::to_vec(p).map_err(|e| AppError::internal(e.to_string()))?,
+            ),
+            JobOutcome::Cancelled => ("", "", Vec::new()),
+        };
+        Ok(vec![
+            state.into(),
+            now().0.to_string().into(),
+            progress.into(),
+            field.into(),
+            payload,
+            self.ttl_s().to_string().into(),
+        ])
+    }
+
     /// Runs one command or script under the timeout.
     pub(super) async fn bounded<T, F, Fut>(&self, what: &str, f: F) -> Result<T, AppError>
     where
@@ -161,8 +208,10 @@ impl RedisBackend {
             f(c).await.map_err(|e| unavailable(what, &e))
         };
         let out = tokio::time::timeout(t, run).await;
+        let took = started.elapsed();
         metrics::histogram!("pdcmatch_backend_request_duration_seconds", "op" => what.to_string())
-            .record(started.elapsed().as_secs_f64());
+            .record(took.as_secs_f64());
+        crate::server::state_clock::StateClock::charge(took);
         match out {
             Ok(r) => r,
             Err(_) => {
@@ -419,29 +468,7 @@ impl StateBackend for RedisBackend {
 
     fn finish_job<'a>(&'a self, id: &'a str, outcome: JobOutcome) -> BoxFut<'a, bool> {
         Box::pin(async move {
-            let state = outcome.state().label();
-            let (progress, field, payload) = match &outcome {
-                JobOutcome::Succeeded(r) => {
-                    let json = serde_json::to_vec(r.as_ref()).map_err(|e| {
-                        AppError::internal(format!("serializing the result of job {id}: {e}"))
-                    })?;
-                    ("1", "result", json)
-                }
-                JobOutcome::Failed(p) => (
-                    "",
-                    "error",
-                    serde_json::to_vec(p).map_err(|e| AppError::internal(e.to_string()))?,
-                ),
-                JobOutcome::Cancelled => ("", "", Vec::new()),
-            };
-            let args = [
-                state.into(),
-                now().0.to_string().into(),
-                progress.into(),
-                field.into(),
-                payload,
-                self.ttl_s().to_string().into(),
-            ];
+            let args = self.finish_args(id, &outcome)?;
             let written: i64 = self
                 .script("finish job", FINISH, &[self.key("job", id)], &args)
                 .await?;

@@ -68,16 +68,48 @@ redis.call('ZADD', KEYS[3], score, ARGV[2])
 redis.call('HSET', KEYS[4], ARGV[2], ARGV[7])
 return {1, 0, 0}";
 
-/// KEYS: mesh, meshes:expiry. ARGV: ttl ms, id, prefix. The hash as `HGETALL` returns it (empty:
-/// missing or expired), its expiry pushed back.
+/// KEYS: mesh, meshes:expiry. ARGV: ttl ms, id, prefix, `1` for the whole hash or `0` for all
+/// but the mesh body (`mesh`, `info`, `sum`: the caller holds it, see [`MeshBodies`]). The
+/// fields and values as `HGETALL` returns them (empty: missing or expired), the expiry pushed
+/// back.
 const GET: &str = r"
-local h = redis.call('HGETALL', KEYS[1])
+local h = {}
+if ARGV[4] == '1' then
+  h = redis.call('HGETALL', KEYS[1])
+else
+  local names = {'k', 'created', 'status', 'report', 'error', 'owner'}
+  local v = redis.call('HMGET', KEYS[1], unpack(names))
+  if v[3] then
+    for i, n in ipairs(names) do
+      if v[i] then h[#h + 1] = n; h[#h + 1] = v[i] end
+    end
+  end
+end
 if #h == 0 then return h end
 if ttl > 0 then redis.call('PEXPIRE', KEYS[1], ttl) end
 redis.call('ZADD', KEYS[2], score, ARGV[2])
 local owner = redis.call('HGET', KEYS[1], 'owner')
 if owner then redis.call('ZADD', ARGV[3] .. 'owner:' .. owner .. ':meshes', score, ARGV[2]) end
 return h";
+
+/// The bodies of meshes this replica has read or stored, by id: an id is the hash of its
+/// body, so a body once verified never changes, and a read of a known mesh fetches only its
+/// status and report (a template used by every request is then a few hundred bytes from
+/// Redis, not its whole mesh). Bounded by bytes; an entry costs what [`mesh_bytes`] counts.
+pub(super) struct MeshBodies(moka::sync::Cache<String, Arc<CanonicalMesh>>);
+
+impl MeshBodies {
+    pub(super) fn new(max_bytes: u64) -> Self {
+        Self(
+            moka::sync::Cache::builder()
+                .weigher(|_: &String, m: &Arc<CanonicalMesh>| {
+                    u32::try_from(mesh_bytes(m)).unwrap_or(u32::MAX)
+                })
+                .max_capacity(max_bytes)
+                .build(),
+        )
+    }
+}
 
 const FINISH: &str = r"
 if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
@@ -165,7 +197,12 @@ impl RedisBackend {
         for _ in 0..3 {
             let r: (i64, u64, u64) = self.script("store mesh", &script, &keys, &args).await?;
             match r {
-                (1, _, _) => return Ok((entry, true)),
+                (1, _, _) => {
+                    self.bodies
+                        .0
+                        .insert(id.clone(), Arc::new(entry.mesh.clone()));
+                    return Ok((entry, true));
+                }
                 (-1, _, _) => return Err(limits.store_full()),
                 (-2, count, used) => {
                     limits.check_tenant(owner, count as usize, used, bytes)?;
@@ -193,10 +230,12 @@ impl RedisBackend {
             return Ok(None);
         };
         let keys = [self.key("mesh", id), self.expiry_key()];
+        let known = self.bodies.0.get(id);
         let args = [
             self.ttl_arg(),
             id.as_bytes().to_vec(),
             self.settings.prefix.as_bytes().to_vec(),
+            if known.is_some() { b"0" } else { b"1" }.to_vec(),
         ];
         let h: std::collections::HashMap<String, Vec<u8>> = self
             .script("get mesh", &format!("{CLOCK}{GET}"), &keys, &args)
@@ -211,8 +250,15 @@ impl RedisBackend {
                 .unwrap_or_default()
                 .to_string()
         };
-        let mesh = CanonicalMesh::decode(field("mesh"), field("info"), &text("sum"))
-            .map_err(|e| bad(&e))?;
+        let mesh = match known {
+            Some(m) => CanonicalMesh::clone(&m),
+            None => {
+                let m = CanonicalMesh::decode(field("mesh"), field("info"), &text("sum"))
+                    .map_err(|e| bad(&e))?;
+                self.bodies.0.insert(id.to_string(), Arc::new(m.clone()));
+                m
+            }
+        };
         let k: usize = text("k").parse().map_err(|_| bad("no valid k"))?;
         let status = match text("status").as_str() {
             "preparing" => MeshStatus::Preparing,

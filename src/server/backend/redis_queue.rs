@@ -24,7 +24,7 @@ use redis::aio::MultiplexedConnection;
 use super::StateBackend;
 use super::redis::RedisBackend;
 use crate::server::error::AppError;
-use crate::server::jobs::JobRecord;
+use crate::server::jobs::{JobOutcome, JobRecord};
 
 const GROUP: &str = "workers";
 
@@ -45,12 +45,14 @@ redis.call('EXPIRE', KEYS[2], ARGV[2])
 redis.call('XADD', KEYS[3], '*', 'job', ARGV[1])
 return false";
 
-/// -1: no such job; -2: already final; else the attempt number of this start.
+/// `{code, request}`: code -1, no such job; -2, already final; else the attempt number of this
+/// start, with the job's stored request (fields and values; empty when it expired). KEYS: job,
+/// req.
 const START: &str = r"
 local s = redis.call('HGET', KEYS[1], 'state')
-if not s then return -1 end
-if s == 'succeeded' or s == 'failed' or s == 'cancelled' then return -2 end
-return redis.call('HINCRBY', KEYS[1], 'attempts', 1)";
+if not s then return {-1, {}} end
+if s == 'succeeded' or s == 'failed' or s == 'cancelled' then return {-2, {}} end
+return {redis.call('HINCRBY', KEYS[1], 'attempts', 1), redis.call('HGETALL', KEYS[2])}";
 
 /// Hands a taken entry back to the queue at once (a draining replica that will not run it):
 /// acknowledged and deleted, and the job added again as a new entry, which any replica takes.
@@ -279,26 +281,23 @@ impl RedisQueue {
         Ok(got)
     }
 
-    /// Counts a start of the job (see [`Start`]).
-    pub async fn start(&self, job: &str) -> Result<Start, AppError> {
-        let n: i64 = self
+    /// Counts a start of the job (see [`Start`]) and, for an attempt, returns its stored
+    /// request (`None`: expired or lost), in one round trip.
+    pub async fn start(
+        &self,
+        job: &str,
+    ) -> Result<(Start, Option<HashMap<String, Vec<u8>>>), AppError> {
+        let keys = [self.backend.key("job", job), self.req_key(job)];
+        let (n, request): (i64, HashMap<String, Vec<u8>>) = self
             .backend
-            .script("queue start", START, &[self.backend.key("job", job)], &[])
+            .script("queue start", START, &keys, &[])
             .await?;
-        Ok(match n {
+        let start = match n {
             -1 => Start::Gone,
             -2 => Start::Final,
             n => Start::Attempt(u32::try_from(n).unwrap_or(u32::MAX)),
-        })
-    }
-
-    /// The stored request of `job` (`None`: expired or lost).
-    pub async fn request(&self, job: &str) -> Result<Option<HashMap<String, Vec<u8>>>, AppError> {
-        let h = self
-            .backend
-            .hgetall("queue request", &self.req_key(job))
-            .await?;
-        Ok((!h.is_empty()).then_some(h))
+        };
+        Ok((start, (!request.is_empty()).then_some(request)))
     }
 
     /// Renews this replica's claim of a running entry (resets its idle time).
@@ -339,6 +338,24 @@ impl RedisQueue {
             .script("queue release", RELEASE, &keys, &args)
             .await?;
         Ok(n == 1)
+    }
+
+    /// Writes the outcome of a taken entry's job (unless it is already final: `false`) and
+    /// acknowledges and deletes the entry and its request, in one round trip.
+    pub async fn finish(&self, entry: &Entry, outcome: &JobOutcome) -> Result<bool, AppError> {
+        let mut args = self.backend.finish_args(&entry.job, outcome)?;
+        args.push(GROUP.into());
+        args.push(entry.entry.clone().into_bytes());
+        let keys = [
+            self.backend.key("job", &entry.job),
+            self.stream(),
+            self.req_key(&entry.job),
+        ];
+        let written: i64 = self
+            .backend
+            .script("finish job", super::redis::FINISH, &keys, &args)
+            .await?;
+        Ok(written == 1)
     }
 
     /// Acknowledges and deletes a handled entry and its request.
