@@ -55,7 +55,7 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = pdcmatch::spectral::eigen::DEFAULT_K)]
     k: usize,
     /// Timed runs of each measurement; the medians are reported (`prepare` and `learned` use at
-    /// least one, `--scipy` at most five).
+    /// least one; `--scipy` adds as many interleaved scipy/pdcmatch rounds, at most nine).
     #[arg(long, default_value_t = 7)]
     repeats: usize,
     /// Threads for the numerical kernels (0 = all cores).
@@ -228,39 +228,64 @@ fn bench_prepare(
         }
     }
     if args.scipy {
-        let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/scipy_eigsh.py");
-        let out = std::process::Command::new("python3")
-            .arg(&script)
-            .arg(path)
-            .arg(args.k.to_string())
-            .arg(args.repeats.clamp(1, 5).to_string())
-            .env(
-                "OMP_NUM_THREADS",
-                if args.threads == 0 {
-                    "2".to_string()
-                } else {
-                    args.threads.to_string()
-                },
-            )
-            .output()
-            .context("running python3 scripts/scipy_eigsh.py")?;
-        if !out.status.success() {
-            bail!(
-                "scipy benchmark failed (pip install numpy scipy?): {}",
-                String::from_utf8_lossy(&out.stderr)
-            );
+        // Interleaved rounds (one eigsh, then one of our preparations), so that the machine's
+        // drift, which is of the order of the difference being measured, hits both alike; the
+        // figure is the median of the per-round ratios.
+        let rounds = args.repeats.clamp(1, 9);
+        let (mut theirs, mut ours, mut ratios, mut version) = (vec![], vec![], vec![], None);
+        for _ in 0..rounds {
+            let (scipy_ms, v) = scipy_eigsh_ms(path, args.k, args.threads)?;
+            version.get_or_insert(v);
+            let shape = prepare_bytes(bytes, name, params, &CancelFlag::new())?;
+            let eigen = shape
+                .timings
+                .0
+                .iter()
+                .find(|(s, _)| s == "eigenbasis")
+                .map_or(f64::NAN, |(_, ms)| *ms);
+            theirs.push(scipy_ms);
+            ours.push(eigen);
+            ratios.push(eigen / scipy_ms);
         }
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
-        let scipy_ms = v["median_s"].as_f64().unwrap_or(f64::NAN) * 1e3;
+        let (lo, hi) = ratios
+            .iter()
+            .fold((f64::INFINITY, 0.0f64), |(l, h), &r| (l.min(r), h.max(r)));
         println!(
-            "scipy {} eigsh(k={}) measured now: {scipy_ms:.1} ms; pdcmatch eigenbasis {eigen_ms:.1} ms = {:.2}x of scipy's time ({:.1}x faster)",
-            v["scipy"].as_str().unwrap_or("?"),
+            "scipy {} eigsh(k={}), {rounds} interleaved rounds: scipy {:.1} ms, pdcmatch \
+             eigenbasis {:.1} ms (medians); pdcmatch / scipy = {:.2}x (median of the rounds' \
+             ratios; range {lo:.2}-{hi:.2}); the block above: {eigen_ms:.1} ms",
+            version.unwrap_or_default(),
             args.k,
-            eigen_ms / scipy_ms,
-            scipy_ms / eigen_ms
+            median(theirs),
+            median(ours),
+            median(ratios),
         );
     }
     Ok(())
+}
+
+/// One timed `eigsh` of scipy on the mesh at `path` (scripts/scipy_eigsh.py, one repeat, on
+/// `threads` OpenMP threads, 2 for 0): `(ms, scipy version)`.
+fn scipy_eigsh_ms(path: &Path, k: usize, threads: usize) -> anyhow::Result<(f64, String)> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/scipy_eigsh.py");
+    let threads = if threads == 0 { 2 } else { threads };
+    let out = std::process::Command::new("python3")
+        .arg(&script)
+        .arg(path)
+        .arg(k.to_string())
+        .arg("1")
+        .env("OMP_NUM_THREADS", threads.to_string())
+        .output()
+        .context("running python3 scripts/scipy_eigsh.py")?;
+    if !out.status.success() {
+        bail!(
+            "scipy benchmark failed (pip install numpy scipy?): {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+    let ms = v["median_s"].as_f64().unwrap_or(f64::NAN) * 1e3;
+    Ok((ms, v["scipy"].as_str().unwrap_or("?").to_string()))
 }
 
 fn bench_large(args: &BenchArgs, bytes: &[u8], params: &PrepareParams) -> anyhow::Result<()> {
