@@ -18,17 +18,6 @@ async fn match_files(client: &reqwest::Client, base: &str, a: &[u8], b: &[u8]) -
     res.json().await.unwrap()
 }
 
-async fn metrics(client: &reqwest::Client, base: &str) -> String {
-    client
-        .get(format!("{base}/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap()
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn second_request_is_a_memory_hit_and_faster() {
     let state = ready_state(ServerConfig { k: 30, ..config() }, default_method()).await;

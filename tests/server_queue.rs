@@ -123,14 +123,7 @@ async fn a_job_of_a_killed_replica_is_finished_by_another() {
         other => panic!("XPENDING summary {other:?}"),
     };
     assert_eq!(pending, 0, "the entry was acknowledged");
-    let text = client
-        .get(format!("{b}/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let text = metrics(&client, &b).await;
     assert!(
         metric_sum(&text, "pdcmatch_jobs_reclaimed_total") >= 1.0,
         "{text}"
@@ -361,14 +354,7 @@ async fn a_shape_prepared_on_one_replica_is_a_shared_hit_and_bad_entries_are_rec
     let other = replica(&redis, default_method()).await;
     assert_eq!(cache_of(&client, &other, &id).await["source"], "computed");
 
-    let text = client
-        .get(format!("{a}/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let text = metrics(&client, &a).await;
     assert!(metric_sum(&text, "pdcmatch_shared_cache_rejected_total") >= 2.0);
     assert!(
         metric_sum(

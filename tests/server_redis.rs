@@ -114,22 +114,10 @@ async fn two_replicas_share_meshes_jobs_and_idempotency_keys() {
 
     // Each request's and each job run's summed Redis time is one observation (both replicas
     // live in this process and share its recorder).
-    let text = client
-        .get(format!("{a}/metrics"))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let text = metrics(&client, &a).await;
     for path in ["/v1/match", "/v1/jobs", "/v1/jobs/{id}", "job run"] {
         let line = format!("pdcmatch_backend_state_seconds_count{{path=\"{path}\"}}");
-        let n: f64 = text
-            .lines()
-            .find_map(|l| l.strip_prefix(&line))
-            .and_then(|v| v.trim().parse().ok())
-            .unwrap_or_else(|| panic!("no {line} in /metrics"));
-        assert!(n >= 1.0, "{line} {n}");
+        assert!(metric_sum(&text, &line) >= 1.0, "no {line} in /metrics");
     }
 
     // A job created on A (held until cancelled) is seen running and cancelled through B.

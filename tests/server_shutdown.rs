@@ -65,14 +65,7 @@ async fn sigterm_drains_in_flight_work_and_exits_zero() {
     });
     let t = Instant::now();
     loop {
-        let m = client
-            .get(format!("{base}/metrics"))
-            .send()
-            .await
-            .unwrap()
-            .text()
-            .await
-            .unwrap();
+        let m = metrics(&client, &base).await;
         if metric_sum(&m, "pdcmatch_busy_workers") >= 1.0 {
             break;
         }

@@ -148,6 +148,18 @@ pub async fn eventually(timeout: Duration, mut f: impl FnMut() -> bool) -> bool 
     f()
 }
 
+/// The replica's `/metrics` page.
+pub async fn metrics(client: &reqwest::Client, base: &str) -> String {
+    client
+        .get(format!("{base}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap()
+}
+
 /// Sum of all series of a Prometheus metric whose line starts with `prefix`.
 pub fn metric_sum(text: &str, prefix: &str) -> f64 {
     text.lines()
