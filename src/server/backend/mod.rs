@@ -16,6 +16,7 @@
 //! tenant for the whole cluster); which tenant a request is, is `super::auth`'s business.
 
 pub mod memory;
+mod mesh_bodies;
 pub mod redis;
 mod redis_meshes;
 pub mod redis_queue;

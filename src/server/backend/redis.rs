@@ -92,7 +92,7 @@ pub struct RedisBackend {
     conn: OnceCell<ConnectionManager>,
     pub(super) settings: RedisSettings,
     pub(super) meshes: crate::server::mesh_quota::MeshLimits,
-    pub(super) bodies: super::redis_meshes::MeshBodies,
+    pub(super) bodies: super::mesh_bodies::MeshBodies,
 }
 
 /// A Redis failure as the client sees it: 503 with `Retry-After`. The detail names the
@@ -125,7 +125,7 @@ impl RedisBackend {
             conn: OnceCell::new(),
             settings,
             meshes,
-            bodies: super::redis_meshes::MeshBodies::new(MESH_BODIES_BYTES),
+            bodies: super::mesh_bodies::MeshBodies::new(MESH_BODIES_BYTES),
         })
     }
 

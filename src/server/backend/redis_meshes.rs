@@ -69,7 +69,7 @@ redis.call('HSET', KEYS[4], ARGV[2], ARGV[7])
 return {1, 0, 0}";
 
 /// KEYS: mesh, meshes:expiry. ARGV: ttl ms, id, prefix, `1` for the whole hash or `0` for all
-/// but the mesh body (`mesh`, `info`, `sum`: the caller holds it, see [`MeshBodies`]). The
+/// but the mesh body (`mesh`, `info`, `sum`: the caller holds it, see [`super::mesh_bodies`]). The
 /// fields and values as `HGETALL` returns them (empty: missing or expired), the expiry pushed
 /// back.
 const GET: &str = r"
@@ -91,25 +91,6 @@ redis.call('ZADD', KEYS[2], score, ARGV[2])
 local owner = redis.call('HGET', KEYS[1], 'owner')
 if owner then redis.call('ZADD', ARGV[3] .. 'owner:' .. owner .. ':meshes', score, ARGV[2]) end
 return h";
-
-/// The bodies of meshes this replica has read or stored, by id: an id is the hash of its
-/// body, so a body once verified never changes, and a read of a known mesh fetches only its
-/// status and report (a template used by every request is then a few hundred bytes from
-/// Redis, not its whole mesh). Bounded by bytes; an entry costs what [`mesh_bytes`] counts.
-pub(super) struct MeshBodies(moka::sync::Cache<String, Arc<CanonicalMesh>>);
-
-impl MeshBodies {
-    pub(super) fn new(max_bytes: u64) -> Self {
-        Self(
-            moka::sync::Cache::builder()
-                .weigher(|_: &String, m: &Arc<CanonicalMesh>| {
-                    u32::try_from(mesh_bytes(m)).unwrap_or(u32::MAX)
-                })
-                .max_capacity(max_bytes)
-                .build(),
-        )
-    }
-}
 
 const FINISH: &str = r"
 if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
@@ -198,9 +179,7 @@ impl RedisBackend {
             let r: (i64, u64, u64) = self.script("store mesh", &script, &keys, &args).await?;
             match r {
                 (1, _, _) => {
-                    self.bodies
-                        .0
-                        .insert(id.clone(), Arc::new(entry.mesh.clone()));
+                    self.bodies.insert(&id, &entry.mesh);
                     return Ok((entry, true));
                 }
                 (-1, _, _) => return Err(limits.store_full()),
@@ -230,7 +209,7 @@ impl RedisBackend {
             return Ok(None);
         };
         let keys = [self.key("mesh", id), self.expiry_key()];
-        let known = self.bodies.0.get(id);
+        let known = self.bodies.get(id);
         let args = [
             self.ttl_arg(),
             id.as_bytes().to_vec(),
@@ -255,7 +234,7 @@ impl RedisBackend {
             None => {
                 let m = CanonicalMesh::decode(field("mesh"), field("info"), &text("sum"))
                     .map_err(|e| bad(&e))?;
-                self.bodies.0.insert(id.to_string(), Arc::new(m.clone()));
+                self.bodies.insert(id, &m);
                 m
             }
         };
