@@ -6,7 +6,7 @@ use crate::fmap::WarmSearchParams;
 use crate::knn::GraphSearchParams;
 use crate::prepare::PreparedShape;
 
-/// [`LearnedParams::zoomout_warm`]'s default.
+/// [`super::LearnedParams::zoomout_warm`]'s default.
 pub const DEFAULT_ZOOMOUT_WARM: WarmSearchParams = WarmSearchParams {
     exhaustive_steps: 0,
     descent: GraphSearchParams {

@@ -10,6 +10,9 @@ use std::sync::Arc;
 use crate::server::mesh_quota::mesh_bytes;
 use crate::store::CanonicalMesh;
 
+/// What each replica keeps (about 250 meshes of 5k vertices).
+pub(super) const MAX_BYTES: u64 = 64 << 20;
+
 /// Bounded by bytes; an entry costs what [`mesh_bytes`] counts.
 pub(super) struct MeshBodies(moka::sync::Cache<String, Arc<CanonicalMesh>>);
 

@@ -83,9 +83,6 @@ redis.call('DEL', KEYS[1])
 if KEYS[2] and redis.call('GET', KEYS[2]) == ARGV[1] then redis.call('DEL', KEYS[2]) end
 return 1";
 
-/// What each replica keeps of the mesh bodies it has read (about 250 meshes of 5k vertices).
-const MESH_BODIES_BYTES: u64 = 64 << 20;
-
 /// Job records, idempotency keys and meshes in Redis.
 pub struct RedisBackend {
     client: redis::Client,
@@ -125,7 +122,7 @@ impl RedisBackend {
             conn: OnceCell::new(),
             settings,
             meshes,
-            bodies: super::mesh_bodies::MeshBodies::new(MESH_BODIES_BYTES),
+            bodies: super::mesh_bodies::MeshBodies::new(super::mesh_bodies::MAX_BYTES),
         })
     }
 

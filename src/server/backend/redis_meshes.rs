@@ -69,9 +69,9 @@ redis.call('HSET', KEYS[4], ARGV[2], ARGV[7])
 return {1, 0, 0}";
 
 /// KEYS: mesh, meshes:expiry. ARGV: ttl ms, id, prefix, `1` for the whole hash or `0` for all
-/// but the mesh body (`mesh`, `info`, `sum`: the caller holds it, see [`super::mesh_bodies`]). The
-/// fields and values as `HGETALL` returns them (empty: missing or expired), the expiry pushed
-/// back.
+/// but the mesh body (`mesh`, `info`, `sum`: the caller holds it, see [`super::mesh_bodies`]).
+/// The fields and values as `HGETALL` returns them (empty: missing or expired), the expiry
+/// pushed back.
 const GET: &str = r"
 local h = {}
 if ARGV[4] == '1' then
