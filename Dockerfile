@@ -5,6 +5,8 @@
 FROM rust:1.95-bookworm AS builder
 WORKDIR /src
 COPY Cargo.toml Cargo.lock build.rs ./
+# The code-generation target (x86-64-v3) lives in .cargo/config.toml.
+COPY .cargo ./.cargo
 COPY proto ./proto
 COPY src ./src
 # Embedded in the binary: the default model (assets/models) and the viewer (assets/viewer).

@@ -443,6 +443,9 @@ fn the_image_build_copies_every_file_the_build_reads() {
         "Cargo.toml".to_string(),
         "Cargo.lock".to_string(),
         "build.rs".to_string(),
+        // The code-generation target: without it the image's binary is built for the v1
+        // baseline, slower than the one the README measures.
+        ".cargo/config.toml".to_string(),
     ];
     needed.push("src/main.rs".into());
     included_files(&root().join("src"), &mut needed);

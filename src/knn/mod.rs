@@ -10,12 +10,15 @@
 //! is sized to stay in cache. A rigorous bound on the f32 rounding error turns each query's f32
 //! scores into a short candidate list that is rescored exactly in f64, so the winner is the f64
 //! one, not an f32 approximation. Inputs outside the screened range (non-finite, huge) take the
-//! f64 GEMM path below.
+//! f64 GEMM path below. The inner-product search (the feature argmax) first tries an int8 pass
+//! on CPUs with AVX-512 VNNI ([`int8`]): per-row quantized dot products, four times the f32
+//! rate, with the same kind of rigorous bound and exact rescoring.
 //!
 //! Memory: `O(b * n_p)` scores per worker (b is ~1024 queries for f64, ~200 for the f32 screen,
 //! less for very large `n_p`), never an `n_q x n_p` matrix.
 
 mod graph;
+mod int8;
 mod screen;
 mod spatial;
 
@@ -108,13 +111,17 @@ pub fn nearest_neighbors_with_distance(
 
 /// For each query (row of `queries: [n_q, d]`), the index of the row of `points: [n_p, d]` with
 /// the largest inner product (`[n_q]`). With L2-normalized rows this is the argmax of cosine
-/// similarity. Ties go to the lowest index, as for [`nearest_neighbors`].
+/// similarity. Ties go to the lowest index, as for [`nearest_neighbors`]. Where the CPU has
+/// AVX-512 VNNI the screen runs in int8 (same answers: the winner is always the f64 one).
 pub fn max_inner_product(
     queries: MatRef<'_, f64>,
     points: MatRef<'_, f64>,
     par: Par,
 ) -> Result<Vec<u32>, KnnError> {
     check(queries, points)?;
+    if let Some(found) = int8::search(queries, points, par) {
+        return Ok(found);
+    }
     if let Some(found) = screen::search(queries, points, screen::Score::InnerProduct, par) {
         return Ok(found);
     }

@@ -22,7 +22,7 @@ use super::{QUERY_BLOCK, block_size_within};
 const SCREEN_BLOCK_ENTRIES: usize = 1 << 20;
 
 /// f32 unit roundoff, `2^-24`.
-const U32: f64 = 5.960_464_477_539_063e-8;
+pub(super) const U32: f64 = 5.960_464_477_539_063e-8;
 
 /// Largest input magnitude screened: products, squared norms and their sums stay far inside
 /// the f32 range for any dimension below [`SCREEN_MAX_DIM`].

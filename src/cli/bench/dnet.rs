@@ -58,7 +58,10 @@ pub fn run(
     }
 
     // Train: the same weights as `Var`s in a VarMap (what a trainer holds), dropout on, a
-    // fixed random linear loss so every parameter gets a gradient.
+    // fixed random linear loss so every parameter gets a gradient; under the trainer's heap
+    // settings (`pdcmatch train` keeps freed memory, so a step does not fault its tensors in
+    // again), which the eval rows above, like the service, run without.
+    let kept = crate::cli::heap::keep_freed_memory();
     let vm = VarMap::new();
     let cfg = DiffusionNetConfig::pdcmatch(inputs.features.dims2()?.1);
     let train_net = DiffusionNet::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), &cfg)?;
@@ -98,6 +101,9 @@ pub fn run(
         "eval forward            {e:>8.1} ms   reference forward {reference:.1} ms: {:.2}x faster",
         reference / e
     );
+    if !kept {
+        println!("(the trainer's heap settings are not available here: glibc only)");
+    }
     println!("train forward (dropout) {tf:>8.1} ms");
     println!(
         "train forward+backward  {ts:>8.1} ms   ({:.2}x the reference forward's time)",
