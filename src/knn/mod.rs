@@ -233,17 +233,30 @@ fn argmax_scores(
         }
     };
     let alloc = || (Mat::<f64>::zeros(n_p, b), Mat::<f64>::zeros(d, b));
+    for_query_blocks(&mut out, b, threads, alloc, run);
+    out
+}
+
+/// `run(scratch, (block index, answers))` for each block of `b` queries of `out`, in parallel
+/// over blocks when `threads > 1`, with one `alloc()` scratch per worker. Each block's answers
+/// depend on its queries alone, so the result does not depend on the thread count.
+fn for_query_blocks<W>(
+    out: &mut [u32],
+    b: usize,
+    threads: usize,
+    alloc: impl Fn() -> W + Sync + Send,
+    run: impl Fn(&mut W, (usize, &mut [u32])) + Sync + Send,
+) {
     if threads > 1 {
         out.par_chunks_mut(b)
             .enumerate()
-            .for_each_init(alloc, |scores, item| run(scores, item));
+            .for_each_init(alloc, |work, item| run(work, item));
     } else {
-        let mut scores = alloc();
+        let mut work = alloc();
         for item in out.chunks_mut(b).enumerate() {
-            run(&mut scores, item);
+            run(&mut work, item);
         }
     }
-    out
 }
 
 /// First index of the maximum of `col[i] - bias[i]`.

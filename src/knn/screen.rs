@@ -12,9 +12,8 @@
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatMut, MatRef, Par};
-use rayon::prelude::*;
 
-use super::{QUERY_BLOCK, block_size_within};
+use super::{QUERY_BLOCK, block_size_within, for_query_blocks};
 
 /// Score-block budget of the f32 pass: 4 MiB of f32 (~200 queries against 5k points), read back
 /// from L3 by the argmax. Smaller blocks fit L2 but repack the points for every block, which
@@ -156,24 +155,16 @@ pub(super) fn search(
         q_t32: Mat::zeros(d, b),
         chunk_max: Vec::with_capacity(n_p.div_ceil(CHUNK)),
     };
-    if threads > 1 {
-        out.par_chunks_mut(b)
-            .enumerate()
-            .for_each_init(alloc, |work, item| run(work, item));
-    } else {
-        let mut work = alloc();
-        for item in out.chunks_mut(b).enumerate() {
-            run(&mut work, item);
-        }
-    }
+    for_query_blocks(&mut out, b, threads, alloc, run);
     Some(out)
 }
 
 thread_local! {
     /// Each thread's score block, kept between searches: ZoomOut runs dozens of searches per
     /// pair, and zeroing a fresh multi-megabyte block for each cost ~6 % of a 1000-point search.
-    /// At most [`SCREEN_BLOCK_ENTRIES`] (or 16 queries' worth for huge point sets) f32 per thread.
-    static SCORES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// At most [`SCREEN_BLOCK_ENTRIES`] (or 16 queries' worth for huge point sets) f32 per thread;
+    /// the int8 screen's blocks (`[queries, n_tiles * 16]`) use the same buffer.
+    pub(super) static SCORES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// Per-worker buffers.

@@ -40,7 +40,9 @@ pub struct EigenParams {
     pub shift: f64,
     /// Vectors added to the Krylov basis per step.
     pub block_size: usize,
-    /// Krylov basis size; `None` picks `max(2k, k + 64)` rounded up to a block multiple.
+    /// Krylov basis size; `None` picks `max(2k, k + 64) + 48` rounded up to a block multiple
+    /// (k = 200: 448; with the restart rule of [`lanczos`] one restart is enough for most
+    /// benchmark shapes, where 400 took two or three).
     pub basis_size: Option<usize>,
     /// Convergence: Ritz residual `||C y - theta y|| <= tol * theta`.
     pub tol: f64,
@@ -65,6 +67,15 @@ impl Default for EigenParams {
             seed: 0x5EED_0FE1_6E00,
             threads: 1,
         }
+    }
+}
+
+impl EigenParams {
+    /// The Krylov basis size asked for: `basis_size`, or the default `max(2k, k + 64) + 48`
+    /// (before rounding to a block multiple and capping at the problem size).
+    pub fn resolved_basis_size(&self) -> usize {
+        self.basis_size
+            .unwrap_or((2 * self.k).max(self.k + 64) + 48)
     }
 }
 
@@ -275,7 +286,7 @@ fn lanczos(
     let n = op.n();
     let par = op.par;
     let b = params.block_size.clamp(1, n.max(1));
-    let want_m = params.basis_size.unwrap_or((2 * k).max(k + 64));
+    let want_m = params.resolved_basis_size();
     // The basis needs room for k Ritz vectors, one block of slack and the residual block.
     let mut m = want_m.max(k + 2 * b).div_ceil(b) * b;
     if m + b > n {
@@ -404,8 +415,9 @@ fn lanczos(
             });
         }
 
-        // Thick restart: keep p Ritz vectors (p = m - multiple of b, at least k + 1 slack).
-        let keep_target = (k + (m - k) / 2).max(converged + b).min(m - b);
+        // Thick restart: keep p Ritz vectors (p = m - multiple of b, at least k + 1 slack): the
+        // k wanted and a third of the rest, so a cycle adds about two thirds of the slack.
+        let keep_target = (k + (m - k) / 3).max(converged + b).min(m - b);
         let p = m - (m - keep_target).div_ceil(b) * b;
         let coupling = Mat::<f64>::from_fn(b, p, |r, c| {
             (0..b)

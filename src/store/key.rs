@@ -87,6 +87,8 @@ pub fn shape_key(mesh: &TriMesh, params: &PrepareParams) -> ShapeKey {
 fn params_fingerprint(params: &PrepareParams) -> String {
     let mut eigen = params.eigen.clone();
     eigen.threads = 0;
+    // The default basis size spelled out, so a change of the default changes the key.
+    eigen.basis_size = Some(eigen.resolved_basis_size());
     format!(
         "{eigen:?}|kd={}|{:?}|grad={}|holes={:?}|denoise={:?}",
         params.k_descriptor, params.wks, params.gradients, params.fill_holes, params.denoise
