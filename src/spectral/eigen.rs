@@ -41,8 +41,8 @@ pub struct EigenParams {
     /// Vectors added to the Krylov basis per step.
     pub block_size: usize,
     /// Krylov basis size; `None` picks `max(2k, k + 64) + 48` rounded up to a block multiple
-    /// (k = 200: 448; with the restart rule of [`lanczos`] one restart is enough for most
-    /// benchmark shapes, where 400 took two or three).
+    /// (k = 200: 448; with restarts that keep k Ritz vectors and a third of the slack, one
+    /// restart is enough for most benchmark shapes, where 400 took two or three).
     pub basis_size: Option<usize>,
     /// Convergence: Ritz residual `||C y - theta y|| <= tol * theta`.
     pub tol: f64,
