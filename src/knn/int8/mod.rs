@@ -334,6 +334,28 @@ mod x86;
 mod tests {
     use super::*;
 
+    /// Whether the int8 pass can run here; if not, records a skip as the data-backed tests do
+    /// (a `SKIP` line, and a line in `$PDCMATCH_SKIP_LOG`, which `scripts/test.sh` lists).
+    fn vnni(test: &str) -> bool {
+        if available() {
+            return true;
+        }
+        let line = format!("knn::int8::{test}: this CPU has no AVX-512 VNNI\n");
+        eprint!("SKIP {line}");
+        if let Some(path) = std::env::var_os("PDCMATCH_SKIP_LOG") {
+            use std::io::Write;
+            let written = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&path)
+                .and_then(|mut f| f.write_all(line.as_bytes()));
+            if let Err(e) = written {
+                eprintln!("could not record the skip in {}: {e}", path.display());
+            }
+        }
+        false
+    }
+
     /// Exact f64 argmax, lowest index on ties.
     fn brute(q: MatRef<'_, f64>, p: MatRef<'_, f64>) -> Vec<u32> {
         (0..q.nrows())
@@ -367,7 +389,7 @@ mod tests {
 
     #[test]
     fn matches_the_exact_argmax_on_odd_sizes() {
-        if !available() {
+        if !vnni("matches_the_exact_argmax_on_odd_sizes") {
             return;
         }
         // d not a multiple of 4, points not a multiple of 16 or 64, queries not of 4.
@@ -387,7 +409,7 @@ mod tests {
 
     #[test]
     fn near_ties_are_settled_in_f64() {
-        if !available() {
+        if !vnni("near_ties_are_settled_in_f64") {
             return;
         }
         // Points 0..300 random; point 300 and 301 are copies of query 0 that differ by 1e-12
@@ -407,7 +429,7 @@ mod tests {
 
     #[test]
     fn unscaled_and_zero_rows() {
-        if !available() {
+        if !vnni("unscaled_and_zero_rows") {
             return;
         }
         // Rows of very different norms (the bound is per row), and an all-zero query whose
@@ -426,7 +448,7 @@ mod tests {
 
     #[test]
     fn negative_scores_are_not_beaten_by_padding() {
-        if !available() {
+        if !vnni("negative_scores_are_not_beaten_by_padding") {
             return;
         }
         // Every point points away from the query, so every score is negative; the last tile
