@@ -18,7 +18,7 @@ use super::{QUERY_BLOCK, block_size_within, for_query_blocks};
 /// Score-block budget of the f32 pass: 4 MiB of f32 (~200 queries against 5k points), read back
 /// from L3 by the argmax. Smaller blocks fit L2 but repack the points for every block, which
 /// cost more than the cache misses (measured at 1/4, 1, 4 and 16 MiB on `bench pair`).
-const SCREEN_BLOCK_ENTRIES: usize = 1 << 20;
+pub(super) const SCREEN_BLOCK_ENTRIES: usize = 1 << 20;
 
 /// f32 unit roundoff, `2^-24`.
 pub(super) const U32: f64 = 5.960_464_477_539_063e-8;

@@ -22,8 +22,8 @@
 use faer::{Mat, MatRef, Par};
 use rayon::prelude::*;
 
-use super::screen::SCORES;
-use super::screen::U32;
+// The score-block budget and the per-thread score buffer are the f32 screen's.
+use super::screen::{SCORES, SCREEN_BLOCK_ENTRIES, U32};
 use super::{QUERY_BLOCK, block_size_within, for_query_blocks};
 
 /// Largest dimension screened: `127 * 127 * d` stays below `2^24`, so the i32 dot products
@@ -42,9 +42,6 @@ const MR: usize = 4;
 /// Tiles per cache block of points: 64 tiles = 1024 points, 256 KiB at d = 256, kept in L2
 /// while every query of the block runs against them.
 const TILES_PER_BLOCK: usize = 64;
-
-/// Score-block budget per worker, as the f32 screen's (~200 queries against 5k points).
-const BLOCK_ENTRIES: usize = 1 << 20;
 
 /// Whether this CPU runs the int8 pass.
 pub(super) fn available() -> bool {
@@ -142,23 +139,16 @@ impl PackedPoints {
         };
         let max3 =
             |a: (f64, f64, f64), b: (f64, f64, f64)| (a.0.max(b.0), a.1.max(b.1), a.2.max(b.2));
-        let (max_inv_scale, max_l1, max_l2) = if par.degree() > 1 {
-            bytes
-                .par_chunks_mut(tile_bytes)
-                .zip(offset_share.par_chunks_mut(TILE))
-                .zip(inv_scale.par_chunks_mut(TILE))
-                .enumerate()
-                .map(pack_tile)
-                .reduce(|| (0.0, 0.0, 0.0), max3)
-        } else {
-            bytes
-                .chunks_mut(tile_bytes)
-                .zip(offset_share.chunks_mut(TILE))
-                .zip(inv_scale.chunks_mut(TILE))
-                .enumerate()
-                .map(pack_tile)
-                .fold((0.0, 0.0, 0.0), max3)
-        };
+        // One task (run on the calling thread) when sequential, else a task per tile.
+        let min_tiles = if par.degree() > 1 { 1 } else { n_tiles.max(1) };
+        let (max_inv_scale, max_l1, max_l2) = bytes
+            .par_chunks_mut(tile_bytes)
+            .zip(offset_share.par_chunks_mut(TILE))
+            .zip(inv_scale.par_chunks_mut(TILE))
+            .enumerate()
+            .with_min_len(min_tiles)
+            .map(pack_tile)
+            .reduce(|| (0.0, 0.0, 0.0), max3);
         Self {
             n,
             n_tiles,
@@ -199,7 +189,7 @@ pub(super) fn search(
     let packed = PackedPoints::new(&points_t, par);
     let stride = packed.n_tiles * TILE;
     let threads = par.degree().max(1);
-    let b = block_size_within(n_q, n_p, threads, BLOCK_ENTRIES).min(QUERY_BLOCK);
+    let b = block_size_within(n_q, n_p, threads, SCREEN_BLOCK_ENTRIES).min(QUERY_BLOCK);
     let d4 = packed.groups * 4;
     let run = |work: &mut Work, (bi, chunk): (usize, &mut [u32])| {
         let (r0, nb) = (bi * b, chunk.len());
