@@ -31,6 +31,7 @@ fn closed_manifold() {
     assert!(r.is_closed_manifold);
     assert_eq!((r.boundary_edges, r.boundary_loops), (0, 0));
     assert_eq!((r.non_manifold_edges, r.non_manifold_vertices), (0, 0));
+    assert_eq!(r.pinch_sites, 0);
     assert_eq!(r.connected_components, 1);
     assert_eq!(r.unreferenced_vertices, 0);
     let expect = 1.5 + 3f64.sqrt() / 2.0;
@@ -98,6 +99,7 @@ fn non_manifold_edge_and_vertex() {
     );
     let (_, r) = check(fin);
     assert_eq!(r.non_manifold_edges, 1);
+    assert_eq!(r.pinch_sites, 1);
     assert_eq!(r.boundary_edges, 6);
     assert!(!r.is_closed_manifold);
     // Bow-tie: two triangles sharing only vertex 0.
@@ -114,6 +116,7 @@ fn non_manifold_edge_and_vertex() {
     let (_, r) = check(bowtie);
     assert_eq!(r.non_manifold_vertices, 1);
     assert_eq!(r.non_manifold_edges, 0);
+    assert_eq!(r.pinch_sites, 1);
     assert_eq!(r.connected_components, 1);
     assert_eq!(r.boundary_loops, 1);
 }
@@ -125,6 +128,44 @@ fn duplicate_faces_counted() {
     let (_, r) = check(m);
     assert_eq!(r.duplicate_faces, 1);
     assert_eq!(r.non_manifold_edges, 3);
+    assert_eq!(r.pinch_sites, 1, "one face's three edges are one site");
+}
+
+#[test]
+fn pinch_sites_count_places_not_edges() {
+    // A fin on a strip: a vertical sheet standing on the middle line of a flat 2 x m grid, so
+    // each of the line's m edges has three faces. Subdividing the strip adds edges, not sites.
+    let fin = |m: usize| {
+        let mut positions = Vec::new();
+        for i in 0..=m {
+            let x = i as f64 / m as f64;
+            // rows y = -1, 0, 1 of the floor, then the fin's top row at z = 1
+            positions.extend([[x, -1.0, 0.0], [x, 0.0, 0.0], [x, 1.0, 0.0], [x, 0.0, 1.0]]);
+        }
+        let at = |i: usize, r: usize| (4 * i + r) as u32;
+        let mut faces = Vec::new();
+        for i in 0..m {
+            for (r0, r1) in [(0, 1), (1, 2), (1, 3)] {
+                let (a, b, c, d) = (at(i, r0), at(i + 1, r0), at(i + 1, r1), at(i, r1));
+                faces.extend([[a, b, c], [a, c, d]]);
+            }
+        }
+        TriMesh::new(positions, faces)
+    };
+    for m in [1, 4, 16] {
+        let (_, r) = check(fin(m));
+        assert_eq!(r.non_manifold_edges, m, "m = {m}");
+        assert_eq!(r.pinch_sites, 1, "m = {m}");
+    }
+    // Two fins apart (a second copy shifted along x) are two sites.
+    let one = fin(4);
+    let n = one.n_vertices() as u32;
+    let mut positions = one.positions.clone();
+    positions.extend(one.positions.iter().map(|p| [p[0] + 3.0, p[1], p[2]]));
+    let mut faces = one.faces.clone();
+    faces.extend(one.faces.iter().map(|f| f.map(|v| v + n)));
+    let (_, r) = check(TriMesh::new(positions, faces));
+    assert_eq!((r.non_manifold_edges, r.pinch_sites), (8, 2));
 }
 
 #[test]

@@ -26,20 +26,20 @@ pub const POINTMAP_SEEDS: usize = 500;
 /// patches (on 20 FAUST_r pairs with five holes per shape, 4.20 against 3.37 exhaustive;
 /// `docs/experiments.md`, "Warm-started ZoomOut searches"). Those pairs search exhaustively.
 ///
-/// Nor when either has more than [`WARM_MAX_PINCHES`] non-manifold vertices and edges: a scan
-/// fused where the surface touches itself (a hand on a thigh) has a pinch at each contact,
-/// which a local search follows into the other part (the robustness suite's `topo-noise`).
+/// Nor when either has more than [`WARM_MAX_PINCHES`] pinch sites (clusters of non-manifold
+/// edges and vertices): a scan fused where the surface touches itself (a hand on a thigh) has a
+/// pinch at each contact, which a local search follows into the other part (the robustness
+/// suite's `topo-noise`). Sites, not edges, so that a finer triangulation of the same surface
+/// keeps the same decision.
 pub(super) fn warm_searches_fit(source: &PreparedShape, target: &PreparedShape) -> bool {
-    let fits = |s: &PreparedShape| {
-        s.n_patch_vertices() == 0
-            && s.report.non_manifold_vertices + s.report.non_manifold_edges <= WARM_MAX_PINCHES
-    };
+    let fits =
+        |s: &PreparedShape| s.n_patch_vertices() == 0 && s.report.pinch_sites <= WARM_MAX_PINCHES;
     fits(source) && fits(target)
 }
 
-/// Non-manifold vertices plus edges a shape may have and keep the warm searches: clean scans
-/// have a few isolated ones (SCAPE: one vertex per shape; FAUST_a and SCAPE_a: up to three
-/// edges), a fused one several (6-16 on the `topo-noise` copies that got welds).
+/// Pinch sites a shape may have and keep the warm searches: clean scans have a few isolated
+/// ones (SCAPE: one vertex per shape; FAUST_a: up to three; SCAPE_a: up to two), a fused one
+/// more (10-16 on most `topo-noise` copies that got welds).
 pub const WARM_MAX_PINCHES: usize = 3;
 
 #[cfg(test)]
@@ -111,6 +111,7 @@ mod tests {
         let (one, four) = (pinched(1), pinched(4));
         assert_eq!(one.report.non_manifold_vertices, 1);
         assert_eq!(four.report.non_manifold_vertices, 4);
+        assert_eq!(four.report.pinch_sites, 4, "four welds far apart");
         let sphere = prepared(sphere.clone());
         assert!(
             warm_searches_fit(&one, &sphere),

@@ -37,6 +37,10 @@ pub struct MeshReport {
     pub non_manifold_edges: usize,
     /// Vertices whose incident faces form more than one edge-connected fan (e.g. a bow-tie).
     pub non_manifold_vertices: usize,
+    /// Places where the surface is pinched: clusters of non-manifold edges and vertices that
+    /// share vertices. A weld of two surfaces along a strip counts once however finely it is
+    /// triangulated (subdivision multiplies the edges, not the sites).
+    pub pinch_sites: usize,
     /// Connected components over faces (unreferenced vertices are not counted here), after
     /// welding bitwise-equal vertices ([`super::components`]).
     pub connected_components: usize,
@@ -159,6 +163,7 @@ pub fn validate_components(
         boundary_loops: topo.boundary_loops,
         non_manifold_edges: topo.non_manifold_edges,
         non_manifold_vertices: topo.non_manifold_vertices,
+        pinch_sites: topo.pinch_sites,
         connected_components: components.summaries.len(),
         components: components.summaries[..listed].to_vec(),
         components_not_listed: components.summaries.len() - listed,
@@ -186,6 +191,7 @@ struct Topology {
     boundary_loops: usize,
     non_manifold_edges: usize,
     non_manifold_vertices: usize,
+    pinch_sites: usize,
     duplicate_faces: usize,
 }
 
@@ -212,6 +218,9 @@ fn topology(n: usize, faces: &[[u32; 3]]) -> Topology {
     let mut corner_sets = UnionFind::new(faces.len() * 3);
     let mut boundary_sets = UnionFind::new(n);
     let mut on_boundary = vec![false; n];
+    // Clusters of pinched vertices: endpoints of non-manifold edges joined along them.
+    let mut pinch_sets = UnionFind::new(n);
+    let mut pinched = vec![false; n];
     let (mut boundary_edges, mut non_manifold_edges) = (0, 0);
     for group in edges.chunk_by(|x, y| (x.0, x.1) == (y.0, y.1)) {
         let Some(&(a, b, ca0, cb0)) = group.first() else {
@@ -228,7 +237,15 @@ fn topology(n: usize, faces: &[[u32; 3]]) -> Topology {
                 }
             }
             2 => {}
-            _ => non_manifold_edges += 1,
+            _ => {
+                non_manifold_edges += 1;
+                pinch_sets.union(a, b);
+                for v in [a, b] {
+                    if let Some(p) = pinched.get_mut(v as usize) {
+                        *p = true;
+                    }
+                }
+            }
         }
         // Faces sharing an edge are neighbours in the fans of both its endpoints.
         for &(_, _, ca, cb) in group.iter().skip(1) {
@@ -244,10 +261,15 @@ fn topology(n: usize, faces: &[[u32; 3]]) -> Topology {
         .collect();
     vertex_fans.sort_unstable();
     vertex_fans.dedup();
-    let non_manifold_vertices = vertex_fans
-        .chunk_by(|x, y| x.0 == y.0)
-        .filter(|g| g.len() > 1)
-        .count();
+    let mut non_manifold_vertices = 0;
+    for fans in vertex_fans.chunk_by(|x, y| x.0 == y.0) {
+        if let (true, Some(&(v, _))) = (fans.len() > 1, fans.first()) {
+            non_manifold_vertices += 1;
+            if let Some(p) = pinched.get_mut(v as usize) {
+                *p = true;
+            }
+        }
+    }
 
     let mut loop_roots: Vec<u32> = Vec::new();
     let mut unreferenced_examples = Vec::new();
@@ -265,6 +287,12 @@ fn topology(n: usize, faces: &[[u32; 3]]) -> Topology {
     }
     loop_roots.sort_unstable();
     loop_roots.dedup();
+    let mut pinch_roots: Vec<u32> = (0..n as u32)
+        .filter(|&v| pinched.get(v as usize).copied().unwrap_or(false))
+        .map(|v| pinch_sets.find(v))
+        .collect();
+    pinch_roots.sort_unstable();
+    pinch_roots.dedup();
     let mut sorted: Vec<[u32; 3]> = faces
         .iter()
         .map(|f| {
@@ -282,6 +310,7 @@ fn topology(n: usize, faces: &[[u32; 3]]) -> Topology {
         boundary_loops: loop_roots.len(),
         non_manifold_edges,
         non_manifold_vertices,
+        pinch_sites: pinch_roots.len(),
         duplicate_faces,
     }
 }

@@ -32,8 +32,8 @@ pub enum BenchKind {
     Train,
     /// DiffusionNet alone: eval forward and train-mode forward + backward (FAUST_r 080).
     Dnet,
-    /// The axiomatic method's per-pair stages on two prepared shapes (FAUST_r 080 -> 081) at
-    /// each `--levels` subdivision level: medians and peak RSS.
+    /// One method's (`--method`) per-pair stages on two prepared shapes (FAUST_r 080 -> 081)
+    /// at each `--levels` subdivision level: preparation, medians and peak RSS.
     Pair,
 }
 
@@ -67,8 +67,8 @@ pub struct BenchArgs {
     /// Eigensolver block size: vectors added to the Krylov basis per step (tuning; default 8).
     #[arg(long)]
     block_size: Option<usize>,
-    /// Eigensolver Krylov basis size, in vectors (tuning; default max(2k, k + 64) rounded up
-    /// to a multiple of the block size).
+    /// Eigensolver Krylov basis size, in vectors (tuning; default max(2k, k + 64) + 48 rounded
+    /// up to a multiple of the block size).
     #[arg(long)]
     basis_size: Option<usize>,
     /// Eigensolver convergence tolerance on the relative Ritz residual (tuning; default 1e-9).
@@ -88,6 +88,9 @@ pub struct BenchArgs {
     /// Subdivision levels for `pair` (0: the 5k-vertex meshes, 1: ~20k, 2: ~80k).
     #[arg(long, value_delimiter = ',', default_values_t = vec![0])]
     levels: Vec<u32>,
+    /// The method `pair` times (the embedded model for `learned`).
+    #[arg(long, value_enum, default_value_t = pdcmatch::methods::Method::Axiomatic)]
+    method: pdcmatch::methods::Method,
 }
 
 fn reference_per_shape(shared: &Path) -> Option<serde_json::Value> {
@@ -139,6 +142,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         ),
         BenchKind::Pair => pair::run(
             &args.shared,
+            args.method,
             (args.mesh.as_deref(), args.target_mesh.as_deref()),
             &params,
             &args.levels,
