@@ -10,7 +10,9 @@ landmark, `source,target,landmark,error,<signals>`. A landmark is positive when 
 below 0.05 (eval's confidence AUROC criterion). Fit only on training pairs (FAUST_r tr_reg_000..079,
 SCAPE mesh000..050), never on test pairs. Self pairs (source == target) are skipped.
 --features keeps only the named signals (the others get weight 0); --stride N fits on every
-N-th landmark (pure Python: Newton's method with a small ridge, so it runs anywhere).
+N-th landmark (Newton's method with a small ridge: numpy when it is installed, else pure Python,
+so it runs anywhere). --cv also prints, per file, the AUROC of weights fitted on the other
+files only (leave one file out): the way to choose --features without looking at test pairs.
 Prints the weights in signal order, and per file and pooled: the AUROC of the fitted score,
 of the posterior alone, and of each signal alone.
 """
@@ -70,6 +72,24 @@ def solve(a, b):
 
 
 def fit(xs, ys, ridge=1e-2, iters=25):
+    try:
+        import numpy as np
+    except ImportError:
+        return fit_python(xs, ys, ridge, iters)
+    x, y = np.asarray(xs, dtype=float), np.asarray(ys, dtype=float)
+    w = np.zeros(x.shape[1])
+    for _ in range(iters):
+        p = 1.0 / (1.0 + np.exp(-np.clip(x @ w, -50.0, 50.0)))
+        grad = x.T @ (p - y) + ridge * w
+        hess = (x * (p * (1.0 - p))[:, None]).T @ x + ridge * np.eye(len(w))
+        step = np.linalg.solve(hess, grad)
+        w -= step
+        if np.abs(step).max() < 1e-8:
+            break
+    return [float(v) for v in w]
+
+
+def fit_python(xs, ys, ridge, iters):
     d = len(xs[0])
     w = [0.0] * d
     for _ in range(iters):
@@ -101,10 +121,12 @@ def score(weights, signals):
 
 
 def main(argv):
-    weights, keep, stride, paths = None, None, 1, []
+    weights, keep, stride, paths, cv = None, None, 1, [], False
     it = iter(argv)
     for a in it:
-        if a == "--weights":
+        if a == "--cv":
+            cv = True
+        elif a == "--weights":
             weights = [float(v) for v in next(it).split(",")]
         elif a == "--features":
             keep = next(it).split(",")
@@ -115,15 +137,28 @@ def main(argv):
     if not paths:
         sys.exit(__doc__)
     names, rows = load(paths)
-    if weights is None:
-        use = [i for i, n in enumerate(names) if keep is None or n in keep]
-        sample = rows[::stride]
+    use = [i for i, n in enumerate(names) if keep is None or n in keep]
+
+    def fitted(train):
+        sample = train[::stride]
         xs = [[1.0] + [r[2][i] for i in use] for r in sample]
         ys = [1.0 if r[1] else 0.0 for r in sample]
         w = fit(xs, ys)
-        weights = [w[0]] + [0.0] * len(names)
+        out = [w[0]] + [0.0] * len(names)
         for k, i in enumerate(use):
-            weights[1 + i] = w[1 + k]
+            out[1 + i] = w[1 + k]
+        return out
+
+    if cv and weights is None and len(paths) > 1:
+        scores = []
+        for held in paths:
+            w = fitted([r for r in rows if r[0] != held])
+            rs = [r for r in rows if r[0] == held]
+            scores.append(auroc([score(w, r[2]) for r in rs], [r[1] for r in rs]))
+            print(f"leave out {held}: AUROC {scores[-1]:.4f}")
+        print(f"leave-one-file-out mean AUROC {sum(scores) / len(scores):.4f}")
+    if weights is None:
+        weights = fitted(rows)
         print("weights (bias, " + ", ".join(names) + "):")
         print(",".join(f"{v:.4g}" for v in weights))
     elif len(weights) != len(names) + 1:

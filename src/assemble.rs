@@ -38,7 +38,8 @@ use crate::mesh::TriMesh;
 use crate::mesh::components::UNREFERENCED;
 use crate::mesh::rigid::RigidMotion;
 use crate::mesh::vec3::dist;
-use crate::pdc::confidence::{ConfidenceWeights, VertexSignals, vertex_signals};
+use crate::pdc::calibration::ConfidenceWeights;
+use crate::pdc::confidence::{VertexSignals, vertex_signals};
 use crate::prepare::PreparedShape;
 use crate::quality::{QualityWeights, pair_quality};
 
@@ -62,7 +63,8 @@ pub fn match_inputs(
 /// confidence weights on training pairs.
 ///
 /// The method's confidences (the PDC posteriors) become calibrated confidences here
-/// ([`ConfidenceWeights::default`]); the pair quality is computed from the posteriors, as its
+/// ([`ConfidenceWeights::with_features`] when the method reports feature evidence,
+/// [`ConfidenceWeights::default`] otherwise); the pair quality is computed from the posteriors, as its
 /// weights were fitted on them.
 pub fn match_inputs_with_signals(
     matcher: &dyn Matcher,
@@ -88,11 +90,16 @@ pub fn match_inputs_with_signals(
                 &result.target_from_source,
                 &result.confidence,
                 result.deformed_source.as_deref(),
+                result.feature_evidence.as_ref(),
             )
         });
         result.timings = timings;
         let graph = VertexGraph::new(source.laplacian.symbolic());
-        let calibrated = ConfidenceWeights::default().apply(&signals);
+        let weights = match result.feature_evidence {
+            Some(_) => ConfidenceWeights::with_features(),
+            None => ConfidenceWeights::default(),
+        };
+        let calibrated = weights.apply(&signals);
         for (i, (c, new)) in result.confidence.iter_mut().zip(calibrated).enumerate() {
             // A vertex that no face uses carries no surface: its match means nothing.
             *c = if graph.neighbors(i).next().is_some() {

@@ -60,6 +60,7 @@ impl Matcher for IndexMatcher {
             method: "index".into(),
             model: None,
             model_candidates: Vec::new(),
+            feature_evidence: None,
         })
     }
 }
@@ -88,6 +89,7 @@ impl Matcher for ConstantMatcher {
             method: "constant".into(),
             model: None,
             model_candidates: Vec::new(),
+            feature_evidence: None,
         })
     }
 }
@@ -381,6 +383,7 @@ impl Matcher for SlipMatcher {
             method: "slip".into(),
             model: None,
             model_candidates: Vec::new(),
+            feature_evidence: None,
         })
     }
 }

@@ -213,6 +213,26 @@ fn random_network_matches_both_branches_and_bad_inputs_are_typed() {
     ] {
         assert!(r.timings.get(stage).is_some(), "stage {stage}");
     }
+    // The features' second opinion, for the calibrated confidence: one entry per source
+    // vertex, a target vertex each, a similarity gap that is never negative beyond rounding.
+    let evidence = r
+        .feature_evidence
+        .as_ref()
+        .expect("learned reports feature evidence");
+    assert_eq!(evidence.feature_target_from_source.len(), s.n_vertices());
+    assert_eq!(evidence.score_gap.len(), s.n_vertices());
+    assert!(
+        evidence
+            .feature_target_from_source
+            .iter()
+            .all(|&j| (j as usize) < t.n_vertices())
+    );
+    assert!(
+        evidence
+            .score_gap
+            .iter()
+            .all(|&g| g > -1e-9 && g <= 2.0 + 1e-9)
+    );
 
     let xyz = random_weights(3, "xyz-run.safetensors");
     let mx = LearnedMatcher::from_safetensors(&xyz, LearnedParams::default()).expect("xyz");

@@ -63,6 +63,7 @@ impl Matcher for FixedMap {
             method: "learned".into(),
             model: Some(format!("{}-000000000000", self.model)),
             model_candidates: Vec::new(),
+            feature_evidence: None,
         })
     }
 }

@@ -14,6 +14,7 @@
 
 pub mod adapt;
 pub mod auto;
+mod evidence;
 mod feature_cache;
 #[cfg(test)]
 mod fixed_matcher;
@@ -598,7 +599,7 @@ impl LearnedMatcher {
         // ZoomOut and refinement (and for the non-isometric branch) that differs from the
         // reference's Cxy only through p2p vs pyx, so it is recomputed rather than reused.
         let finish = |refined, timings| {
-            crate::matcher::finish_match(
+            let mut result = crate::matcher::finish_match(
                 source,
                 target,
                 refined,
@@ -606,7 +607,14 @@ impl LearnedMatcher {
                 timings,
                 "learned",
                 Some(self.model.clone()),
-            )
+            )?;
+            result.feature_evidence = Some(evidence::feature_evidence(
+                f_s.as_ref().as_ref(),
+                f_t.as_ref().as_ref(),
+                &maps.pyx,
+                &result.target_from_source,
+            ));
+            Ok::<_, MatchError>(result)
         };
         let result = finish(refined, timings)?;
         let complete = |result| FirstLook {

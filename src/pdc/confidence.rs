@@ -12,15 +12,16 @@
 //! neighbourhood of [`SMOOTH_ROUNDS`] (and [`WIDE_ROUNDS`]) edge rings. A signal whose weight
 //! is 0 is still computed (it is cheap), so the fitting script sees every candidate.
 //!
-//! [`vertex_signals`] computes the signals (`[n_s][N_SIGNALS]`), [`ConfidenceWeights::apply`]
-//! combines them as `sigmoid(w0 + sum w_k s_k)`, with the weights of
-//! [`ConfidenceWeights::default`] fitted by logistic regression on **training** shapes only
-//! (`scripts/fit_confidence.py`; `docs/experiments.md`, "Per-vertex confidence").
+//! [`vertex_signals`] computes the signals (`[n_s][N_SIGNALS]`);
+//! [`super::calibration::ConfidenceWeights::apply`] combines them as
+//! `sigmoid(w0 + sum w_k s_k)` with weights fitted by logistic regression on **training**
+//! shapes only (`scripts/fit_confidence.py`; `docs/experiments.md`, "Per-vertex confidence").
 //!
 //! Cost: `O(WIDE_ROUNDS (nnz(L_s) + nnz(L_t)) + (n_s + n_t) (d_wks + EXTREMITY_K))`, no
 //! nearest-neighbour search.
 
 use crate::knn::VertexGraph;
+use crate::matcher::FeatureEvidence;
 use crate::mesh::vec3::dist as distance;
 use crate::prepare::PreparedShape;
 
@@ -38,7 +39,7 @@ pub const WIDE_ROUNDS: usize = 32;
 pub const EXTREMITY_K: usize = 50;
 
 /// Number of signals per vertex.
-pub const N_SIGNALS: usize = 14;
+pub const N_SIGNALS: usize = 20;
 
 /// The signals' names, in column order (the fitting script's CSV header).
 pub const SIGNAL_NAMES: [&str; N_SIGNALS] = [
@@ -56,6 +57,12 @@ pub const SIGNAL_NAMES: [&str; N_SIGNALS] = [
     "wks_distance_smooth",
     "extremity",
     "extremity_gap",
+    "feature_disagreement",
+    "feature_disagreement_smooth",
+    "feature_score_gap",
+    "feature_score_gap_smooth",
+    "feature_disagreement_wide",
+    "log_residual_wide",
 ];
 
 /// `[n_s][N_SIGNALS]`: the signals of every source main-part vertex (columns as
@@ -65,70 +72,20 @@ pub struct VertexSignals {
     pub rows: Vec<[f64; N_SIGNALS]>,
 }
 
-/// Logistic weights of the calibrated confidence.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct ConfidenceWeights {
-    pub bias: f64,
-    /// Per signal, in [`SIGNAL_NAMES`] order.
-    pub weights: [f64; N_SIGNALS],
-}
-
-impl Default for ConfidenceWeights {
-    /// Fitted by logistic regression on training pairs only (FAUST_r tr_reg_000..079 and SCAPE
-    /// mesh000..050) with the default method, on six of the signals: the others add nothing
-    /// on the training pairs once these are in (`scripts/fit_confidence.py`; the commands are
-    /// in `docs/experiments.md`, "Per-vertex confidence").
-    fn default() -> Self {
-        let mut weights = [0.0; N_SIGNALS];
-        for (name, w) in [
-            ("posterior", 0.01222),
-            ("log_residual_smooth", -0.5051),
-            ("collapse", -2.703),
-            ("distortion_wide", -7.866),
-            ("wks_distance_smooth", -0.6129),
-            ("extremity_gap", -1.766),
-        ] {
-            if let Some(c) = SIGNAL_NAMES.iter().position(|&n| n == name) {
-                weights[c] = w;
-            }
-        }
-        Self {
-            bias: 3.638,
-            weights,
-        }
-    }
-}
-
-impl ConfidenceWeights {
-    /// `[n]` confidences in `[0, 1]` (`sigmoid(bias + weights . s)`; a non-finite score gives 0).
-    pub fn apply(&self, signals: &VertexSignals) -> Vec<f64> {
-        signals
-            .rows
-            .iter()
-            .map(|s| {
-                let z = self.bias + self.weights.iter().zip(s).map(|(w, x)| w * x).sum::<f64>();
-                if z.is_nan() {
-                    0.0
-                } else {
-                    (1.0 / (1.0 + (-z).exp())).clamp(0.0, 1.0)
-                }
-            })
-            .collect()
-    }
-}
-
 /// The signals of a match between the main parts of `source` and `target`.
 ///
 /// `target_from_source: [n_s]` (values `< n_t`; out-of-range entries are treated as matched to
 /// vertex 0), `posterior: [n_s]` (the PDC posteriors), `deformed: [n_s]` the deformed source in
-/// the target's normalized frame, or `None` (the residual is then 0). Both shapes are in their
-/// normalized, unit-area frames, so lengths are comparable without further scaling.
+/// the target's normalized frame, or `None` (the residual is then 0), and `evidence` the
+/// method's features' view of the map (`None`: the `feature_*` signals are 0). Both shapes are
+/// in their normalized, unit-area frames, so lengths are comparable without further scaling.
 pub fn vertex_signals(
     source: &PreparedShape,
     target: &PreparedShape,
     target_from_source: &[u32],
     posterior: &[f64],
     deformed: Option<&[[f64; 3]]>,
+    evidence: Option<&FeatureEvidence>,
 ) -> VertexSignals {
     let n_s = source.n_vertices();
     let n_t = target.n_vertices();
@@ -237,12 +194,32 @@ pub fn vertex_signals(
         })
         .collect();
 
+    // How far (in the target's frame) the final match lies from the features' own nearest, and
+    // how much less similar it is.
+    let (disagreement, score_gap): (Vec<f64>, Vec<f64>) = match evidence {
+        Some(e) => (0..n_s)
+            .map(|i| {
+                let a = e
+                    .feature_target_from_source
+                    .get(i)
+                    .and_then(|&a| yt.get(a as usize));
+                let d = a.map_or(0.0, |&a| distance(a, y_of(i)));
+                ((d + 1e-3).ln(), e.score_gap.get(i).copied().unwrap_or(0.0))
+            })
+            .unzip(),
+        None => (vec![0.0; n_s], vec![0.0; n_s]),
+    };
+    let disagreement_smooth = smooth(&s_graph, &disagreement, SMOOTH_ROUNDS);
+    let score_gap_smooth = smooth(&s_graph, &score_gap, SMOOTH_ROUNDS);
+
     let p_smooth = smooth(&s_graph, &p, SMOOTH_ROUNDS);
     let residual_smooth = smooth(&s_graph, &residual, SMOOTH_ROUNDS);
     let distortion_smooth = smooth(&s_graph, &distortion, SMOOTH_ROUNDS);
     let p_wide = smooth(&s_graph, &p_smooth, WIDE_ROUNDS - SMOOTH_ROUNDS);
     let distortion_wide = smooth(&s_graph, &distortion_smooth, WIDE_ROUNDS - SMOOTH_ROUNDS);
     let wks_smooth = smooth(&s_graph, &wks_distance, SMOOTH_ROUNDS);
+    let disagreement_wide = smooth(&s_graph, &disagreement_smooth, WIDE_ROUNDS - SMOOTH_ROUNDS);
+    let residual_wide = smooth(&s_graph, &residual_smooth, WIDE_ROUNDS - SMOOTH_ROUNDS);
     let rows = (0..n_s)
         .map(|i| {
             [
@@ -260,6 +237,12 @@ pub fn vertex_signals(
                 wks_smooth[i],
                 ext_s.get(i).copied().unwrap_or(0.0),
                 extremity_gap[i],
+                disagreement[i],
+                disagreement_smooth[i],
+                score_gap[i],
+                score_gap_smooth[i],
+                disagreement_wide[i],
+                residual_wide[i],
             ]
             .map(|v| if v.is_finite() { v } else { 0.0 })
         })
@@ -359,7 +342,14 @@ mod tests {
         let map: Vec<u32> = (0..n as u32).collect();
         let posterior = vec![0.9; n];
         let deformed = shape.mesh.positions.clone();
-        let s = vertex_signals(&shape, &shape, &map, &posterior, Some(deformed.as_slice()));
+        let s = vertex_signals(
+            &shape,
+            &shape,
+            &map,
+            &posterior,
+            Some(deformed.as_slice()),
+            None,
+        );
         assert_eq!(s.rows.len(), n);
         assert!(s.rows.iter().flatten().all(|v| v.is_finite()));
         assert!(column(&s, "distortion").iter().all(|&d| d < 1e-9));
@@ -378,9 +368,9 @@ mod tests {
         let scrambled: Vec<u32> = (0..n).map(|i| ((i * 7919) % n) as u32).collect();
         let collapsed = vec![0u32; n];
         let p = vec![1.0; n];
-        let ident = vertex_signals(&shape, &shape, &identity, &p, None);
-        let scram = vertex_signals(&shape, &shape, &scrambled, &p, None);
-        let coll = vertex_signals(&shape, &shape, &collapsed, &p, None);
+        let ident = vertex_signals(&shape, &shape, &identity, &p, None, None);
+        let scram = vertex_signals(&shape, &shape, &scrambled, &p, None, None);
+        let coll = vertex_signals(&shape, &shape, &collapsed, &p, None, None);
         assert!(mean(&column(&scram, "distortion")) > 1.0);
         assert!(mean(&column(&scram, "distortion_smooth")) > 1.0);
         assert!(mean(&column(&coll, "collapse")) > mean(&column(&ident, "collapse")) + 2.0);
@@ -396,7 +386,7 @@ mod tests {
         let map: Vec<u32> = (0..n as u32).collect();
         let mut p = vec![1.0; n];
         p[0] = 0.0;
-        let s = vertex_signals(&shape, &shape, &map, &p, None);
+        let s = vertex_signals(&shape, &shape, &map, &p, None, None);
         let smooth = column(&s, "posterior_smooth");
         let graph = VertexGraph::new(shape.laplacian.symbolic());
         let neighbour = graph.neighbors(0).next().expect("a neighbour");
@@ -408,38 +398,5 @@ mod tests {
             .expect("a vertex");
         assert!(smooth[0] < smooth[neighbour] && smooth[neighbour] < smooth[far]);
         assert!(smooth[0] > 0.0 && smooth[far] == 1.0);
-    }
-
-    #[test]
-    fn confidences_are_probabilities_that_rise_with_a_positive_weight() {
-        let w = ConfidenceWeights {
-            bias: -2.0,
-            weights: {
-                let mut w = [0.0; N_SIGNALS];
-                w[0] = 4.0;
-                w[2] = -1.0;
-                w
-            },
-        };
-        let row = |p: f64, r: f64| {
-            let mut s = [0.0; N_SIGNALS];
-            s[0] = p;
-            s[2] = r;
-            s
-        };
-        let s = VertexSignals {
-            rows: vec![
-                row(0.1, 0.0),
-                row(0.9, 0.0),
-                row(0.9, 5.0),
-                row(f64::NAN, 0.0),
-            ],
-        };
-        let c = w.apply(&s);
-        assert!(c.iter().all(|v| (0.0..=1.0).contains(v)));
-        assert!(c[1] > c[0] && c[2] < c[1]);
-        assert_eq!(c[3], 0.0);
-        let d = ConfidenceWeights::default().apply(&s);
-        assert!(d.iter().all(|v| (0.0..=1.0).contains(v)));
     }
 }

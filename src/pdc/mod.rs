@@ -11,6 +11,7 @@
 //! Everything is `O(n k^2)` time and `O(n k)` memory: the reference's dense `n x n` `diag(P)`
 //! is never formed (`U^T P U = U^T (p .* U)`).
 
+pub mod calibration;
 pub mod confidence;
 mod em;
 pub(crate) mod gram;
