@@ -420,3 +420,43 @@ fn quality_gated_refinement_keeps_the_better_map() {
     assert!(look.complete);
     assert_eq!(look.result.target_from_source, plain.target_from_source);
 }
+
+/// A pair with a filled hole is always refined (the spectral steps can swap a region around a
+/// patch while the quality stays high); `refine_patched: false` leaves it to the quality gate.
+#[test]
+fn pairs_with_a_filled_hole_are_refined() {
+    let wks = random_weights(128, "patched-run.safetensors");
+    let mut p = PrepareParams::default();
+    p.eigen.k = 140;
+    // Drop the faces around vertex 0: a one-ring hole that preparation fills.
+    let mut holed = shapes::icosphere(3, 1.0);
+    holed.faces.retain(|f| !f.contains(&0));
+    let holed = prepare_mesh(holed, &ReadInfo::default(), &p, &CancelFlag::new()).expect("holed");
+    assert!(holed.n_patch_vertices() > 0, "the hole was filled");
+    let closed = sphere(140, true);
+    let matcher = |refine_patched: bool| {
+        LearnedMatcher::from_safetensors(
+            &wks,
+            LearnedParams {
+                refine_patched,
+                // No quality gate, so that only the patch rule can refine.
+                refine_below_quality: None,
+                ..Default::default()
+            },
+        )
+        .expect("weights")
+    };
+    let refined = |m: &LearnedMatcher, s: &PreparedShape, t: &PreparedShape| {
+        let r = m.match_shapes(s, t, &CancelFlag::new()).expect("match");
+        assert_eq!(r.target_from_source.len(), s.n_vertices());
+        r.timings.get("pdc_refine").is_some()
+    };
+    let on = matcher(true);
+    assert!(refined(&on, &holed, &closed));
+    assert!(refined(&on, &closed, &holed));
+    assert!(
+        !refined(&on, &closed, &closed),
+        "closed pairs are not refined"
+    );
+    assert!(!refined(&matcher(false), &holed, &closed));
+}

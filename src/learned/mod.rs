@@ -97,6 +97,11 @@ pub struct LearnedParams {
     /// spectral steps) and keep the best-scoring of the maps. Costs one more refinement on
     /// flagged pairs only.
     pub refine_gate_feature_map: bool,
+    /// With the quality gate: pairs with a filled hole on either side ([`PreparedShape::
+    /// n_patch_vertices`]) take the gate's refinements whatever their quality (the better-
+    /// scoring map is still kept). Around the patches the spectral steps can swap a region
+    /// while the quality stays high.
+    pub refine_patched: bool,
     pub refine_params: RefineParams,
     /// Threads for the per-pair kernels (1 = sequential, 0 = all cores).
     pub threads: usize,
@@ -148,6 +153,7 @@ impl Default for LearnedParams {
             // Repairs part of what holes break; clean pairs are never gated
             // (docs/experiments.md, "Holes and partial shapes").
             refine_gate_feature_map: true,
+            refine_patched: true,
             // Learned maps are mostly right: only matches the deformation cannot explain are
             // re-matched (as accurate as re-matching all, at a fraction of the
             // nearest-neighbour work).
@@ -589,7 +595,10 @@ impl LearnedMatcher {
                 .map_err(MatchError::from_pdc(stage))
         };
         // Without refinement the EM only scores the map: its posteriors are the confidences.
-        let (rounds, stage) = if p.refine {
+        // A pair with a filled hole is always refined (see `LearnedParams::refine_patched`).
+        let patched = source.n_patch_vertices() > 0 || target.n_patch_vertices() > 0;
+        let refine = p.refine || (patched && p.refine_patched);
+        let (rounds, stage) = if refine {
             (None, "pdc_refine")
         } else {
             (Some(0), "confidence_em")
@@ -621,7 +630,7 @@ impl LearnedMatcher {
             result,
             complete: true,
         };
-        let Some(threshold) = p.refine_below_quality.filter(|_| !p.refine) else {
+        let Some(threshold) = p.refine_below_quality.filter(|_| !refine) else {
             return Ok(complete(result));
         };
         let quality = |r: &MatchResult| r.quality_score(source, target);
