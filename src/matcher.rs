@@ -81,18 +81,7 @@ pub struct MatchResult {
     pub model_candidates: Vec<ModelCandidate>,
     /// What the method's own features say about `target_from_source` (methods with learned
     /// features; `None` otherwise), for the calibrated confidence.
-    pub feature_evidence: Option<FeatureEvidence>,
-}
-
-/// A feature-based method's second opinion on its final map, per source main-part vertex.
-#[derive(Clone, Debug, PartialEq)]
-pub struct FeatureEvidence {
-    /// `[n_source]`: each source vertex's nearest target vertex in feature space (the hard
-    /// argmax of cosine similarity, before the spectral steps).
-    pub feature_target_from_source: Vec<u32>,
-    /// `[n_source]`, `>= 0` up to rounding: the cosine similarity of a source vertex's
-    /// features with those of its feature-space nearest minus that with its final match.
-    pub score_gap: Vec<f64>,
+    pub feature_evidence: Option<crate::pdc::confidence::FeatureEvidence>,
 }
 
 /// The model name that runs every shipped model per pair and keeps the best-scoring map.

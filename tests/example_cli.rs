@@ -77,6 +77,34 @@ fn example_writes_the_same_bytes_every_run() {
 
 /// Mean over scan vertices of the Euclidean distance on the template between the matched
 /// vertex and the true one, over the template's bounding-box diagonal.
+/// The share of source vertices whose match lies within `radius` (Euclidean) of the known
+/// answer, on the template scaled to unit area.
+fn share_within(template: &pdcmatch::TriMesh, target_from_source: &[u64], radius: f64) -> f64 {
+    let p = &template.positions;
+    let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    let norm = |v: [f64; 3]| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    let area: f64 = template
+        .faces
+        .iter()
+        .map(|f| {
+            let (a, b, c) = (p[f[0] as usize], p[f[1] as usize], p[f[2] as usize]);
+            let (u, v) = (sub(b, a), sub(c, a));
+            0.5 * norm([
+                u[1] * v[2] - u[2] * v[1],
+                u[2] * v[0] - u[0] * v[2],
+                u[0] * v[1] - u[1] * v[0],
+            ])
+        })
+        .sum();
+    let n = template.n_vertices();
+    let within = target_from_source
+        .iter()
+        .enumerate()
+        .filter(|&(i, &j)| norm(sub(p[j as usize], p[n - 1 - i])) / area.sqrt() < radius)
+        .count();
+    within as f64 / n as f64
+}
+
 fn relative_error(template: &pdcmatch::TriMesh, target_from_source: &[u64]) -> f64 {
     let n = template.n_vertices();
     assert_eq!(target_from_source.len(), n);
@@ -104,17 +132,21 @@ fn relative_error(template: &pdcmatch::TriMesh, target_from_source: &[u64]) -> f
     total / n as f64 / diagonal
 }
 
-/// Both methods find the creature's known correspondence. Measured (bounding-box diagonal
-/// 5.6 units, median edge about 1 % of it): mean error 0.0208 of the diagonal with mean
-/// confidence 0.891 for `learned` (the embedded model), 0.0106 with 0.998 for `axiomatic`; a
+/// Both methods find the creature's known correspondence, and their confidences say how much of
+/// it is right. Measured (bounding-box diagonal 5.6 units, median edge about 1 % of it): mean
+/// error 0.0208 of the diagonal for `learned` (the embedded model), 0.0106 for `axiomatic`; a
 /// map with the legs swapped left to right (what both methods return on a mirror-symmetric
-/// variant of the creature) scores about 0.17. Tolerances: 0.04 / 0.8 and 0.03 / 0.9.
+/// variant of the creature) scores about 0.17. The share of vertices matched within 0.05 of
+/// their truth (Euclidean, on the template scaled to unit area; the confidence's criterion is
+/// geodesic, which is never shorter) is 0.84 for `learned` with mean confidence 0.74, 0.98 for
+/// `axiomatic` with 0.99. Tolerances: errors 0.04 and 0.03; mean confidence within 0.15 of
+/// that share.
 #[test]
 fn both_methods_find_the_example_pairs_known_answer() {
     let dir = temp_dir("example-match");
     write_example(&dir);
     let (template, _) = read_mesh_file(&dir.join("template.off"), &ReadLimits::default()).unwrap();
-    for (method, max_error, min_confidence) in [("learned", 0.04, 0.8), ("axiomatic", 0.03, 0.9)] {
+    for (method, max_error) in [("learned", 0.04), ("axiomatic", 0.03)] {
         let out = run_match(&dir, &["--method", method]);
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
         let map: Vec<u64> = v["target_from_source"]
@@ -131,13 +163,14 @@ fn both_methods_find_the_example_pairs_known_answer() {
             .collect();
         let error = relative_error(&template, &map);
         let mean_conf = conf.iter().sum::<f64>() / conf.len() as f64;
+        let right = share_within(&template, &map, 0.05);
         assert!(
             error < max_error,
             "{method}: mean error {error:.4} of the diagonal"
         );
         assert!(
-            mean_conf > min_confidence,
-            "{method}: mean confidence {mean_conf:.3}"
+            (mean_conf - right).abs() <= 0.15,
+            "{method}: mean confidence {mean_conf:.3}, share matched within 0.05 {right:.3}"
         );
         let timings = v["timings_ms"].as_object().expect("timings");
         if method == "learned" {

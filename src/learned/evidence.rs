@@ -6,7 +6,7 @@
 
 use faer::MatRef;
 
-use crate::matcher::FeatureEvidence;
+use crate::pdc::confidence::FeatureEvidence;
 
 /// The evidence for `target_from_source` (`[n_s]`), from the L2-normalized features
 /// `f_s: [n_s, d]`, `f_t: [n_t, d]` and their hard argmax `feature_target_from_source`

@@ -21,7 +21,6 @@
 //! nearest-neighbour search.
 
 use crate::knn::VertexGraph;
-use crate::matcher::FeatureEvidence;
 use crate::mesh::vec3::dist as distance;
 use crate::prepare::PreparedShape;
 
@@ -64,6 +63,17 @@ pub const SIGNAL_NAMES: [&str; N_SIGNALS] = [
     "feature_disagreement_wide",
     "log_residual_wide",
 ];
+
+/// A feature-based method's second opinion on its final map, per source main-part vertex.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FeatureEvidence {
+    /// `[n_source]`: each source vertex's nearest target vertex in feature space (the hard
+    /// argmax of cosine similarity, before the spectral steps).
+    pub feature_target_from_source: Vec<u32>,
+    /// `[n_source]`, `>= 0` up to rounding: the cosine similarity of a source vertex's
+    /// features with those of its feature-space nearest minus that with its final match.
+    pub score_gap: Vec<f64>,
+}
 
 /// `[n_s][N_SIGNALS]`: the signals of every source main-part vertex (columns as
 /// [`SIGNAL_NAMES`]); all finite.
