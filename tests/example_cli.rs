@@ -138,7 +138,7 @@ fn relative_error(template: &pdcmatch::TriMesh, target_from_source: &[u64]) -> f
 /// map with the legs swapped left to right (what both methods return on a mirror-symmetric
 /// variant of the creature) scores about 0.17. The share of vertices matched within 0.05 of
 /// their truth (Euclidean, on the template scaled to unit area; the confidence's criterion is
-/// geodesic, which is never shorter) is 0.84 for `learned` with mean confidence 0.74, 0.98 for
+/// geodesic, which is never shorter) is 0.84 for `learned` with mean confidence 0.75, 0.98 for
 /// `axiomatic` with 0.99. Tolerances: errors 0.04 and 0.03; mean confidence within 0.15 of
 /// that share.
 #[test]

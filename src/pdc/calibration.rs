@@ -13,32 +13,32 @@ pub struct ConfidenceWeights {
 }
 
 /// [`ConfidenceWeights::with_features`]'s bias and weights: every signal, as the
-/// leave-one-file-out comparison of `scripts/fit_confidence.py --cv` chose (0.813 mean AUROC on
-/// the held-out training file against 0.776 for nine signals and 0.750 for the six without
-/// features). Several signals are correlated (plain, smoothed and wide versions), so single
+/// leave-one-file-out comparison of `scripts/fit_confidence.py --cv` chose (0.821 mean AUROC on
+/// the held-out training file of six, against 0.790 for nine signals and 0.762 for the six
+/// without features). Several signals are correlated (plain, smoothed and wide versions), so single
 /// weights have mixed signs; only their sum is meaningful.
-const WITH_FEATURES_BIAS: f64 = 0.9648;
+const WITH_FEATURES_BIAS: f64 = -0.798;
 const WITH_FEATURES: [(&str, f64); N_SIGNALS] = [
-    ("posterior", 0.5138),
-    ("posterior_smooth", 0.9842),
-    ("log_residual", -0.3341),
-    ("log_residual_smooth", 0.7381),
-    ("distortion", -0.7274),
-    ("distortion_smooth", -3.869),
-    ("collapse", -2.541),
-    ("pair_posterior", -4.936),
-    ("posterior_wide", -2.614),
-    ("distortion_wide", 2.501),
-    ("wks_distance", -4.959),
-    ("wks_distance_smooth", 4.096),
-    ("extremity", 0.6393),
-    ("extremity_gap", -2.04),
-    ("feature_disagreement", -0.04353),
-    ("feature_disagreement_smooth", 0.2262),
-    ("feature_score_gap", -0.6868),
-    ("feature_score_gap_smooth", 1.895),
-    ("feature_disagreement_wide", -1.18),
-    ("log_residual_wide", -1.457),
+    ("posterior", 0.4982),
+    ("posterior_smooth", 0.1991),
+    ("log_residual", -0.2946),
+    ("log_residual_smooth", 0.1574),
+    ("distortion", -0.8481),
+    ("distortion_smooth", -1.695),
+    ("collapse", -2.03),
+    ("pair_posterior", -2.765),
+    ("posterior_wide", -1.095),
+    ("distortion_wide", 0.2845),
+    ("wks_distance", -4.031),
+    ("wks_distance_smooth", 2.956),
+    ("extremity", 0.7894),
+    ("extremity_gap", -0.7755),
+    ("feature_disagreement", -0.03004),
+    ("feature_disagreement_smooth", 0.192),
+    ("feature_score_gap", -0.9586),
+    ("feature_score_gap_smooth", 1.859),
+    ("feature_disagreement_wide", -1.152),
+    ("log_residual_wide", -0.7121),
 ];
 
 impl Default for ConfidenceWeights {
@@ -65,7 +65,7 @@ impl Default for ConfidenceWeights {
 impl ConfidenceWeights {
     /// The weights for a match with feature evidence (the learned method), with the
     /// `feature_*` signals in: fitted like [`Self::default`] on FAUST_r and SCAPE training
-    /// pairs plus anisotropically remeshed FAUST_r training shapes (tr_reg_060..069, `pdcmatch
+    /// pairs plus anisotropically remeshed FAUST_r training shapes (tr_reg_060..079, `pdcmatch
     /// remesh --direction random`), so that the edge-length signals see more than one meshing
     /// (pair lists in `docs/pairs/*.train*.pairs`).
     pub fn with_features() -> Self {
