@@ -79,8 +79,9 @@ pub struct MatchResult {
     /// With `model: auto`: every model that was run and the pair quality of its map, in run
     /// order (`model` is the one kept). Empty otherwise.
     pub model_candidates: Vec<ModelCandidate>,
-    /// What the method's own features say about `target_from_source` (methods with learned
-    /// features; `None` otherwise), for the calibrated confidence.
+    /// What the method's own features say about its map of the source's main part (methods with
+    /// learned features; `None` otherwise), for the calibrated confidence; main-part vertex
+    /// order, so not expanded to the caller's vertices with `target_from_source`.
     pub feature_evidence: Option<crate::pdc::confidence::FeatureEvidence>,
 }
 

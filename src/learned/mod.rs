@@ -97,10 +97,11 @@ pub struct LearnedParams {
     /// spectral steps) and keep the best-scoring of the maps. Costs one more refinement on
     /// flagged pairs only.
     pub refine_gate_feature_map: bool,
-    /// With the quality gate: pairs with a filled hole on either side ([`PreparedShape::
-    /// n_patch_vertices`]) take the gate's refinements whatever their quality (the better-
-    /// scoring map is still kept). Around the patches the spectral steps can swap a region
-    /// while the quality stays high.
+    /// Refine every pair with a filled hole on either side ([`PreparedShape::n_patch_vertices`])
+    /// and keep the refined map, as `refine` does, whatever its quality: around the patches the
+    /// spectral steps can swap a region while the quality stays high, so the gate does not see
+    /// it (keeping the better-quality map instead kept the swap; `docs/experiments.md`,
+    /// "Robustness suite").
     pub refine_patched: bool,
     pub refine_params: RefineParams,
     /// Threads for the per-pair kernels (1 = sequential, 0 = all cores).

@@ -6,8 +6,10 @@
 //! the residual between the deformed source and its matched target point, how much the map
 //! stretches or tears the source's edges, whether many source vertices collapse onto one
 //! target region, how good the pair's map is as a whole (a vertex of a bad map is rarely
-//! right), whether a vertex and its match have the same WKS descriptor, and how far out on a
-//! limb the vertex is (tips of hands and feet are where maps slip). Wrong matches come in
+//! right), whether a vertex and its match have the same WKS descriptor, how far out on a limb
+//! the vertex is (tips of hands and feet are where maps slip), and, for a method with learned
+//! features ([`FeatureEvidence`]), how far the match lies from the features' own nearest and
+//! how much less similar it is. Wrong matches come in
 //! patches (a slipped hand, a flipped region), so local signals are also averaged over a
 //! neighbourhood of [`SMOOTH_ROUNDS`] (and [`WIDE_ROUNDS`]) edge rings. A signal whose weight
 //! is 0 is still computed (it is cheap), so the fitting script sees every candidate.
